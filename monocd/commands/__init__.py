@@ -1,0 +1,1 @@
+"""Subcommands of the ``monocd`` command line (see ``monocd/cli.py``)."""

@@ -1,0 +1,45 @@
+"""Every camera, box and ground-plane formula of the package, once (batched torch, any device).
+
+See the module docstrings for the frame conventions: :mod:`.camera` (P2 projection), :mod:`.boxes`
+(corners, keypoints, alpha/ry, BEV), :mod:`.ground` (plane <-> horizon, y_glo, the depth formulas),
+:mod:`.flip` (horizontal flip).
+"""
+
+from monocd.geometry.boxes import (
+    DEPTH_GROUP_NAMES,
+    DEPTH_GROUPS,
+    alpha_from_ry,
+    bev_corners,
+    box_center,
+    box_corners,
+    box_keypoints,
+    project_boxes_2d,
+    rotation_y,
+    ry_from_alpha,
+    wrap_angle,
+)
+from monocd.geometry.camera import Calibration
+from monocd.geometry.flip import flip_box2d, flip_calibration, flip_horizon, flip_location, flip_plane, flip_yaw
+from monocd.geometry.ground import (
+    KITTI_CAMERA_HEIGHT,
+    complementary_depth,
+    complementary_depths,
+    depth_ensemble,
+    depth_from_height,
+    flat_plane,
+    ground_point,
+    horizon_to_plane,
+    keypoint_depth,
+    keypoint_depths,
+    plane_to_horizon,
+    y_glo,
+)
+
+__all__ = [
+    "DEPTH_GROUPS", "DEPTH_GROUP_NAMES", "KITTI_CAMERA_HEIGHT", "Calibration",
+    "alpha_from_ry", "bev_corners", "box_center", "box_corners", "box_keypoints", "complementary_depth",
+    "complementary_depths", "depth_ensemble", "depth_from_height", "flat_plane", "flip_box2d",
+    "flip_calibration", "flip_horizon", "flip_location", "flip_plane", "flip_yaw", "ground_point",
+    "horizon_to_plane", "keypoint_depth", "keypoint_depths", "plane_to_horizon", "project_boxes_2d",
+    "rotation_y", "ry_from_alpha", "wrap_angle", "y_glo",
+]
