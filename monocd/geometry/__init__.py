@@ -32,6 +32,7 @@ from monocd.geometry.ground import (
     keypoint_depth,
     keypoint_depths,
     plane_to_horizon,
+    plane_y,
     y_glo,
 )
 
@@ -40,6 +41,6 @@ __all__ = [
     "alpha_from_ry", "bev_corners", "box_center", "box_corners", "box_keypoints", "complementary_depth",
     "complementary_depths", "depth_ensemble", "depth_from_height", "flat_plane", "flip_box2d",
     "flip_calibration", "flip_horizon", "flip_location", "flip_plane", "flip_yaw", "ground_point",
-    "horizon_to_plane", "keypoint_depth", "keypoint_depths", "plane_to_horizon", "project_boxes_2d",
+    "horizon_to_plane", "keypoint_depth", "keypoint_depths", "plane_to_horizon", "plane_y", "project_boxes_2d",
     "rotation_y", "ry_from_alpha", "wrap_angle", "y_glo",
 ]

@@ -67,6 +67,13 @@ def ground_point(plane: Tensor, calib: Calibration, u: Tensor, v: Tensor) -> Ten
     return origin + t[..., None] * direction
 
 
+def plane_y(plane: Tensor, x: Tensor, z: Tensor) -> Tensor:
+    """Height ``y [...]`` of the plane ``[..., 4]`` above the ground position ``(x, z)``: the point
+    ``(x, y, z)`` lies on it. Solves ``a x + b y + c z + d = 0`` for y (``b < 0``, so never degenerate for
+    the road planes we use); used to stand objects on a tilted road."""
+    return -(plane[..., 0] * x + plane[..., 2] * z + plane[..., 3]) / plane[..., 1]
+
+
 def y_glo(plane: Tensor, calib: Calibration, u: Tensor, v: Tensor) -> Tensor:
     """Ground height ``y_glo [...]`` at the bottom-centre pixel ``(u_b, v_b)`` (paper Eq. 12)."""
     return ground_point(plane, calib, u, v)[..., 1]
