@@ -19,7 +19,14 @@ from monocd.geometry.boxes import (
     wrap_angle,
 )
 from monocd.geometry.camera import Calibration
-from monocd.geometry.flip import flip_box2d, flip_calibration, flip_horizon, flip_location, flip_plane, flip_yaw
+from monocd.geometry.flip import (
+    flip_box2d,
+    flip_calibration,
+    flip_horizon,
+    flip_location,
+    flip_plane,
+    flip_yaw,
+)
 from monocd.geometry.ground import (
     KITTI_CAMERA_HEIGHT,
     complementary_depth,

@@ -1,0 +1,89 @@
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from monocd.data.kitti import read_p2
+from monocd.geometry import Calibration
+from tests.conftest import FIXTURE_IDS, KITTI_FIXTURE
+
+
+def fixture_calib(frame: str) -> Calibration:
+    return Calibration(torch.from_numpy(read_p2(KITTI_FIXTURE / "training" / "calib" / f"{frame}.txt")))
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_project_unproject_identity_real_calib(frame):
+    calib = fixture_calib(frame)
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(500, 3, generator=g, dtype=torch.float64) * torch.tensor([40.0, 4.0, 70.0]) + torch.tensor(
+        [-20.0, -2.0, 1.0], dtype=torch.float64)
+    uv, w = calib.project(pts)
+    back = calib.unproject(uv[:, 0], uv[:, 1], pts[:, 2])
+    torch.testing.assert_close(back, pts, rtol=0, atol=1e-9)
+    # and the other way round: pixels -> points -> pixels
+    again, _ = calib.project(back)
+    torch.testing.assert_close(again, uv, rtol=0, atol=1e-9)
+
+
+def test_translation_column_is_used():
+    calib = fixture_calib("000000")
+    uv, w = calib.project(torch.tensor([0.0, 0.0, 10.0], dtype=torch.float64))
+    P = calib.P
+    assert w == pytest.approx(10.0 + float(P[2, 3]))
+    assert uv[0] == pytest.approx((P[0, 2] * 10 + P[0, 3]) / (10 + P[2, 3]))
+
+
+def random_p2(fx, fy, cx, cy, tx, ty, tz):
+    return torch.tensor([[fx, 0, cx, tx], [0, fy, cy, ty], [0, 0, 1, tz]], dtype=torch.float64)
+
+
+finite = dict(allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    fx=st.floats(300, 2000), fy=st.floats(300, 2000), cx=st.floats(100, 1000), cy=st.floats(50, 500),
+    tx=st.floats(-100, 100), ty=st.floats(-1, 1), tz=st.floats(-0.01, 0.01),
+    x=st.floats(-50, 50), y=st.floats(-5, 5), z=st.floats(0.5, 100),
+)
+def test_project_unproject_property(fx, fy, cx, cy, tx, ty, tz, x, y, z):
+    calib = Calibration(random_p2(fx, fy, cx, cy, tx, ty, tz))
+    p = torch.tensor([x, y, z], dtype=torch.float64)
+    uv, _ = calib.project(p)
+    back = calib.unproject(uv[0], uv[1], p[2])
+    torch.testing.assert_close(back, p, rtol=1e-9, atol=1e-8)
+
+
+def test_batched_broadcast_and_float32():
+    P = torch.stack([fixture_calib(f).P for f in FIXTURE_IDS]).float()  # [3, 3, 4]
+    calib = Calibration(P).unsqueeze(-1)  # batch [3, 1]
+    pts = torch.tensor([[1.0, 1.5, 20.0], [-3.0, 1.0, 8.0]])[None].expand(3, 2, 3)  # [3, 2, 3]
+    uv, w = calib.project(pts)
+    assert uv.shape == (3, 2, 2) and w.shape == (3, 2)
+    back = calib.unproject(uv[..., 0], uv[..., 1], pts[..., 2])
+    torch.testing.assert_close(back, pts, rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_ray_passes_through_projection(frame):
+    calib = fixture_calib(frame)
+    u, v = torch.tensor(500.0, dtype=torch.float64), torch.tensor(250.0, dtype=torch.float64)
+    o, d = calib.ray(u, v)
+    for z in (3.0, 30.0):
+        uv, _ = calib.project(o + z * d)
+        np.testing.assert_allclose(uv.numpy(), [500.0, 250.0], atol=1e-9)
+
+
+def test_scaled_calibration_maps_pixel_centres():
+    calib = fixture_calib("000001")
+    p = torch.tensor([2.0, 1.0, 15.0], dtype=torch.float64)
+    uv, _ = calib.project(p)
+    uv2, _ = calib.scaled(0.5).project(p)
+    torch.testing.assert_close(uv2, (uv + 0.5) * 0.5 - 0.5)
+
+
+def test_rejects_bad_shape():
+    with pytest.raises(ValueError, match="3, 4"):
+        Calibration(torch.eye(3))

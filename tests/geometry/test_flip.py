@@ -1,0 +1,68 @@
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from monocd.data.kitti import read_p2, read_plane
+from monocd.geometry import (
+    Calibration,
+    alpha_from_ry,
+    box_corners,
+    flip_box2d,
+    flip_horizon,
+    flip_location,
+    flip_plane,
+    flip_yaw,
+    plane_to_horizon,
+    project_boxes_2d,
+    wrap_angle,
+)
+from tests.conftest import FIXTURE_IDS, KITTI_FIXTURE
+
+W = 1242
+
+
+def fixture(frame):
+    calib = Calibration(torch.from_numpy(read_p2(KITTI_FIXTURE / "training" / "calib" / f"{frame}.txt")))
+    plane = torch.from_numpy(read_plane(KITTI_FIXTURE / "training" / "planes" / f"{frame}.txt"))
+    return calib, plane
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_flip_twice_is_identity(frame):
+    calib, plane = fixture(frame)
+    torch.testing.assert_close(calib.flipped(W).flipped(W).P, calib.P, rtol=0, atol=1e-12)
+    torch.testing.assert_close(flip_plane(flip_plane(plane)), plane)
+    box = torch.tensor([100.0, 150.0, 300.0, 200.0], dtype=torch.float64)
+    torch.testing.assert_close(flip_box2d(flip_box2d(box, W), W), box)
+    loc = torch.tensor([3.0, 1.5, 20.0], dtype=torch.float64)
+    torch.testing.assert_close(flip_location(flip_location(loc)), loc)
+    ry = torch.linspace(-3.1, 3.1, 13, dtype=torch.float64)
+    torch.testing.assert_close(wrap_angle(flip_yaw(flip_yaw(ry)) - ry), torch.zeros_like(ry), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_flipped_horizon_is_mirrored_horizon(frame):
+    calib, plane = fixture(frame)
+    k, b = plane_to_horizon(plane, calib)
+    kf, bf = plane_to_horizon(flip_plane(plane), calib.flipped(W))
+    km, bm = flip_horizon(k, b, W)
+    assert float(kf) == pytest.approx(float(km), abs=1e-12)
+    assert float(bf) == pytest.approx(float(bm), abs=1e-9)
+
+
+@settings(max_examples=100, deadline=None)
+@given(x=st.floats(-20, 20), y=st.floats(0.5, 2.5), z=st.floats(3, 70), ry=st.floats(-3.14, 3.14))
+def test_flipped_box_projects_onto_mirrored_image(x, y, z, ry):
+    calib, _ = fixture("000001")
+    loc = torch.tensor([x, y, z], dtype=torch.float64)
+    dims = torch.tensor([1.5, 1.6, 3.9], dtype=torch.float64)
+    ryt = torch.tensor(ry, dtype=torch.float64)
+    uv, _ = calib.project(box_corners(loc, dims, ryt))
+    uvf, _ = calib.flipped(W).project(box_corners(flip_location(loc), dims, flip_yaw(ryt)))
+    box, boxf = project_boxes_2d(uv), project_boxes_2d(uvf)
+    torch.testing.assert_close(boxf, flip_box2d(box, W), rtol=0, atol=1e-8)
+    # alpha of the flipped box is the flipped alpha
+    a = alpha_from_ry(ryt, loc[0], loc[2])
+    af = alpha_from_ry(flip_yaw(ryt), -loc[0], loc[2])
+    assert abs(float(wrap_angle(af - flip_yaw(a)))) < 1e-9

@@ -1,0 +1,165 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from monocd.data.kitti import read_p2, read_plane
+from monocd.geometry import (
+    Calibration,
+    box_keypoints,
+    complementary_depths,
+    depth_ensemble,
+    depth_from_height,
+    flat_plane,
+    ground_point,
+    horizon_to_plane,
+    keypoint_depths,
+    plane_to_horizon,
+    y_glo,
+)
+from tests.conftest import FIXTURE_IDS, KITTI_FIXTURE
+
+# The horizons the fixture README states for the three planes files.
+README_HORIZONS = {"000000": (-0.0073, 165.9), "000001": (-0.0116, 179.5), "000002": (0.0032, 187.5)}
+
+
+def fixture(frame):
+    calib = Calibration(torch.from_numpy(read_p2(KITTI_FIXTURE / "training" / "calib" / f"{frame}.txt")))
+    plane = torch.from_numpy(read_plane(KITTI_FIXTURE / "training" / "planes" / f"{frame}.txt"))
+    return calib, plane
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_fixture_planes_give_readme_horizons(frame):
+    calib, plane = fixture(frame)
+    k, b = plane_to_horizon(plane, calib)
+    k_readme, b_readme = README_HORIZONS[frame]
+    assert float(k) == pytest.approx(k_readme, abs=5e-5)
+    assert float(b) == pytest.approx(b_readme, abs=0.1)
+    # the horizon is the vanishing line: points running off to infinity along the plane project onto it
+    t = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
+    p1 = ground_point(plane, calib, t(600.0), t(300.0))
+    for u2 in (100.0, 600.0, 1100.0):
+        p2 = ground_point(plane, calib, t(u2), t(float(b) + 30))
+        uv, _ = calib.project(p1 + 1e7 * (p2 - p1))
+        assert float(uv[1]) == pytest.approx(float(k * uv[0] + b), abs=0.01)
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_plane_horizon_plane_recovers_normal(frame):
+    calib, plane = fixture(frame)
+    k, b = plane_to_horizon(plane, calib)
+    back = horizon_to_plane(k, b, calib, camera_height=float(plane[3]))
+    torch.testing.assert_close(back, plane, rtol=0, atol=1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(pitch=st.floats(-0.1, 0.1), roll=st.floats(-0.1, 0.1), h=st.floats(1.0, 2.5),
+       fx=st.floats(400, 1500), cx=st.floats(200, 900), cy=st.floats(100, 400))
+def test_plane_horizon_round_trip_property(pitch, roll, h, fx, cx, cy):
+    calib = Calibration(torch.tensor([[fx, 0, cx, 40.0], [0, fx * 1.01, cy, 0.2], [0, 0, 1, 0.003]],
+                                     dtype=torch.float64))
+    n = torch.tensor([math.sin(roll), -math.cos(roll) * math.cos(pitch), math.sin(pitch)], dtype=torch.float64)
+    plane = torch.cat((n / n.norm(), torch.tensor([h], dtype=torch.float64)))
+    k, b = plane_to_horizon(plane, calib)
+    torch.testing.assert_close(horizon_to_plane(k, b, calib, h), plane, rtol=0, atol=1e-10)
+    k2, b2 = plane_to_horizon(horizon_to_plane(k, b, calib, h), calib)
+    assert float(k2) == pytest.approx(float(k), abs=1e-12) and float(b2) == pytest.approx(float(b), abs=1e-8)
+
+
+def boxes_on_plane(plane, calib, n=20, seed=0):
+    """Boxes standing on ``plane``: bottom centre = where the ray through a random road pixel meets it."""
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(n, generator=g, dtype=torch.float64) * 1000 + 100
+    v = torch.rand(n, generator=g, dtype=torch.float64) * 150 + 200  # below the horizon
+    bottom = ground_point(plane, calib, u, v)  # [n, 3]
+    dims = torch.stack([torch.rand(n, generator=g, dtype=torch.float64) * 0.5 + 1.3,
+                        torch.full((n,), 1.6, dtype=torch.float64),
+                        torch.rand(n, generator=g, dtype=torch.float64) + 3.5], dim=-1)
+    ry = torch.rand(n, generator=g, dtype=torch.float64) * 6 - 3
+    return bottom, dims, ry
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_y_glo_at_projected_bottom_centre(frame):
+    calib, plane = fixture(frame)
+    bottom, dims, ry = boxes_on_plane(plane, calib)
+    uv, _ = calib.project(bottom)
+    y = y_glo(plane, calib, uv[:, 0], uv[:, 1])
+    torch.testing.assert_close(y, bottom[:, 1], rtol=0, atol=1e-9)
+    # on the plane: a x + b y + c z + d = 0
+    assert ((bottom * plane[:3]).sum(-1) + plane[3]).abs().max() < 1e-9
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_keypoint_and_complementary_depths_exact(frame):
+    calib, plane = fixture(frame)
+    bottom, dims, ry = boxes_on_plane(plane, calib)
+    kps = box_keypoints(bottom, dims, ry)  # [n, 10, 3]
+    uv, _ = calib.project(kps)
+    H = dims[:, 0]
+    z_true = bottom[:, 2]
+    zk = keypoint_depths(uv[..., 1], H, calib)  # [n, 3]
+    yg = y_glo(plane, calib, uv[:, 8, 0], uv[:, 8, 1])
+    zc = complementary_depths(uv[..., 1], H, yg, calib)
+    for z in (zk, zc):
+        # corner groups: each vertical edge has its own depth; the group averages them
+        z_edges = kps[..., 2]
+        expect = torch.stack([z_true, (z_edges[:, 0] + z_edges[:, 2]) / 2, (z_edges[:, 1] + z_edges[:, 3]) / 2], -1)
+        torch.testing.assert_close(z, expect, rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_height_error_has_opposite_signs(frame):
+    """Paper Fig. 1b / Eqs. 13-14: H enters z_key with + and z_comp with -."""
+    calib, plane = fixture(frame)
+    bottom, dims, ry = boxes_on_plane(plane, calib)
+    uv, _ = calib.project(box_keypoints(bottom, dims, ry))
+    yg = y_glo(plane, calib, uv[:, 8, 0], uv[:, 8, 1])
+    z_true = bottom[:, 2]
+    for dh in (0.1, -0.1):
+        H = dims[:, 0] + dh
+        e_key = keypoint_depths(uv[..., 1], H, calib)[:, 0] - z_true
+        e_comp = complementary_depths(uv[..., 1], H, yg, calib)[:, 0] - z_true
+        assert (e_key * e_comp < 0).all()
+        assert (torch.sign(e_key) == math.copysign(1, dh)).all()
+
+
+def test_depth_from_height_inverts_projection():
+    calib, _ = fixture("000001")
+    p = torch.tensor([[3.0, 1.2, 25.0], [-6.0, 0.4, 9.0]], dtype=torch.float64)
+    uv, _ = calib.project(p)
+    torch.testing.assert_close(depth_from_height(p[:, 1], uv[:, 1], calib), p[:, 2], rtol=0, atol=1e-9)
+
+
+def test_depth_ensemble():
+    depths = torch.tensor([[10.0, 12.0, 20.0]])
+    sigmas = torch.tensor([[1.0, 1.0, 2.0]])
+    z, s = depth_ensemble(depths, sigmas)
+    w = torch.tensor([1, 1, 0.5]) / 2.5
+    assert float(z) == pytest.approx(float((w * depths).sum()))
+    assert float(s) == pytest.approx(3 / 2.5)  # harmonic mean of the sigmas
+    z, s = depth_ensemble(depths, sigmas, mask=torch.tensor([[True, False, True]]))
+    assert float(z) == pytest.approx((10 + 0.5 * 20) / 1.5)
+    z_all, _ = depth_ensemble(depths, sigmas, mask=torch.zeros(1, 3, dtype=torch.bool))
+    assert float(z_all) == pytest.approx(float(depth_ensemble(depths, sigmas)[0]))
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(st.floats(1, 80), st.floats(0.01, 10)), min_size=1, max_size=7))
+def test_depth_ensemble_is_a_convex_combination(pairs):
+    d = torch.tensor([p[0] for p in pairs], dtype=torch.float64)
+    s = torch.tensor([p[1] for p in pairs], dtype=torch.float64)
+    z, sig = depth_ensemble(d, s)
+    assert d.min() - 1e-9 <= z <= d.max() + 1e-9
+    assert s.min() - 1e-9 <= sig <= s.max() + 1e-9
+
+
+def test_flat_plane_horizon_is_the_principal_row():
+    calib, _ = fixture("000000")
+    k, b = plane_to_horizon(flat_plane(), calib)
+    assert float(k) == 0 and float(b) == pytest.approx(float(calib.cy))
+    np.testing.assert_allclose(flat_plane(1.7).numpy(), [0, -1, 0, 1.7])
