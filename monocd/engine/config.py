@@ -1,0 +1,285 @@
+"""Typed run configuration: frozen dataclasses loaded from YAML, with dotted command-line overrides.
+
+``load_config("configs/monocd_kitti.yaml", ["solver.lr=1e-4"])`` reads the YAML (which may name a
+``base:`` file it extends), applies the overrides and checks every key and value against the dataclasses
+below. An unknown key or a value of the wrong type is a :class:`~monocd.errors.ConfigError` naming the
+dotted key and the file. :func:`monocd.engine.build` maps the result onto the constructors; no module
+below the engine ever sees this object.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from monocd.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """Annotation filters (spec §1.2); ``strict`` is MonoCD's FILTER_MORE_STRICTLY."""
+
+    strict: bool = True
+    max_occlusion: int = 2
+    max_truncation: float = 0.5
+    min_box_height: float = 25.0
+    min_depth: float = 2.0
+    max_depth: float = 65.0
+    consider_outside: bool = True
+
+
+@dataclass(frozen=True)
+class DataSettings:
+    root: str = "data/kitti"
+    train_split: str = "train"
+    val_split: str = "val"
+    test_split: str = "test"
+    classes: tuple[str, ...] = ("Car",)
+    canvas: tuple[int, int] = (1280, 384)  # W, H of the padded network input
+    down_ratio: int = 4
+    max_objects: int = 40
+    horizon_source: Literal["auto", "planes", "labels"] = "auto"
+    horizon_radius: int = 2
+    flip_prob: float = 0.5
+    camera_height: float = 1.65
+    filters: FilterSettings = field(default_factory=FilterSettings)
+    num_workers: int = 4
+    synthetic: bool = False  # generate the dataset at ``root`` first when it does not exist (demo, tests)
+    synthetic_frames: int = 0
+    synthetic_size: tuple[int, int] = (1242, 375)
+    synthetic_seed: int = 0
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    complementary: bool = True  # False: the MonoFlex baseline
+    horizon_profile: Literal["paper", "released"] = "paper"
+    backbone: str = "dla34"
+    pretrained: bool = True
+    pretrained_path: str | None = None
+    neck: Literal["dcn", "plain"] = "dcn"
+    dcn_impl: Literal["auto", "torchvision", "grid_sample"] = "auto"
+    head_conv: int = 256
+    edge_fusion: bool = True
+
+
+@dataclass(frozen=True)
+class LossSettings:
+    """Loss weights (spec §5 table)."""
+
+    heatmap: float = 1.0
+    box2d: float = 1.0
+    depth: float = 1.0
+    offset: float = 0.5
+    orientation: float = 1.0
+    dims: float = 1.0
+    corner: float = 0.2
+    keypoint: float = 1.0
+    keypoint_depth: float = 0.2
+    trunc_offset: float = 0.1
+    weighted_depth: float = 0.2
+    comp_depth: float = 0.1
+    horizon: float = 1.0
+
+
+@dataclass(frozen=True)
+class DecodeSettings:
+    max_detections: int = 50
+    score_threshold: float = 0.2
+    horizon_fit: Literal["ls", "ransac"] = "ls"
+    mask_invalid_groups: bool = False
+    camera_height: float = 1.65
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    optimizer: Literal["adamw"] = "adamw"
+    lr: float = 3e-4
+    weight_decay: float = 1e-5
+    bias_lr_factor: float = 2.0
+    betas: tuple[float, float] = (0.9, 0.99)
+    batch_size: int = 8  # global batch (split over DDP ranks)
+    epochs: int = 100
+    decay_epochs: tuple[int, ...] = (80, 90)
+    decay_factor: float = 0.1
+    grad_clip: float = 0.0  # 0: off
+    amp: Literal["off", "bf16", "fp16"] = "off"
+    channels_last: bool = False
+    sync_bn: bool = False
+    max_bad_steps: int = 10  # non-finite losses in a row before training stops
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    interval: int = 1  # epochs between evaluations on val (0: only at the end)
+    select_metric: str = "Car/strict/3d/R40/moderate"  # the "best" checkpoint's criterion (best on val)
+    max_frames: int = 0  # 0: all val frames
+
+
+@dataclass(frozen=True)
+class Config:
+    data: DataSettings = field(default_factory=DataSettings)
+    model: ModelSettings = field(default_factory=ModelSettings)
+    loss: LossSettings = field(default_factory=LossSettings)
+    decode: DecodeSettings = field(default_factory=DecodeSettings)
+    solver: SolverSettings = field(default_factory=SolverSettings)
+    eval: EvalSettings = field(default_factory=EvalSettings)
+    seed: int = 107801
+    deterministic: bool = False
+    log_interval: int = 20  # iterations between scalar logs
+
+
+# ---------------------------------------------------------------------------------------------------------
+def _convert(value: Any, tp: Any, key: str, source: str) -> Any:
+    """Check/convert one YAML value to the annotated type ``tp``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    where = f"{key} (in {source})"
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping of {tp.__name__} fields, got {value!r}")
+        return _build(tp, value, key, source)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(value, arg, key, source)
+            except ConfigError as err:
+                errors.append(str(err))
+        raise ConfigError(errors[0] if errors else f"{where}: bad value {value!r}")
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: expected one of {', '.join(map(repr, args))}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], f"{key}[{i}]", source) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{where}: expected a list of {len(args)} values, got {value!r}")
+        return tuple(_convert(v, a, f"{key}[{i}]", source) for i, (v, a) in enumerate(zip(value, args)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads "1e-4" (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported field type {tp!r}")  # pragma: no cover - a bug in this module
+
+
+def _build(cls: type, values: dict, prefix: str, source: str):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        dotted = ", ".join(f"{prefix}.{k}" if prefix else k for k in unknown)
+        raise ConfigError(f"unknown config key {dotted} (in {source}); known keys here: {', '.join(sorted(names))}")
+    kwargs = {k: _convert(v, hints[k], f"{prefix}.{k}" if prefix else k, source) for k, v in values.items()}
+    return cls(**kwargs)
+
+
+def _deep_merge(base: dict, update: dict) -> dict:
+    out = dict(base)
+    for k, v in update.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """Read a YAML config, resolving ``base:`` (a path relative to the file) recursively."""
+    if path in seen:
+        raise ConfigError(f"{path}: 'base' files form a cycle")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    base = data.pop("base", None)
+    if base is not None:
+        data = _deep_merge(_read_yaml((path.parent / base).resolve(), (*seen, path)), data)
+    return data
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"solver.lr=1e-4"`` -> (["solver", "lr"], 1e-4); the value is parsed as YAML."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like key.sub=value")
+    key, raw = text.split("=", 1)
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    return key.strip().split("."), value
+
+
+def config_from_dict(data: dict, source: str = "<dict>") -> Config:
+    return _build(Config, data, "", source)
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load a config file (or the defaults when ``path`` is None) and apply dotted overrides."""
+    data = _read_yaml(Path(path).resolve()) if path is not None else {}
+    source = str(path) if path is not None else "<defaults>"
+    for text in overrides:
+        keys, value = parse_override(text)
+        node = data
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {text!r}: {k} is not a section")
+        node[keys[-1]] = value
+    if overrides:
+        source += " with overrides " + " ".join(overrides)
+    return config_from_dict(data, source)
+
+
+def config_to_dict(cfg: Any) -> dict:
+    """Plain-YAML-able dict of a config (tuples become lists)."""
+
+    def plain(v):
+        if dataclasses.is_dataclass(v):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, tuple):
+            return [plain(x) for x in v]
+        return v
+
+    return plain(cfg)
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+
+
+def replace(cfg: Config, **sections) -> Config:
+    """``replace(cfg, data={"root": "x"})``: a copy with some fields of some sections changed."""
+    changed = {name: dataclasses.replace(getattr(cfg, name), **vals) for name, vals in sections.items()}
+    return dataclasses.replace(cfg, **changed)
