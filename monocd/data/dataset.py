@@ -1,0 +1,193 @@
+"""A PyTorch dataset over any KITTI-format root, producing the Batch table of ``docs/interfaces.md``.
+
+Layout (the benchmark's own; the synthetic generator writes the same)::
+
+    <root>/ImageSets/<split>.txt                  frame ids, one a line
+    <root>/training/{image_2,label_2,calib,planes}/<id>.{png,txt}
+    <root>/testing/{image_2,calib}/<id>.{png,txt}  (split 'test': no labels)
+
+A sample is: read image (cv2), labels, P2 and the ground plane of the chosen horizon source; flip all of
+them with probability ``flip_prob`` when training (before padding, spec §1.3); encode the targets
+(:func:`monocd.data.targets.encode_targets`); place the image centred on the canvas (zero padding, never
+resized) and normalise it with the ImageNet mean / std. :func:`collate` stacks samples into a batch.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from monocd.data.augment import hflip_sample
+from monocd.data.horizon import HORIZON_SOURCES, ground_truth_plane
+from monocd.data.kitti import KITTI_TYPES, LabelArrays, objects_to_arrays, read_label, read_p2, read_split
+from monocd.data.targets import FilterConfig, canvas_layout, encode_targets
+from monocd.errors import FileFormatError, MonocdError
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+#: Keys of a sample that are not tensors (collated into lists).
+LIST_KEYS = ("frame_id", "plane_source")
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """``[H, W, 3]`` uint8 RGB; a missing or unreadable file raises :class:`FileFormatError` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileFormatError(path, None, "image file not found")
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FileFormatError(path, None, "cannot read the image (not a PNG/JPEG cv2 can decode, or truncated)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def normalize_and_pad(image: np.ndarray, canvas: tuple[int, int], pad: tuple[int, int]) -> np.ndarray:
+    """``[3, Hc, Wc]`` float32: the RGB image ``[H, W, 3]`` at offset ``pad`` on a zero canvas, normalised
+    with the ImageNet mean / std (the padding becomes ``-mean / std``)."""
+    H, W = image.shape[:2]
+    Wc, Hc = canvas
+    scale = (1.0 / (255.0 * IMAGENET_STD)).astype(np.float32)
+    fill = (-IMAGENET_MEAN / IMAGENET_STD).astype(np.float32)
+    out = np.empty((3, Hc, Wc), dtype=np.float32)
+    out[:] = fill[:, None, None]
+    px, py = pad
+    chw = image.transpose(2, 0, 1)  # [3, H, W] uint8 view
+    region = out[:, py:py + H, px:px + W]
+    np.multiply(chw, scale[:, None, None], out=region, casting="unsafe")
+    region += fill[:, None, None]
+    return out
+
+
+class KittiDataset(Dataset):
+    """Frames of ``<root>/ImageSets/<split>.txt`` (or ``ids``) as samples of the Batch table.
+
+    Args:
+        root: the KITTI-format root.
+        split: split-file name; ``'test'`` reads ``testing/`` (no labels), others ``training/``
+            (override with ``subset``).
+        classes, canvas, down_ratio, max_objects, filters, heatmap_ratio, min_overlap,
+            adjust_boundary_heatmap, keypoint_visible_modify, horizon_radius: see
+            :class:`monocd.data.targets.TargetConfig`.
+        horizon_source: ``'planes'``, ``'labels'`` or ``'auto'`` (:mod:`monocd.data.horizon`).
+        camera_height: the flat fallback plane's height (m).
+        flip_prob: horizontal-flip probability, used only when ``train``.
+        train: training mode (flip); evaluation never flips.
+        image_dir: ``image_2`` (left colour camera) unless another folder of the same layout.
+        ids: frame ids to use instead of the split file.
+        known_types: label types accepted (``None``: any).
+        seed: seeds the flip decisions (per worker / sample: ``seed + index``) when not None.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str = "train",
+        *,
+        classes: Sequence[str] = ("Car",),
+        canvas: tuple[int, int] = (1280, 384),
+        down_ratio: int = 4,
+        max_objects: int = 40,
+        filters: FilterConfig | None = None,
+        heatmap_ratio: float = 0.5,
+        min_overlap: float = 0.7,
+        adjust_boundary_heatmap: bool = True,
+        keypoint_visible_modify: bool = True,
+        horizon_radius: int = 2,
+        horizon_source: str = "auto",
+        camera_height: float = 1.65,
+        flip_prob: float = 0.5,
+        train: bool = True,
+        image_dir: str = "image_2",
+        subset: str | None = None,
+        ids: Sequence[str] | None = None,
+        known_types: Sequence[str] | None = KITTI_TYPES,
+        seed: int | None = None,
+    ) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise MonocdError(f"dataset root {self.root} is not a folder")
+        if horizon_source not in HORIZON_SOURCES:
+            raise MonocdError(f"horizon_source must be one of {', '.join(HORIZON_SOURCES)}, got {horizon_source!r}")
+        self.split = split
+        self.subset = subset or ("testing" if split == "test" else "training")
+        self.base = self.root / self.subset
+        self.has_labels = self.subset != "testing"
+        self.ids = list(ids) if ids is not None else read_split(self.root / "ImageSets" / f"{split}.txt")
+        self.classes = tuple(classes)
+        self.canvas = (int(canvas[0]), int(canvas[1]))
+        self.target_kwargs = dict(
+            classes=self.classes, canvas=self.canvas, down_ratio=int(down_ratio), max_objects=int(max_objects),
+            filters=filters or FilterConfig(), heatmap_ratio=heatmap_ratio, min_overlap=min_overlap,
+            adjust_boundary_heatmap=adjust_boundary_heatmap, keypoint_visible_modify=keypoint_visible_modify,
+            horizon_radius=horizon_radius,
+        )
+        self.down_ratio = int(down_ratio)
+        self.horizon_source = horizon_source
+        self.camera_height = float(camera_height)
+        self.flip_prob = float(flip_prob) if train else 0.0
+        self.train = train
+        self.image_dir = image_dir
+        self.known_types = known_types
+        self.seed = seed
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    # -- file access --
+    def path(self, folder: str, frame_id: str, ext: str = "txt") -> Path:
+        return self.base / folder / f"{frame_id}.{ext}"
+
+    def load_labels(self, frame_id: str) -> LabelArrays | None:
+        if not self.has_labels:
+            return None
+        return objects_to_arrays(read_label(self.path("label_2", frame_id), known_types=self.known_types))
+
+    def load_raw(self, frame_id: str) -> tuple[np.ndarray, np.ndarray, LabelArrays, np.ndarray, str]:
+        """Image (RGB uint8), P2, labels (empty on a test split), plane and its source, unflipped."""
+        image = read_image(self.path(self.image_dir, frame_id, "png"))
+        P2 = read_p2(self.path("calib", frame_id))
+        labels = self.load_labels(frame_id)
+        est = ground_truth_plane(self.horizon_source, plane_path=self.path("planes", frame_id), objects=labels,
+                                 camera_height=self.camera_height)
+        if labels is None:
+            labels = objects_to_arrays([])
+        return image, P2, labels, est.plane, est.source
+
+    def __getitem__(self, index: int) -> dict:
+        frame_id = self.ids[index]
+        image, P2, labels, plane, source = self.load_raw(frame_id)
+        if self.flip_prob > 0:
+            rng = random.Random(self.seed + index) if self.seed is not None else random
+            if rng.random() < self.flip_prob:
+                image, P2, labels, plane = hflip_sample(image, P2, labels, plane)
+        H, W = image.shape[:2]
+        try:
+            pad, _ = canvas_layout((W, H), self.canvas, self.down_ratio)
+        except MonocdError as err:
+            raise MonocdError(f"{self.path(self.image_dir, frame_id, 'png')}: {err}") from None
+        targets = encode_targets(labels, P2, plane, (W, H), **self.target_kwargs)
+        sample = {k: torch.from_numpy(np.asarray(v)) for k, v in targets.items()}
+        sample["image"] = torch.from_numpy(normalize_and_pad(image, self.canvas, pad))
+        sample["frame_id"] = frame_id
+        sample["plane_source"] = source
+        return sample
+
+
+def collate(samples: Sequence[dict]) -> dict:
+    """Stack samples into the Batch table (tensors gain the leading B dim; strings become lists)."""
+    if not samples:
+        raise ValueError("collate needs at least one sample")
+    batch: dict = {}
+    for key in samples[0]:
+        vals = [s[key] for s in samples]
+        if key in LIST_KEYS:
+            batch[key] = list(vals)
+        else:
+            batch[key] = torch.stack([torch.as_tensor(v) for v in vals])
+    return batch
