@@ -1,0 +1,113 @@
+"""The MonoCD network: DLA-34 backbone -> DLAUp/IDAUp neck -> heads (spec §3).
+
+``complementary=False`` gives the MonoFlex baseline from the same code: no horizon head and no
+complementary-depth uncertainties (the decoder then combines 4 depths instead of 7).
+
+The forward returns the raw maps listed in ``docs/interfaces.md`` ("Network output"); activations,
+class means and depth transforms belong to the loss and the decoder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from monocd.models.backbone import DLA34Backbone
+from monocd.models.heads import ComplementaryBranch, MonoFlexHead
+from monocd.models.neck import DLANeck
+
+DOWN_RATIO = 4
+
+
+class MonoCD(nn.Module):
+    """MonoCD / MonoFlex detector network.
+
+    Args:
+        num_classes: heatmap channels (1 for the released Car-only model).
+        head_conv: width of every head branch (256 released; small for CPU tests).
+        neck: ``'dcn'`` (deformable convs, the release) or ``'plain'`` (3x3 convs: export, fast CPU).
+        dcn_impl: ``'torchvision'`` | ``'grid_sample'`` | ``'auto'`` (grid_sample on CPU), see
+            :mod:`monocd.models.dcn`.
+        horizon_profile: ``'paper'`` (2 dilated 3x3 convs + BN + ReLU) or ``'released'`` (one 3x3 conv
+            + BN + LeakyReLU) horizon head.
+        complementary: MonoCD (True) or the MonoFlex baseline (False).
+        edge_fusion: learned corrections on the border of the valid image region (spec §3.4).
+        pretrained / pretrained_path: ImageNet DLA-34 weights from timm's hub / from a local file.
+    """
+
+    down_ratio: int = DOWN_RATIO
+
+    def __init__(
+        self,
+        *,
+        num_classes: int = 1,
+        head_conv: int = 256,
+        neck: str = "dcn",
+        dcn_impl: str = "auto",
+        horizon_profile: str = "paper",
+        complementary: bool = True,
+        edge_fusion: bool = True,
+        pretrained: bool = False,
+        pretrained_path: str | Path | None = None,
+    ) -> None:
+        super().__init__()
+        self.num_classes = num_classes
+        self.complementary = complementary
+        self.backbone = DLA34Backbone(pretrained=pretrained, pretrained_path=pretrained_path)
+        self.neck = DLANeck(self.backbone.channels, kind=neck, dcn_impl=dcn_impl)
+        branch = (
+            ComplementaryBranch(self.neck.out_channels, head_conv, horizon_profile) if complementary else None
+        )
+        self.heads = MonoFlexHead(
+            self.neck.out_channels, num_classes, head_conv, edge_fusion=edge_fusion, complementary=branch
+        )
+
+    def set_fused_stems(self, fused: bool) -> None:
+        """Switch the head stems between one fused conv (default) and separate convs (same numbers)."""
+        self.heads.stems.fused = fused
+
+    def set_dcn_impl(self, impl: str) -> None:
+        """Switch every deformable conv of the neck to another implementation (same numbers)."""
+        from monocd.models.dcn import DCN_IMPLS, ModulatedDeformConv2d
+
+        if impl not in DCN_IMPLS:
+            from monocd.errors import MonocdError
+
+            raise MonocdError(f"dcn_impl must be one of {DCN_IMPLS}, got {impl!r}")
+        for module in self.modules():
+            if isinstance(module, ModulatedDeformConv2d):
+                module.impl = impl
+
+    def forward(
+        self,
+        image: torch.Tensor,  # [B, 3, H, W], H and W multiples of 32
+        edge_indices: torch.Tensor | None = None,  # [B, E, 2] int64 (x, y) out px
+        edge_len: torch.Tensor | None = None,  # [B] int64
+    ) -> dict[str, torch.Tensor]:  # raw maps [B, ch, H/4, W/4], see docs/interfaces.md
+        features = self.neck(self.backbone(image))  # [B, 64, H/4, W/4]
+        return self.heads(features, edge_indices, edge_len)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Everything :class:`MonoCD` needs, as plain values (the engine maps its YAML onto this)."""
+
+    num_classes: int = 1
+    head_conv: int = 256
+    neck: str = "dcn"
+    dcn_impl: str = "auto"
+    horizon_profile: str = "paper"
+    complementary: bool = True
+    edge_fusion: bool = True
+    pretrained: bool = False
+    pretrained_path: str | None = None
+
+
+def build_model(config: ModelConfig | None = None, **overrides: object) -> MonoCD:
+    """``MonoCD(**asdict(config))`` with keyword overrides, e.g. ``build_model(neck='plain')``."""
+    values = dataclasses.asdict(config or ModelConfig())
+    values.update(overrides)
+    return MonoCD(**values)
