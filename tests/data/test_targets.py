@@ -1,0 +1,278 @@
+import math
+
+import numpy as np
+import pytest
+
+from monocd.data.kitti import KittiObject, objects_to_arrays, read_label, read_p2, read_plane
+from monocd.data.targets import (
+    FilterConfig,
+    TargetConfig,
+    border_intersection,
+    edge_indices,
+    encode_targets,
+    gaussian_kernel,
+    horizon_heatmap,
+)
+from monocd.errors import MonocdError
+from tests.conftest import FIXTURE_IDS, KITTI_FIXTURE
+
+CLASSES3 = ("Car", "Pedestrian", "Cyclist")
+TRAIN = KITTI_FIXTURE / "training"
+SIZES = {"000000": (1224, 370), "000001": (1242, 375), "000002": (1242, 375)}  # (W, H) of the PNGs
+
+
+def load(frame):
+    return (objects_to_arrays(read_label(TRAIN / "label_2" / f"{frame}.txt")),
+            read_p2(TRAIN / "calib" / f"{frame}.txt"), read_plane(TRAIN / "planes" / f"{frame}.txt"))
+
+
+def project(P, X):
+    """Hand-written pinhole projection with the full P2 (oracle, independent of monocd.geometry)."""
+    X = np.asarray(X, float).reshape(-1, 3)
+    h = np.c_[X, np.ones(len(X))] @ P.T
+    return h[:, :2] / h[:, 2:3]
+
+
+def corners_by_hand(loc, dims, ry):
+    h, w, l = dims
+    c, s = math.cos(ry), math.sin(ry)
+    pts = []
+    for sx, sy, sz in [(1, 0, 1), (1, 0, -1), (-1, 0, -1), (-1, 0, 1), (1, -1, 1), (1, -1, -1), (-1, -1, -1),
+                       (-1, -1, 1)]:
+        dx, dy, dz = sx * l / 2, sy * h, sz * w / 2
+        pts.append((loc[0] + c * dx + s * dz, loc[1] + dy, loc[2] - s * dx + c * dz))
+    pts = np.array(pts)
+    return np.vstack([pts, pts[:4].mean(0), pts[4:].mean(0)])
+
+
+def car(x, z, ry=0.0, dims=(1.5, 1.6, 3.9), P=None, size=(1242, 375), y=1.65, trunc=0.0, occ=0):
+    """A hand-made label object on a flat road, its 2D box = projected extent clipped to the image."""
+    uv = project(P, corners_by_hand((x, y, z), dims, ry)[:8])
+    W, H = size
+    box = (max(uv[:, 0].min(), 0), max(uv[:, 1].min(), 0), min(uv[:, 0].max(), W - 1), min(uv[:, 1].max(), H - 1))
+    return KittiObject("Car", trunc, occ, 0.0, box, dims, (x, y, z), ry)
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_real_fixture_peaks_at_projected_centres_and_keypoints(frame):
+    labels, P, plane = load(frame)
+    W, H = SIZES[frame]
+    t = encode_targets(labels, P, plane, (W, H), classes=CLASSES3, filters=FilterConfig.lenient())
+    pad = np.array([(1280 - W) // 2, (384 - H) // 2])
+    # the objects that pass the lenient filter, by hand: a 3-class type, z > 0, not (trunc >= 0.9 and small)
+    expect = [i for i, ty in enumerate(labels.types) if ty in CLASSES3]
+    assert t["mask"].sum() == len(expect) > 0
+    for slot, i in enumerate(expect):
+        loc, dims, ry = labels.location[i], labels.dims[i], labels.ry[i]
+        centre = np.array([loc[0], loc[1] - dims[0] / 2, loc[2]])
+        pc = (project(P, centre)[0] + pad) / 4  # inside the image on these frames
+        assert not t["trunc"][slot]
+        c = t["center"][slot]
+        assert (c == np.floor(pc + 0.5)).all()
+        assert t["heatmap"][CLASSES3.index(labels.types[i]), c[1], c[0]] == 1.0
+        assert t["cls"][slot] == CLASSES3.index(labels.types[i])
+        np.testing.assert_allclose(c + t["offset_3d"][slot], pc, atol=1e-4)
+        kp = (project(P, corners_by_hand(loc, dims, ry)) + pad) / 4
+        np.testing.assert_allclose(c + t["keypoints"][slot], kp, atol=1e-4)
+        np.testing.assert_allclose(t["dims"][slot], dims, atol=1e-6)
+        np.testing.assert_allclose(t["location"][slot], loc, atol=1e-5)
+        assert t["depth"][slot] == pytest.approx(loc[2], abs=1e-5)
+        alpha = (ry - math.atan2(loc[0], loc[2]) + math.pi) % (2 * math.pi) - math.pi
+        assert t["alpha"][slot] == pytest.approx(alpha, abs=1e-5)
+    # one peak of exactly 1 per object
+    assert (t["heatmap"] == 1).sum() == len(expect)
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_real_fixture_horizon_column_maxima_on_planes_horizon(frame):
+    labels, P, plane = load(frame)
+    W, H = SIZES[frame]
+    t = encode_targets(labels, P, plane, (W, H))
+    a, b, c, _ = plane
+    fx, fy, cx, cy = P[0, 0], P[1, 1], P[0, 2], P[1, 2]
+    k = a * fy / (fx * -b)  # spec §4.1, by hand
+    b_h = c * fy / -b + cy - k * cx
+    np.testing.assert_allclose(t["horizon_line"], [k, b_h], rtol=1e-5)
+    px, py = (1280 - W) // 2, (384 - H) // 2
+    u = np.arange(320)
+    v_true = k * u + (b_h + py - k * px) / 4
+    hz = t["horizon_heatmap"][0]
+    assert hz.shape == (96, 320)
+    assert (hz.max(0) == 1).all()
+    assert np.abs(hz.argmax(0) - v_true).max() <= 0.5 + 1e-6
+    # vertical profile of each column (spec §4.3): 1 at the line, then ~0.487, ~0.056
+    col = hz[:, 100]
+    r = col.argmax()
+    np.testing.assert_allclose(col[r - 2:r + 3], [0.056, 0.487, 1, 0.487, 0.056], atol=2e-3)
+
+
+def test_strict_default_filter_on_fixtures():
+    # released config: Car only, strict. 000001's car is 21.6 px high (< 25) and goes; 000002's stays.
+    counts = []
+    for frame in FIXTURE_IDS:
+        labels, P, plane = load(frame)
+        counts.append(int(encode_targets(labels, P, plane, SIZES[frame])["mask"].sum()))
+    assert counts == [0, 0, 1]
+    cfg = TargetConfig()
+    assert cfg.classes == ("Car",) and cfg.max_objects == 40 and cfg.canvas == (1280, 384)
+    labels, P, plane = load("000002")
+    np.testing.assert_array_equal(encode_targets(labels, P, plane, SIZES["000002"], **cfg.kwargs())["center"],
+                                  encode_targets(labels, P, plane, SIZES["000002"])["center"])
+
+
+def test_filters_each_rule():
+    _, P, plane = load("000002")
+    objs = [car(0, 20, P=P), car(3, 20, P=P, occ=3), car(-3, 20, P=P, trunc=0.6), car(0, 70, P=P),
+            car(0, 1.0, P=P)]
+    t = encode_targets(objects_to_arrays(objs), P, plane, (1242, 375))
+    assert t["mask"].sum() == 1 and t["location"][0, 0] == 0
+    t = encode_targets(objects_to_arrays(objs), P, plane, (1242, 375), filters=FilterConfig.lenient())
+    # all but the one behind the camera; the one at 1.5 m has its centre below the image: truncated
+    assert t["mask"].sum() == 5 and t["trunc"][:5].tolist() == [False] * 4 + [True]
+
+
+def test_no_objects_gives_valid_targets():
+    _, P, plane = load("000001")
+    t = encode_targets(objects_to_arrays([]), P, plane, (1242, 375))
+    assert not t["mask"].any() and t["heatmap"].max() == 0 and t["n_dropped"] == 0
+    assert t["horizon_heatmap"].max() == 1 and t["edge_len"] > 0
+    assert t["keypoints"].shape == (40, 10, 2) and t["heatmap"].shape == (1, 96, 320)
+
+
+def test_more_objects_than_slots_keeps_nearest():
+    _, P, plane = load("000001")
+    objs = [car(x, z, P=P) for z in (10, 14, 18, 22, 26, 30, 34) for x in (-6, -3, 0, 3, 6, 9, -9)]
+    assert len(objs) == 49
+    t = encode_targets(objects_to_arrays(objs), P, plane, (1242, 375), max_objects=40)
+    assert t["mask"].sum() == 40 and t["n_dropped"] == 9  # all 49 are valid targets
+    kept_far = t["depth"][t["mask"]].max()
+    all_z = sorted(o.location[2] for o in objs)
+    assert kept_far <= all_z[39] + 1e-6
+    # every valid object still has its heatmap peak
+    assert (t["heatmap"] == 1).sum() == 49
+
+
+def test_centre_outside_image_uses_border_intersection():
+    _, P, plane = load("000001")
+    W, H = 1242, 375
+    obj = car(-5.6, 6.0, ry=0.3, P=P)  # projected centre left of the image, box clipped at u = 0
+    centre = np.array([obj.location[0], obj.location[1] - obj.dims[0] / 2, obj.location[2]])
+    pc = project(P, centre)[0]
+    assert pc[0] < 0
+    t = encode_targets(objects_to_arrays([obj]), P, plane, (W, H))
+    assert t["mask"][0] and t["trunc"][0]
+    pad = np.array([19, 4])
+    c = t["center"][0]
+    assert c[0] == math.ceil(19 / 4)  # x_min of the valid region
+    # the integer centre is the border point on the line from the projected centre to the box centre
+    box = np.array(obj.box2d)
+    bc = (box[:2] + box[2:]) / 2
+    s = (0 - pc[0]) / (bc[0] - pc[0])
+    inter = pc + s * (bc - pc)
+    assert abs(c[1] - np.floor((inter[1] + pad[1]) / 4 + 0.5)) <= 0
+    np.testing.assert_allclose(c + t["offset_3d"][0], (pc + pad) / 4, atol=1e-4)
+    heat = t["heatmap"][0]
+    assert heat[c[1], c[0]] == 1
+    # 1-D Gaussian along the left border: nothing beside the centre column
+    nz_cols = np.nonzero(heat.max(0))[0]
+    assert list(nz_cols) == [c[0]]
+    assert (heat[:, c[0]] > 0).sum() > 1
+
+
+def test_centre_outside_and_box_centre_outside_is_dropped():
+    _, P, plane = load("000001")
+    obj = KittiObject("Car", 0.0, 0, 0.0, (-200.0, 150.0, -10.0, 250.0), (1.5, 1.6, 3.9), (-12.0, 1.65, 6.0), 0.0)
+    t = encode_targets(objects_to_arrays([obj]), P, plane, (1242, 375))
+    assert not t["mask"].any()
+
+
+def test_border_intersection_vertical_and_horizontal_lines():
+    p = np.array([[50.0, -30.0], [-20.0, 40.0]])
+    q = np.array([[50.0, 60.0], [30.0, 40.0]])
+    pt, edge, found = border_intersection(p, q, (100, 80))
+    assert found.all()
+    np.testing.assert_allclose(pt, [[50, 0], [0, 40]])
+    assert list(edge) == [2, 0]
+
+
+def test_another_image_size_and_too_large_image():
+    _, P, plane = load("000001")
+    P = P.copy()
+    P[0, 2], P[1, 2] = 320.0, 100.0  # a 640 x 200 camera
+    objs = [car(0, 12, P=P, size=(640, 200)), car(2, 25, P=P, size=(640, 200))]
+    t = encode_targets(objects_to_arrays(objs), P, plane, (640, 200), canvas=(704, 224))
+    assert t["mask"].sum() == 2 and t["heatmap"].shape == (1, 56, 176)
+    assert tuple(t["pad"]) == (32, 12) and tuple(t["image_size"]) == (640, 200)
+    for s in range(2):
+        c = t["center"][s]
+        assert t["heatmap"][0, c[1], c[0]] == 1
+    with pytest.raises(MonocdError, match="canvas"):
+        encode_targets(objects_to_arrays(objs), P, plane, (1400, 400))
+
+
+def test_orientation_bins():
+    _, P, plane = load("000001")
+    # x = 0: alpha = ry
+    for ry, bins in [(0.0, [1, 0, 0, 0]), (math.pi / 4, [1, 1, 0, 0]), (3.0, [0, 0, 1, 0]), (-1.2, [0, 0, 0, 1])]:
+        t = encode_targets(objects_to_arrays([car(0, 15, ry=ry, P=P)]), P, plane, (1242, 375))
+        assert list(t["ori_bin"][0].astype(int)) == bins, ry
+        centres = np.array([0, math.pi / 2, math.pi, -math.pi / 2])
+        off = (ry - centres + math.pi) % (2 * math.pi) - math.pi
+        np.testing.assert_allclose(t["ori_offset"][0], np.where(np.array(bins, bool), off, 0), atol=1e-6)
+
+
+def test_keypoint_visibility_and_depth_groups_for_a_cut_box():
+    _, P, plane = load("000001")
+    obj = car(-5.2, 7.0, ry=0.2, P=P)  # left part outside the image
+    t = encode_targets(objects_to_arrays([obj]), P, plane, (1242, 375), filters=FilterConfig.lenient())
+    assert t["mask"][0]
+    uv = project(P, corners_by_hand(obj.location, obj.dims, obj.ry))
+    raw = (uv[:, 0] >= 0) & (uv[:, 0] <= 1241) & (uv[:, 1] >= 0) & (uv[:, 1] <= 374)
+    assert not raw.all() and raw.any()
+    vis = t["keypoint_vis"][0]
+    for kk in range(4):
+        assert vis[kk] == vis[kk + 4] == (raw[kk] | raw[kk + 4])
+    assert vis[8] == vis[9] == (raw[8] | raw[9])
+    assert t["depth_valid"][0].tolist() == [vis[8] and vis[9], vis[[0, 2, 4, 6]].all(), vis[[1, 3, 5, 7]].all()]
+
+
+def test_box_target_projected_when_inside_else_label_box():
+    labels, P, plane = load("000002")
+    t = encode_targets(labels, P, plane, (1242, 375))
+    i = labels.types.index("Car")
+    uv = project(P, corners_by_hand(labels.location[i], labels.dims[i], labels.ry[i])[:8])
+    ext = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
+    assert ext[0] >= 0 and ext[2] <= 1241
+    np.testing.assert_allclose(t["box2d"][0], ext, atol=1e-3)
+    c = t["center"][0]
+    box_out = (ext + np.array([19, 4, 19, 4])) / 4
+    assert t["box2d_valid"][0]
+    np.testing.assert_allclose(t["box2d_ltrb"][0], [c[0] - box_out[0], c[1] - box_out[1], box_out[2] - c[0],
+                                                   box_out[3] - c[1]], atol=1e-3)
+
+
+def test_edge_indices_loop():
+    W, H = 1242, 375
+    pad = (19, 4)
+    e, n = edge_indices((W, H), pad, 4, (320, 96))
+    x0, y0, x1, y1 = math.ceil(19 / 4), 1, (19 + W - 1) // 4, (4 + H - 1) // 4
+    assert e.shape == (832, 2) and n == 2 * (y1 - y0) + 2 * (x1 - x0)
+    loop = e[:n + 1]
+    assert tuple(loop[0]) == (x0, y0) and tuple(loop[n]) == (x0, y0)
+    steps = np.abs(np.diff(loop, axis=0)).sum(1)
+    assert (steps == 1).all()
+    on_border = (loop[:, 0] == x0) | (loop[:, 0] == x1) | (loop[:, 1] == y0) | (loop[:, 1] == y1)
+    assert on_border.all() and len({tuple(p) for p in loop[:n]}) == n
+    assert (e[n + 1:] == 0).all()
+
+
+def test_horizon_heatmap_steep_and_absent_lines():
+    # far above the map: nothing drawn; a steep line: one peak per column where it is inside
+    assert horizon_heatmap(0.0, -10.0, (40, 20), 2).max() == 0
+    hz = horizon_heatmap(3.0, -30.0, (40, 20), 2)
+    u = np.arange(40)
+    v = np.floor(3.0 * u - 30 + 0.5)
+    inside = (v >= 0) & (v < 20)
+    assert (hz.max(0)[inside] == 1).all() and (hz == 1).sum() == inside.sum()
+    g = gaussian_kernel(2, 2)
+    assert g.shape == (5, 5) and g[2, 2] == 1 and g[2, 0] == pytest.approx(math.exp(-4 / (2 * (5 / 6) ** 2)))
