@@ -18,20 +18,9 @@ from typing import Any, Literal
 
 import yaml
 
+from monocd.data.targets import FilterConfig
 from monocd.errors import ConfigError
-
-
-@dataclass(frozen=True)
-class FilterSettings:
-    """Annotation filters (spec §1.2); ``strict`` is MonoCD's FILTER_MORE_STRICTLY."""
-
-    strict: bool = True
-    max_occlusion: int = 2
-    max_truncation: float = 0.5
-    min_box_height: float = 25.0
-    min_depth: float = 2.0
-    max_depth: float = 65.0
-    consider_outside: bool = True
+from monocd.models.losses import LossWeights
 
 
 @dataclass(frozen=True)
@@ -48,7 +37,7 @@ class DataSettings:
     horizon_radius: int = 2
     flip_prob: float = 0.5
     camera_height: float = 1.65
-    filters: FilterSettings = field(default_factory=FilterSettings)
+    filters: FilterConfig = field(default_factory=FilterConfig)  # spec §1.2 (released strict filter)
     num_workers: int = 4
     synthetic: bool = False  # generate the dataset at ``root`` first when it does not exist (demo, tests)
     synthetic_frames: int = 0
@@ -67,25 +56,6 @@ class ModelSettings:
     dcn_impl: Literal["auto", "torchvision", "grid_sample"] = "auto"
     head_conv: int = 256
     edge_fusion: bool = True
-
-
-@dataclass(frozen=True)
-class LossSettings:
-    """Loss weights (spec §5 table)."""
-
-    heatmap: float = 1.0
-    box2d: float = 1.0
-    depth: float = 1.0
-    offset: float = 0.5
-    orientation: float = 1.0
-    dims: float = 1.0
-    corner: float = 0.2
-    keypoint: float = 1.0
-    keypoint_depth: float = 0.2
-    trunc_offset: float = 0.1
-    weighted_depth: float = 0.2
-    comp_depth: float = 0.1
-    horizon: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -126,7 +96,7 @@ class EvalSettings:
 class Config:
     data: DataSettings = field(default_factory=DataSettings)
     model: ModelSettings = field(default_factory=ModelSettings)
-    loss: LossSettings = field(default_factory=LossSettings)
+    loss: LossWeights = field(default_factory=LossWeights)  # spec §5 weights table
     decode: DecodeSettings = field(default_factory=DecodeSettings)
     solver: SolverSettings = field(default_factory=SolverSettings)
     eval: EvalSettings = field(default_factory=EvalSettings)

@@ -1,0 +1,184 @@
+"""Inference over a dataset split: detections, KITTI result files, evaluation and per-branch depth records.
+
+Two read-outs of the same network output:
+- **detections** (:func:`monocd.models.decode.decode` at the heatmap peaks), scored by the KITTI evaluator;
+- **branch records at the ground-truth centres** (the same decoder, read at each filtered ground-truth
+  object's integer target centre, like the release's ``--eval_depth``): every branch's depth and sigma,
+  the combined depth, ``y_glo`` and the truths. The complementarity analysis (ESOP, CS, MAE by branch,
+  by distance, by ``y_glo`` error) works on these, so it does not depend on the detection threshold.
+
+Under DDP each rank runs its share of the frames and rank 0 gathers the results.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from monocd.data.kitti import LabelArrays, objects_to_arrays, read_label, write_label
+from monocd.engine import build, distributed
+from monocd.engine.config import Config
+from monocd.eval import complementarity as comp
+from monocd.eval.kitti import evaluate
+from monocd.models.decode import decode, to_kitti_objects
+
+BRANCHES_MONOCD = ("direct", "key_center", "key_02", "key_13", "comp_center", "comp_02", "comp_13")
+BRANCHES_BASELINE = BRANCHES_MONOCD[:4]
+
+
+@dataclass
+class BranchRecords:
+    """Per ground-truth object (N rows): the decoder read at its target centre."""
+
+    branches: tuple[str, ...]
+    depths: np.ndarray  # [N, n] every branch
+    sigmas: np.ndarray  # [N, n]
+    depth: np.ndarray  # [N] combined
+    z_true: np.ndarray  # [N]
+    y_glo: np.ndarray  # [N] (nan for the baseline)
+    y_true: np.ndarray  # [N] bottom-centre y
+    frame: list[str] = field(default_factory=list)
+
+    @staticmethod
+    def concat(parts: Sequence[BranchRecords]) -> BranchRecords:
+        parts = [p for p in parts if p is not None]
+        return BranchRecords(
+            branches=parts[0].branches,
+            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in
+               ("depths", "sigmas", "depth", "z_true", "y_glo", "y_true")},
+            frame=[f for p in parts for f in p.frame],
+        )
+
+
+@dataclass
+class SplitPredictions:
+    detections: dict[str, list]  # frame id -> list[KittiObject]
+    records: BranchRecords | None
+    horizons: dict[str, tuple[float, float]]  # frame id -> predicted (k, b) img px
+
+
+def _shard(n: int) -> list[int]:
+    return list(range(distributed.rank(), n, distributed.world_size()))
+
+
+@torch.no_grad()
+def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dataset, *,
+                  batch_size: int = 4, records: bool = True, decode_overrides: dict | None = None,
+                  progress: bool = False) -> SplitPredictions:
+    """Run ``model`` over ``dataset`` (any :class:`~monocd.data.dataset.KittiDataset`), gathered on rank 0."""
+    was_training = model.training
+    model.eval()
+    kwargs = build.decode_kwargs(cfg)
+    kwargs.update(decode_overrides or {})
+    kwargs["dim_mean"] = kwargs["dim_mean"].to(device)
+    subset = torch.utils.data.Subset(dataset, _shard(len(dataset)))
+    loader = DataLoader(subset, batch_size=batch_size, shuffle=False, num_workers=min(cfg.data.num_workers, 2),
+                        collate_fn=build.collate)
+    if progress and distributed.is_main():
+        from tqdm import tqdm
+
+        loader = tqdm(loader, desc="inference", dynamic_ncols=True, mininterval=2.0)
+    detections: dict[str, list] = {}
+    horizons: dict[str, tuple[float, float]] = {}
+    parts: list[BranchRecords] = []
+    branches = BRANCHES_MONOCD if cfg.model.complementary else BRANCHES_BASELINE
+    for batch in loader:
+        batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        outputs = model(batch["image"], batch["edge_indices"], batch["edge_len"])
+        common = dict(P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"])
+        if kwargs.get("y_source") == "plane":
+            common["plane"] = batch["ground_plane"]
+        det = decode(outputs, **common, **kwargs)
+        for b, fid in enumerate(batch["frame_id"]):
+            detections[fid] = to_kitti_objects(det, b, cfg.data.classes)
+            horizons[fid] = tuple(float(v) for v in det["horizon_line"][b].cpu())
+        if records and batch["mask"].any():
+            Wo = outputs["heatmap"].shape[-1]
+            idx = batch["center"][..., 1] * Wo + batch["center"][..., 0]  # [B, M] flat out px
+            at = decode(outputs, **common, **kwargs, indices=idx, index_cls=batch["cls"])
+            m = batch["mask"]
+            parts.append(BranchRecords(
+                branches=branches,
+                depths=at["depths"][m].cpu().numpy(), sigmas=at["sigmas"][m].cpu().numpy(),
+                depth=at["depth"][m].cpu().numpy(), z_true=batch["depth"][m].cpu().numpy(),
+                y_glo=at["y_glo"][m].cpu().numpy(), y_true=batch["location"][..., 1][m].cpu().numpy(),
+                frame=[fid for b, fid in enumerate(batch["frame_id"]) for _ in range(int(m[b].sum()))],
+            ))
+    model.train(was_training)
+    gathered = distributed.all_gather_objects((detections, horizons, parts))
+    all_det, all_hz, all_parts = {}, {}, []
+    for d, h, p in gathered:
+        all_det.update(d)
+        all_hz.update(h)
+        all_parts.extend(p)
+    rec = BranchRecords.concat(all_parts) if all_parts else None
+    return SplitPredictions(detections=all_det, records=rec, horizons=all_hz)
+
+
+def read_ground_truth(dataset) -> dict[str, LabelArrays]:
+    """Every object of each frame's label file (the evaluator applies its own rules)."""
+    return {fid: objects_to_arrays(read_label(dataset.path("label_2", fid))) for fid in dataset.ids}
+
+
+def depth_metrics(rec: BranchRecords | None) -> dict:
+    """Per-branch depth MAE, ESOP of every branch vs direct, CS, y_glo MAE (paper Table 3 quantities)."""
+    if rec is None or len(rec.z_true) == 0:
+        return {"objects": 0}
+    out: dict = {"objects": int(len(rec.z_true)), "combined_mae": comp.depth_mae(rec.depth, rec.z_true)}
+    for j, name in enumerate(rec.branches):
+        out[f"{name}_mae"] = comp.depth_mae(rec.depths[:, j], rec.z_true)
+        if j:
+            out[f"esop_{name}"] = comp.esop(rec.depths[:, j], rec.depths[:, 0], rec.z_true)
+    if "comp_center" in rec.branches:
+        j = rec.branches.index("comp_center")
+        out["cs"] = comp.complementarity_score(out["esop_comp_center"], out["comp_center_mae"])
+        out["y_glo_mae"] = comp.y_glo_mae(rec.y_glo, rec.y_true)
+    else:  # the baseline: ESOP between the keypoint and the direct depths (paper, Sec. 4.2)
+        out["cs"] = comp.complementarity_score(out["esop_key_center"], out["key_center_mae"])
+    return out
+
+
+def evaluate_split(cfg: Config, model: torch.nn.Module, device: torch.device, *, split: str,
+                   out_dir: Path | None = None) -> dict:
+    """Inference on ``split`` then the KITTI evaluator and the depth metrics (rank 0 gets the numbers)."""
+    dataset = build.build_dataset(cfg, split=split, train=False)
+    if cfg.eval.max_frames and len(dataset.ids) > cfg.eval.max_frames:
+        dataset.ids = dataset.ids[: cfg.eval.max_frames]
+    preds = predict_split(cfg, model, device, dataset)
+    if not distributed.is_main():
+        return {}
+    if out_dir is not None:
+        write_results(preds.detections, out_dir)
+    gt = read_ground_truth(dataset)
+    dt = {fid: objects_to_arrays(objs) for fid, objs in preds.detections.items()}
+    classes = [c for c in cfg.data.classes if c in ("Car", "Pedestrian", "Cyclist")]
+    result = evaluate(gt, dt, classes)
+    return {"ap": result.to_json_dict(), "depth": depth_metrics(preds.records), "frames": len(dataset.ids),
+            "table": result.format_table()}
+
+
+def write_results(detections: dict[str, list], out_dir: Path) -> None:
+    """One KITTI result file per frame id (an empty file for no detections)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for fid, objs in detections.items():
+        write_label(out_dir / f"{fid}.txt", objs, with_score=True)
+
+
+def format_metrics(metrics: dict, title: str = "") -> str:
+    """A short text block: the AP|R40 table of the evaluator plus the depth diagnostics."""
+    lines = [f"== {title} ==" if title else ""]
+    if "table" in metrics:
+        lines.append(metrics["table"])
+    d = metrics.get("depth", {})
+    if d.get("objects"):
+        keys = [k for k in d if k.endswith("_mae")]
+        lines.append("depth MAE (m) at GT centres: " + ", ".join(f"{k[:-4]} {d[k]:.3f}" for k in keys))
+        esop = [k for k in d if k.startswith("esop_")]
+        lines.append("ESOP vs direct (%): " + ", ".join(f"{k[5:]} {d[k]:.1f}" for k in esop)
+                     + f"; CS {d['cs']:.2f}" + (f"; y_glo MAE {d['y_glo_mae']:.3f} m" if "y_glo_mae" in d else ""))
+    return "\n".join(x for x in lines if x)

@@ -1,0 +1,112 @@
+"""Detection on a user's own images with their own camera.
+
+An image that fits the network canvas is padded (centred, like training). A larger one is resized to fit
+(keeping its aspect ratio) and the calibration is scaled with it (:meth:`Calibration.scaled`); each
+result says which was done. Boxes always come back in the pixels and camera frame of the original image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from monocd.data.dataset import normalize_and_pad
+from monocd.data.targets import canvas_layout, edge_indices
+from monocd.engine import build
+from monocd.engine.checkpoint import load_checkpoint, model_state_from
+from monocd.engine.config import Config, config_from_dict
+from monocd.errors import MonocdError
+from monocd.geometry import Calibration, plane_to_horizon
+from monocd.models.decode import decode, to_kitti_objects
+
+
+@dataclass
+class Prediction:
+    objects: list  # list[KittiObject] in original-image pixels / camera frame
+    horizon_line: tuple[float, float]  # (k, b) in original-image pixels
+    ground_plane: tuple[float, float, float, float]
+    fit: str  # "padded" or "resized x<scale>"
+    branch_depths: np.ndarray  # [N, n] every branch's depth per detection (score order)
+
+
+def intrinsics_p2(text: str) -> np.ndarray:
+    """``"fx,fy,cx,cy"`` -> a [3, 4] P2 without translation."""
+    try:
+        fx, fy, cx, cy = (float(v) for v in text.split(","))
+    except ValueError:
+        raise MonocdError(f"--intrinsics expects fx,fy,cx,cy (4 numbers), got {text!r}") from None
+    if fx <= 0 or fy <= 0:
+        raise MonocdError(f"--intrinsics: focal lengths must be positive, got fx={fx}, fy={fy}")
+    return Calibration.from_intrinsics(fx, fy, cx, cy).P.numpy()
+
+
+class Predictor:
+    """A trained model ready for single images: ``Predictor.from_checkpoint(path)(image_rgb, P2)``."""
+
+    def __init__(self, cfg: Config, model: torch.nn.Module, device: torch.device | str = "cpu",
+                 camera_height: float | None = None) -> None:
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.kwargs = build.decode_kwargs(cfg)
+        self.kwargs["dim_mean"] = self.kwargs["dim_mean"].to(self.device)
+        if camera_height is not None:
+            self.kwargs["camera_height"] = float(camera_height)
+
+    @staticmethod
+    def from_checkpoint(path: str | Path, device: str = "cpu", camera_height: float | None = None) -> Predictor:
+        ckpt = load_checkpoint(path)
+        if "config" not in ckpt:
+            raise MonocdError(f"{path}: the checkpoint has no config (was it written by `monocd train`?)")
+        cfg = config_from_dict(ckpt["config"], str(path))
+        model = build.build_model(build_without_pretrained(cfg))
+        model.load_state_dict(model_state_from(ckpt, path))
+        return Predictor(cfg, model, device, camera_height)
+
+    @torch.no_grad()
+    def __call__(self, image: np.ndarray, P2: np.ndarray) -> Prediction:
+        """``image [H, W, 3]`` uint8 RGB, ``P2 [3, 4]`` of that image."""
+        H, W = image.shape[:2]
+        Wc, Hc = self.cfg.data.canvas
+        r = self.cfg.data.down_ratio
+        calib = Calibration(torch.as_tensor(P2, dtype=torch.float64))
+        scale = 1.0
+        if W > Wc or H > Hc:
+            scale = min(Wc / W, Hc / H)
+            W2, H2 = max(1, int(W * scale)), max(1, int(H * scale))
+            sx, sy = W2 / W, H2 / H
+            image = cv2.resize(image, (W2, H2), interpolation=cv2.INTER_AREA)
+            calib = calib.scaled(sx, sy)
+        h, w = image.shape[:2]
+        pad, out_size = canvas_layout((w, h), (Wc, Hc), r)
+        edges, edge_len = edge_indices((w, h), pad, r, out_size)
+        x = torch.from_numpy(normalize_and_pad(image, (Wc, Hc), pad))[None].to(self.device)
+        outputs = self.model(x, torch.from_numpy(edges)[None].to(self.device),
+                             torch.tensor([edge_len], device=self.device))
+        det = decode(outputs, P2=calib.P.float()[None].to(self.device),
+                     pad=torch.tensor([pad], device=self.device), image_size=torch.tensor([[w, h]], device=self.device),
+                     **self.kwargs)
+        if scale != 1.0:
+            # back to the original image: 2D boxes scale about pixel centres, 3D is unchanged
+            det["box2d"] = (det["box2d"] + 0.5) / torch.tensor([sx, sy, sx, sy], device=self.device) - 0.5
+        objects = to_kitti_objects(det, 0, self.cfg.data.classes)
+        keep = det["valid"][0]
+        order = torch.argsort(det["score"][0][keep], descending=True)
+        branch = det["depths"][0][keep][order].cpu().numpy()
+        # the plane does not depend on the image scale; its horizon in the original image's pixels:
+        plane = det["ground_plane"][0].double().cpu()
+        k, b = plane_to_horizon(plane, Calibration(torch.as_tensor(P2, dtype=torch.float64)))
+        fit = "padded" if scale == 1.0 else f"resized x{scale:.4f}"
+        return Prediction(objects=objects, horizon_line=(float(k), float(b)),
+                          ground_plane=tuple(float(v) for v in plane), fit=fit, branch_depths=branch)
+
+
+def build_without_pretrained(cfg: Config) -> Config:
+    """The checkpoint has the weights: never fetch ImageNet weights when rebuilding the network."""
+    from monocd.engine.config import replace
+
+    return replace(cfg, model={"pretrained": False, "pretrained_path": None})

@@ -1,0 +1,255 @@
+"""The training loop: one code path for CPU, one GPU, and many GPUs under ``torchrun``.
+
+What it guarantees:
+- **Resume continues the same trajectory**: model, optimizer, scheduler, grad scaler, RNG states, epoch
+  and iteration go into every checkpoint; the data order comes from :class:`EpochSampler` (seeded by
+  seed and epoch, able to start mid-epoch) and the flips from the dataset's per-(epoch, index) seeds.
+- **Atomic checkpoints** (``last.pth`` after every epoch and at ``stop_at``; ``best.pth`` = best on val).
+- A **non-finite loss** skips the step (on every rank together) and is logged; after
+  ``solver.max_bad_steps`` in a row training stops with a clear message.
+- **DDP**: ``DistributedSampler``-style sharding of each global batch, optional SyncBatchNorm, positive
+  counts averaged across ranks inside the loss, rank-0 logging and checkpointing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from collections.abc import Callable
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from monocd.engine import build, distributed
+from monocd.engine.checkpoint import atomic_save, load_checkpoint, rng_state, set_rng_state
+from monocd.engine.config import Config, save_config
+from monocd.engine.sampler import EpochSampler
+from monocd.errors import MonocdError
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    iterations: int
+    epochs: int
+    last_losses: dict[str, float] = field(default_factory=dict)
+    history: list[dict] = field(default_factory=list)  # one entry per evaluation
+    skipped_steps: int = 0
+
+
+def seed_everything(seed: int, deterministic: bool = False) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    if deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.benchmark = False
+    elif torch.cuda.is_available():
+        torch.backends.cudnn.benchmark = True
+
+
+def make_optimizer(model: torch.nn.Module, *, lr: float, weight_decay: float, bias_lr_factor: float,
+                   betas: tuple[float, float]) -> torch.optim.Optimizer:
+    """AdamW with the released parameter groups: biases at ``lr * bias_lr_factor``, everything decayed."""
+    biases, others = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (biases if name.endswith("bias") else others).append(p)
+    groups = [{"params": others, "lr": lr}, {"params": biases, "lr": lr * bias_lr_factor}]
+    return torch.optim.AdamW(groups, lr=lr, betas=betas, weight_decay=weight_decay)
+
+
+def step_lr_lambda(iters_per_epoch: int, decay_epochs: tuple[int, ...], factor: float) -> Callable[[int], float]:
+    """LR multiplier per iteration: ``factor ** (number of decay epochs passed)`` (stepped every iteration)."""
+
+    def fn(it: int) -> float:
+        epoch = it // max(iters_per_epoch, 1)
+        return factor ** sum(epoch >= e for e in decay_epochs)
+
+    return fn
+
+
+def _autocast(device: torch.device, amp: str):
+    if amp == "off":
+        return nullcontext()
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16)
+
+
+def _to_device(batch: dict, device: torch.device, channels_last: bool) -> dict:
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            v = v.to(device, non_blocking=True)
+            if k == "image" and channels_last:
+                v = v.contiguous(memory_format=torch.channels_last)
+        out[k] = v
+    return out
+
+
+def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str = "auto",
+          stop_at: int | None = None, log: Callable[[str], None] = print, progress: bool = True) -> TrainResult:
+    """Train ``cfg`` into ``out_dir`` (``config.yaml``, ``last.pth``, ``best.pth``, ``metrics.jsonl``, ``tb/``).
+
+    ``stop_at``: stop after that many iterations in total (writes ``last.pth``); used by tests and time-boxed
+    runs. ``resume``: continue from ``out_dir/last.pth``.
+    """
+    out_dir = Path(out_dir)
+    dev = distributed.init_distributed(device)
+    rank, world = distributed.rank(), distributed.world_size()
+    main = distributed.is_main()
+    if cfg.solver.batch_size % world:
+        raise MonocdError(f"solver.batch_size={cfg.solver.batch_size} is not divisible by {world} processes")
+    per_rank_batch = cfg.solver.batch_size // world
+    seed_everything(cfg.seed + rank, cfg.deterministic)
+
+    if main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, out_dir / "config.yaml")
+
+    train_set = build.build_dataset(cfg, split=cfg.data.train_split, train=True)
+    sampler = EpochSampler(len(train_set), batch_size=per_rank_batch, seed=cfg.seed, rank=rank, world_size=world)
+    iters_per_epoch = sampler.batches_per_epoch()
+    if iters_per_epoch == 0:
+        raise MonocdError(f"the training split has {len(train_set)} frames, fewer than one batch "
+                          f"({cfg.solver.batch_size}); lower solver.batch_size")
+    total_iters = iters_per_epoch * cfg.solver.epochs
+
+    model = build.build_model(cfg).to(dev)
+    if cfg.solver.channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    if world > 1 and cfg.solver.sync_bn:
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None) \
+        if world > 1 else model
+
+    s = cfg.solver
+    optimizer = make_optimizer(model, lr=s.lr, weight_decay=s.weight_decay, bias_lr_factor=s.bias_lr_factor,
+                               betas=s.betas)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, step_lr_lambda(iters_per_epoch, s.decay_epochs,
+                                                                            s.decay_factor))
+    scaler = torch.amp.GradScaler(dev.type, enabled=s.amp == "fp16")
+    loss_fn = build.build_loss(cfg, reducer=distributed.all_reduce_mean if world > 1 else None)
+
+    iteration, best_score, history, skipped = 0, -math.inf, [], 0
+    if resume:
+        ckpt = load_checkpoint(out_dir / "last.pth", map_location=dev)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        scaler.load_state_dict(ckpt["scaler"])
+        iteration, best_score = ckpt["iteration"], ckpt.get("best_score", -math.inf)
+        history, skipped = ckpt.get("history", []), ckpt.get("skipped_steps", 0)
+        set_rng_state(ckpt["rng"][rank] if isinstance(ckpt["rng"], list) else ckpt["rng"])
+        if main:
+            log(f"resumed from {out_dir / 'last.pth'} at iteration {iteration}")
+
+    writer = build.make_writer(out_dir / "tb") if main else None
+
+    def save(name: str, rngs: list) -> None:
+        """Rank 0 writes; ``rngs`` = every rank's RNG state (gathered by all ranks beforehand)."""
+        if main:
+            atomic_save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                         "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
+                         "iteration": iteration, "epoch": iteration // iters_per_epoch,
+                         "best_score": best_score, "history": history, "skipped_steps": skipped,
+                         "rng": rngs, "config": build.config_dict(cfg)}, out_dir / name)
+
+    bar = None
+    if main and progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total_iters if stop_at is None else min(stop_at, total_iters), initial=iteration,
+                   desc="train", dynamic_ncols=True, mininterval=2.0)
+    bad_in_row = 0
+    last: dict[str, float] = {}
+    end = total_iters if stop_at is None else min(stop_at, total_iters)
+    t_start = time.time()
+    net.train()
+    while iteration < end:
+        epoch, start_batch = divmod(iteration, iters_per_epoch)
+        sampler.set_epoch(epoch, start_batch)
+        if hasattr(train_set, "set_epoch"):
+            train_set.set_epoch(epoch)
+        loader = DataLoader(train_set, batch_size=per_rank_batch, sampler=sampler, drop_last=True,
+                            num_workers=cfg.data.num_workers, collate_fn=build.collate,
+                            pin_memory=dev.type == "cuda", persistent_workers=False)
+        for batch in loader:
+            batch = _to_device(batch, dev, s.channels_last)
+            with _autocast(dev, s.amp):
+                outputs = net(batch["image"], batch["edge_indices"], batch["edge_len"])
+            losses = loss_fn(outputs, batch)
+            total = sum(losses.values())
+            finite = torch.isfinite(total.detach()).float()
+            if world > 1:
+                finite = distributed.all_reduce_mean(finite)
+            optimizer.zero_grad(set_to_none=True)
+            if float(finite) < 1.0:  # one sync per step; every rank skips together
+                skipped += 1
+                bad_in_row += 1
+                if main:
+                    log(f"iteration {iteration}: non-finite loss "
+                        f"({', '.join(k for k, v in losses.items() if not torch.isfinite(v))}); step skipped")
+                if bad_in_row >= s.max_bad_steps:
+                    raise MonocdError(f"{bad_in_row} non-finite losses in a row at iteration {iteration}; "
+                                      "stopping (lower solver.lr, or try solver.amp=off)")
+            else:
+                bad_in_row = 0
+                scaler.scale(total).backward()
+                if s.grad_clip > 0:
+                    scaler.unscale_(optimizer)
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), s.grad_clip)
+                scaler.step(optimizer)
+                scaler.update()
+            scheduler.step()
+            iteration += 1
+            if main and (iteration % cfg.log_interval == 0 or iteration == end):
+                last = {k: float(v) for k, v in losses.items()}
+                last["total"] = float(total)
+                if writer is not None:
+                    for k, v in last.items():
+                        writer.add_scalar(f"loss/{k}", v, iteration)
+                    writer.add_scalar("lr", optimizer.param_groups[0]["lr"], iteration)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{float(total):.3f}", refresh=False)
+            if iteration >= end or iteration % iters_per_epoch == 0:
+                break
+        epoch_done = iteration % iters_per_epoch == 0
+        if epoch_done or iteration >= end:
+            rngs = distributed.all_gather_objects(rng_state())  # collective: every rank
+        if epoch_done:
+            ep = iteration // iters_per_epoch
+            is_last = iteration >= total_iters
+            if cfg.eval.interval and (ep % cfg.eval.interval == 0 or is_last):
+                metrics = build.evaluate_model(cfg, model, dev, split=cfg.data.val_split)
+                if main:
+                    metrics["epoch"], metrics["iteration"] = ep, iteration
+                    history.append(metrics)
+                    score = build.select_score(metrics, cfg.eval.select_metric)
+                    with (out_dir / "metrics.jsonl").open("a") as f:
+                        f.write(json.dumps(metrics) + "\n")
+                    if writer is not None:
+                        build.log_metrics(writer, metrics, iteration)
+                    log(build.format_metrics(metrics, title=f"epoch {ep} (val)"))
+                    if score > best_score:
+                        best_score = score
+                        save("best.pth", rngs)
+                net.train()
+            save("last.pth", rngs)
+        elif iteration >= end:
+            save("last.pth", rngs)
+    if bar is not None:
+        bar.close()
+    if writer is not None:
+        writer.close()
+    distributed.barrier()
+    if main:
+        log(f"trained {iteration} iterations in {time.time() - t_start:.0f} s; checkpoints in {out_dir}")
+    return TrainResult(out_dir=out_dir, iterations=iteration, epochs=iteration // iters_per_epoch,
+                       last_losses=last, history=history, skipped_steps=skipped)
