@@ -1,0 +1,272 @@
+"""MonoCD training losses (spec §5 with the fixes of DESIGN §3), as one pure function of tensors.
+
+Predictions are read at the ground-truth integer centres of the ``M`` object slots of every image and the
+losses are computed on ``[B, M, ...]`` tensors under the slot mask, so every object uses the calibration,
+padding and ground plane of its own image (the released code shifts them when an image has no object).
+Means are sums divided by ``max(1, count)``; under DDP ``num_positive_reducer`` (e.g. an all-reduce
+average) is applied to each count first, so every process divides by the same global figure.
+
+The fixes against the release: ``y_glo`` is evaluated once at the ground-truth bottom-centre keypoint
+``center + keypoints[8]`` (not the doubled centre), on the plane fitted without gradient to the current
+predicted horizon heatmap of the same image; the invalid compensated-depth term is averaged like the
+keypoint one. A batch with no object gives zero terms that are still connected to every network output.
+
+Numerical guard: values read at empty slots are detached copies, so degenerate formulas there (e.g. a
+zero-height keypoint segment) can never send NaN gradients into the network.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from monocd.geometry import Calibration, box_corners, depth_ensemble, ry_from_alpha, y_glo
+from monocd.models.decode import (
+    branch_depths,
+    decode_alpha,
+    decode_dims,
+    decode_direct_depth,
+    gather_at,
+    ground_planes,
+    sigmoid_clamped,
+)
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weight of each loss term (spec §5 table; the released MonoCD values)."""
+
+    hm: float = 1.0
+    bbox: float = 1.0
+    depth: float = 1.0
+    offset: float = 0.5
+    orien: float = 1.0
+    dims: float = 1.0
+    corner: float = 0.2
+    keypoint: float = 1.0
+    keypoint_depth: float = 0.2
+    trunc_offset: float = 0.1
+    weighted_avg_depth: float = 0.2
+    compensated_depth: float = 0.1
+    horizon_hm: float = 1.0
+
+
+#: Names of the returned terms, in the release's order (the baseline lacks the last two MonoCD terms).
+LOSS_NAMES: tuple[str, ...] = (
+    "hm_loss", "bbox_loss", "depth_loss", "offset_loss", "orien_loss", "dims_loss", "corner_loss",
+    "keypoint_loss", "keypoint_depth_loss", "trunc_offset_loss", "weighted_avg_depth_loss",
+    "compensated_depth_loss", "horizon_hm_loss",
+)
+
+
+def focal_loss(logits: Tensor, target: Tensor, *, alpha: float = 2.0, beta: float = 4.0) -> tuple[Tensor, Tensor]:
+    """Penalty-reduced focal loss (CenterNet; spec §5.1), summed: ``(loss_sum, num_positives)``.
+
+    Positives are the pixels where the target is 1. Computed in float32 even under autocast.
+    """
+    with torch.autocast(device_type=logits.device.type, enabled=False):
+        p = sigmoid_clamped(logits.float())
+        t = target.float()
+        pos = t >= 1.0
+        pos_term = (1 - p).pow(alpha) * torch.log(p)
+        neg_term = (1 - t).pow(beta) * p.pow(alpha) * torch.log(1 - p)
+        total = -(torch.where(pos, pos_term, torch.zeros_like(p)).sum()
+                  + torch.where(pos, torch.zeros_like(p), neg_term).sum())
+    return total, pos.sum()
+
+
+def giou_loss_ltrb(pred: Tensor, target: Tensor) -> Tensor:
+    """``1 - GIoU`` ``[...]`` of boxes given as FCOS distances (l, t, r, b) from one shared point (spec §5.2)."""
+    pl, pt, pr, pb = pred.unbind(-1)
+    tl, tt, tr, tb = target.unbind(-1)
+    area_p = (pl + pr) * (pt + pb)
+    area_t = (tl + tr) * (tt + tb)
+    inter = (torch.minimum(pl, tl) + torch.minimum(pr, tr)) * (torch.minimum(pt, tt) + torch.minimum(pb, tb))
+    union = area_p + area_t - inter
+    iou = (inter + 1) / (union + 1)
+    enclose = (torch.maximum(pl, tl) + torch.maximum(pr, tr)) * (torch.maximum(pt, tt) + torch.maximum(pb, tb))
+    enclose = enclose + 1e-7
+    return 1 - (iou - (enclose - union) / enclose)
+
+
+def _masked_sum(values: Tensor, mask: Tensor) -> Tensor:
+    return torch.where(mask, values, torch.zeros_like(values)).sum()
+
+
+def compute_losses(
+    outputs: dict[str, Tensor],
+    batch: dict[str, Tensor],
+    *,
+    weights: LossWeights,
+    dim_mean: Tensor,
+    complementary: bool,
+    camera_height: float = 1.65,
+    down_ratio: int = 4,
+    depth_range: tuple[float, float] = (0.1, 100.0),
+    y_range: tuple[float, float] = (-2.14, 4.09),
+    uncertainty_range: tuple[float, float] = (-10.0, 10.0),
+    comp_form: str = "eq14",
+    y_source: str = "horizon",
+    horizon_fit: str = "ls",
+    num_positive_reducer: Callable[[Tensor], Tensor] | None = None,
+    zero_if_empty: bool = True,
+) -> dict[str, Tensor]:
+    """Named, weighted loss terms; the training objective is their sum.
+
+    Args:
+        outputs: network output (``docs/interfaces.md``, "Network output"); batch: the collated "Batch".
+        weights: per-term weights; dim_mean: ``[C, 3]`` class mean (h, w, l).
+        complementary: MonoCD (7 depths, horizon loss) or the MonoFlex baseline (4 depths).
+        y_source: plane for the training-time ``y_glo``: ``horizon`` (fitted to the current prediction),
+            ``fixed`` (flat road at ``camera_height``) or ``plane`` (``batch['ground_plane']``).
+        num_positive_reducer: applied to every normaliser count (float tensor) before ``max(1, .)``.
+        zero_if_empty: a batch with no object returns all terms as zeros (still in the graph), like the
+            release's guard.
+    """
+    def norm(count: Tensor) -> Tensor:
+        c = count.to(torch.float32)
+        if num_positive_reducer is not None:
+            c = num_positive_reducer(c)
+        return c.clamp(min=1.0)
+
+    heat_logits = outputs["heatmap"]
+    device = heat_logits.device
+    B, _, Ho, Wo = heat_logits.shape
+    mask = batch["mask"].to(device=device, dtype=torch.bool)  # [B, M]
+    M = mask.shape[1]
+    center = batch["center"].to(device)  # [B, M, 2] (x, y) out px
+    center_f = center.to(torch.float32)
+    index = center[..., 1] * Wo + center[..., 0]  # [B, M]
+    P2 = batch["P2"].to(device=device, dtype=torch.float32)
+    pad = batch["pad"].to(device=device, dtype=torch.float32)  # [B, 2]
+    calib = Calibration(P2)
+    calib_m = Calibration(P2[:, None])  # [B, 1]
+    pad_m = pad[:, None, :]  # [B, 1, 2]
+    lo_u, hi_u = uncertainty_range
+
+    def read(key: str) -> Tensor:
+        # [B, M, ch]; empty slots are detached so nothing computed there can reach the network
+        g = gather_at(outputs[key].float(), index)
+        return torch.where(mask[..., None], g, g.detach())
+
+    def gt(key: str, dtype=torch.float32) -> Tensor:
+        return batch[key].to(device=device, dtype=dtype)
+
+    losses: dict[str, Tensor] = {}
+    n_obj = norm(mask.sum())
+
+    # -- heatmap ---------------------------------------------------------------------------------------------
+    hm_sum, hm_pos = focal_loss(heat_logits, gt("heatmap"))
+    losses["hm_loss"] = weights.hm * hm_sum / norm(hm_pos)
+
+    # -- 2D box (GIoU on FCOS distances) ---------------------------------------------------------------------
+    valid_2d = mask & gt("box2d_valid", torch.bool)
+    giou = giou_loss_ltrb(F.relu(read("box2d")), gt("box2d_ltrb"))  # [B, M]
+    losses["bbox_loss"] = weights.bbox * _masked_sum(giou, valid_2d) / norm(valid_2d.sum())
+
+    # -- direct depth with uncertainty --------------------------------------------------------------------------
+    z_gt = gt("depth")  # [B, M]
+    z_dir = decode_direct_depth(read("depth")[..., 0], depth_range)
+    u_dir = read("depth_log_sigma")[..., 0].clamp(lo_u, hi_u)
+    per = (z_dir - z_gt).abs() * torch.exp(-u_dir) + u_dir
+    losses["depth_loss"] = weights.depth * _masked_sum(per, mask) / n_obj
+
+    # -- 3D offset, truncated objects in log scale ---------------------------------------------------------------
+    off_pred = read("offset_3d")  # [B, M, 2]
+    err = (off_pred - gt("offset_3d")).abs().sum(-1)  # [B, M]
+    trunc = gt("trunc", torch.bool)
+    inside, outside = mask & ~trunc, mask & trunc
+    losses["offset_loss"] = weights.offset * _masked_sum(err, inside) / norm(inside.sum())
+
+    # -- orientation (MultiBin) ------------------------------------------------------------------------------
+    ori_cls, ori_off = read("ori_cls"), read("ori_offset")
+    logits = ori_cls.reshape(B, M, 4, 2)
+    bins = gt("ori_bin", torch.bool)  # [B, M, 4]
+    ce = F.cross_entropy(logits.reshape(-1, 2), bins.reshape(-1).long(), reduction="none").reshape(B, M, 4)
+    cls_term = _masked_sum(ce.sum(-1) / 4, mask) / n_obj
+    pair = F.normalize(ori_off.reshape(B, M, 4, 2), dim=-1)
+    target_off = gt("ori_offset")
+    reg = (pair[..., 0] - torch.sin(target_off)).abs() + (pair[..., 1] - torch.cos(target_off)).abs()
+    active = mask[..., None] & bins
+    reg_term = _masked_sum(reg, active) / norm(active.sum())
+    losses["orien_loss"] = weights.orien * (cls_term + reg_term)
+
+    # -- dimensions ------------------------------------------------------------------------------------------------
+    cls = gt("cls", torch.long)
+    dims_pred = decode_dims(read("dims"), cls, dim_mean)  # [B, M, 3] (h, w, l)
+    dims_gt = gt("dims")
+    losses["dims_loss"] = weights.dims * _masked_sum((dims_pred - dims_gt).abs().sum(-1), mask) / n_obj
+
+    # -- keypoints and their depths -----------------------------------------------------------------------------
+    kp_pred = read("keypoints").reshape(B, M, 10, 2)  # relative to the centre, out px
+    kp_gt = gt("keypoints")
+    vis = mask[..., None] & gt("keypoint_vis", torch.bool)  # [B, M, 10]
+    losses["keypoint_loss"] = weights.keypoint * _masked_sum((kp_pred - kp_gt).abs().sum(-1), vis) / norm(vis.sum())
+
+    height = dims_pred[..., 0]
+    kp_v = (center_f[..., None, 1] + kp_pred[..., 1]) * down_ratio - pad_m[..., 1:2]  # [B, M, 10] img px
+    y_ground = None
+    if complementary:
+        _, plane = ground_planes(
+            outputs, calib, pad=pad, image_size=batch["image_size"].to(device), down_ratio=down_ratio,
+            camera_height=camera_height, y_source=y_source,
+            plane=batch.get("ground_plane"), horizon_fit=horizon_fit)
+        if plane is None:
+            raise ValueError("complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')")
+        with torch.no_grad():
+            bottom = (center_f + kp_gt[..., 8, :]) * down_ratio - pad_m  # [B, M, 2] GT bottom centre, img px
+            y_ground = y_glo(plane[:, None, :], calib_m, bottom[..., 0], bottom[..., 1])
+            y_ground = torch.nan_to_num(y_ground, nan=y_range[1], posinf=y_range[1], neginf=y_range[0])
+            y_ground = y_ground.clamp(*y_range)
+    z_branch = branch_depths(kp_v, height, calib_m, y_ground=y_ground, comp_form=comp_form,
+                             depth_range=depth_range)  # [B, M, 3 or 6]
+    depth_valid = gt("depth_valid", torch.bool)  # [B, M, 3]
+    group_ok, group_bad = mask[..., None] & depth_valid, mask[..., None] & ~depth_valid
+    n_ok, n_bad = norm(group_ok.sum()), norm(group_bad.sum())
+
+    def uncertain_depth_loss(z: Tensor, u: Tensor) -> Tensor:
+        # valid groups train depth and sigma; invalid ones only push their sigma up (no +u, no depth grad)
+        good = (z - z_gt[..., None]).abs() * torch.exp(-u) + u
+        bad = (z.detach() - z_gt[..., None]).abs() * torch.exp(-u)
+        return _masked_sum(good, group_ok) / n_ok + _masked_sum(bad, group_bad) / n_bad
+
+    u_key = read("keypoint_log_sigma").clamp(lo_u, hi_u)  # [B, M, 3]
+    losses["keypoint_depth_loss"] = weights.keypoint_depth * uncertain_depth_loss(z_branch[..., :3], u_key)
+    losses["trunc_offset_loss"] = weights.trunc_offset * _masked_sum(torch.log1p(err), outside) / norm(outside.sum())
+
+    depths = [z_dir[..., None], z_branch[..., :3]]
+    log_sigmas = [u_dir[..., None], u_key]
+    if complementary:
+        u_comp = read("comp_log_sigma").clamp(lo_u, hi_u)
+        comp_loss = weights.compensated_depth * uncertain_depth_loss(z_branch[..., 3:], u_comp)
+        depths.append(z_branch[..., 3:])
+        log_sigmas.append(u_comp)
+
+    # -- uncertainty-weighted depth (4 or 7 branches) --------------------------------------------------------------
+    z_soft, _ = depth_ensemble(torch.cat(depths, -1), torch.exp(torch.cat(log_sigmas, -1)))  # [B, M]
+    losses["weighted_avg_depth_loss"] = weights.weighted_avg_depth * _masked_sum((z_soft - z_gt).abs(), mask) / n_obj
+
+    # -- corners of the box built with the soft depth ----------------------------------------------------------
+    center_img = (center_f + off_pred) * down_ratio - pad_m  # [B, M, 2]
+    c3d = calib_m.unproject(center_img[..., 0], center_img[..., 1], z_soft)  # [B, M, 3]
+    loc_pred = c3d + torch.stack((torch.zeros_like(height), height / 2, torch.zeros_like(height)), -1)
+    ry_pred = ry_from_alpha(decode_alpha(ori_cls, ori_off), c3d[..., 0], c3d[..., 2])
+    corners_pred = box_corners(loc_pred, dims_pred, ry_pred)  # [B, M, 8, 3]
+    corners_gt = box_corners(gt("location"), dims_gt, gt("ry"))
+    per = (corners_pred - corners_gt).abs().sum(-1).mean(-1)  # [B, M]
+    losses["corner_loss"] = weights.corner * _masked_sum(per, mask) / n_obj
+
+    if complementary:
+        losses["compensated_depth_loss"] = comp_loss
+        hz_sum, hz_pos = focal_loss(outputs["horizon"], gt("horizon_heatmap"))
+        losses["horizon_hm_loss"] = weights.horizon_hm * hz_sum / norm(hz_pos)
+
+    ordered = {name: losses[name] for name in LOSS_NAMES if name in losses}
+    if zero_if_empty:
+        has_obj = mask.any().to(torch.float32)
+        ordered = {name: value * has_obj for name, value in ordered.items()}
+    return ordered

@@ -1,0 +1,194 @@
+"""Losses (spec §5, DESIGN §3): minimum at perfect predictions, gradients, empty batches, per-image
+calibration, and that optimising the outputs drives the total down."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from monocd.geometry import flat_plane
+from monocd.models.losses import LOSS_NAMES, LossWeights, compute_losses
+from tests.models.helpers import (
+    DIM_MEAN,
+    KITTI_P2,
+    SCENE_BOXES,
+    SCENE_BOXES_2,
+    make_scene,
+    targets_to_outputs,
+    tilted_plane,
+)
+
+MEAN = DIM_MEAN[:1]
+
+
+def losses(outputs, batch, **kw):
+    kw.setdefault("complementary", True)
+    return compute_losses(outputs, batch, weights=LossWeights(), dim_mean=MEAN, **kw)
+
+
+def noisy(outputs: dict, scale: float = 0.3, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    return {k: v + scale * torch.randn(v.shape, generator=g) for k, v in outputs.items()}
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene([SCENE_BOXES, SCENE_BOXES_2])
+
+
+def test_perfect_predictions_give_the_minimum(scene):
+    # log sigma 0 makes the uncertainty terms exactly |error|; the GT plane makes the compensated depths exact
+    out = targets_to_outputs(scene, dim_mean=MEAN, log_sigma=0.0)
+    terms = losses(out, scene, y_source="plane")
+    assert list(terms) == list(LOSS_NAMES)
+    for name, value in terms.items():
+        assert abs(float(value)) < 2e-4, (name, float(value))
+    # with the horizon fitted from the GT heatmap the plane is within a rounding of the truth
+    terms_h = losses(out, scene, y_source="horizon")
+    assert float(terms_h["compensated_depth_loss"]) < 0.01
+
+
+@pytest.mark.parametrize(
+    ("key", "names"),
+    [
+        ("heatmap", ["hm_loss"]),
+        ("box2d", ["bbox_loss"]),
+        ("depth", ["depth_loss", "weighted_avg_depth_loss", "corner_loss"]),
+        ("offset_3d", ["offset_loss", "corner_loss"]),
+        ("ori_cls", ["orien_loss"]),
+        ("ori_offset", ["orien_loss", "corner_loss"]),
+        ("dims", ["dims_loss", "corner_loss"]),
+        ("keypoints", ["keypoint_loss", "keypoint_depth_loss", "compensated_depth_loss"]),
+        ("keypoint_log_sigma", ["keypoint_depth_loss"]),
+        ("depth_log_sigma", ["depth_loss"]),
+        ("comp_log_sigma", ["compensated_depth_loss"]),
+        ("horizon", ["horizon_hm_loss"]),
+    ],
+)
+def test_each_term_grows_when_its_output_is_wrong(scene, key, names):
+    out = targets_to_outputs(scene, dim_mean=MEAN, log_sigma=0.0)
+    base = losses(out, scene, y_source="plane")
+    bad = dict(out)
+    g = torch.Generator().manual_seed(1)
+    scale = 10.0 if key in ("heatmap", "horizon", "ori_cls") else 0.5  # perfect logits are saturated
+    bad[key] = out[key] + scale * torch.randn(out[key].shape, generator=g) + 0.2
+    worse = losses(bad, scene, y_source="plane")
+    for name in names:
+        assert float(worse[name]) > float(base[name]) + 1e-3, (key, name)
+
+
+def test_gradients_reach_every_output(scene):
+    out = noisy(targets_to_outputs(scene, dim_mean=MEAN))
+    for key in ("heatmap", "horizon"):  # unsaturated logits, so the clamp passes gradients
+        out[key] = torch.randn(out[key].shape, generator=torch.Generator().manual_seed(2))
+    out = {k: v.requires_grad_(True) for k, v in out.items()}
+    terms = losses(out, scene)
+    total = sum(terms.values())
+    assert torch.isfinite(total)
+    total.backward()
+    for key, value in out.items():
+        assert value.grad is not None, key
+        assert torch.isfinite(value.grad).all(), key
+        assert value.grad.abs().sum() > 0, key
+        per_channel = value.grad.abs().sum(dim=(0, 2, 3))
+        if key not in ("ori_offset", "heatmap"):  # inactive bins / absent classes get no gradient
+            assert (per_channel > 0).all(), (key, per_channel)
+
+
+def test_baseline_has_four_depths_and_no_horizon(scene):
+    out = noisy(targets_to_outputs(scene, dim_mean=MEAN, complementary=False))
+    terms = losses(out, scene, complementary=False)
+    assert "compensated_depth_loss" not in terms and "horizon_hm_loss" not in terms
+    assert all(torch.isfinite(v) for v in terms.values())
+
+
+def test_zero_initialised_outputs_have_finite_gradients(scene):
+    # a zero keypoint map gives zero-height segments: depths clamp, gradients must stay finite
+    out = {k: torch.zeros_like(v, requires_grad=True) for k, v in targets_to_outputs(scene, dim_mean=MEAN).items()}
+    total = sum(losses(out, scene).values())
+    total.backward()
+    for key, value in out.items():
+        assert torch.isfinite(value.grad).all(), key
+
+
+def test_empty_batch_gives_zero_connected_to_every_output():
+    empty = make_scene([[], []])
+    out = {k: v.requires_grad_(True) for k, v in noisy(targets_to_outputs(empty, dim_mean=MEAN)).items()}
+    terms = losses(out, empty)
+    assert set(terms) == set(LOSS_NAMES)
+    for name, value in terms.items():
+        assert float(value.detach()) == 0.0, name
+        assert value.requires_grad, name
+    sum(terms.values()).backward()
+    for key, value in out.items():
+        assert value.grad is not None, key
+        assert torch.isfinite(value.grad).all() and float(value.grad.abs().sum()) == 0.0, key
+
+
+def test_image_without_objects_does_not_shift_calibration():
+    # image 0: another camera and another road, no objects; image 1 must be scored with its own
+    p2_other = KITTI_P2.clone()
+    p2_other[0, 0] = p2_other[1, 1] = 980.0
+    p2_other[1, 2] = 150.0
+    both = make_scene([[], SCENE_BOXES], P2=[p2_other, KITTI_P2], planes=[tilted_plane(-0.05, 0.08), tilted_plane()])
+    alone = {k: (v[1:] if isinstance(v, torch.Tensor) else v[1:]) for k, v in both.items()}
+    out_both = noisy(targets_to_outputs(both, dim_mean=MEAN), scale=0.2)
+    out_alone = {k: v[1:] for k, v in out_both.items()}
+    t_both, t_alone = losses(out_both, both), losses(out_alone, alone)
+    for name in LOSS_NAMES:
+        if name in ("hm_loss", "horizon_hm_loss"):  # image 0's maps add (correctly) to the dense terms
+            continue
+        torch.testing.assert_close(t_both[name], t_alone[name], rtol=1e-5, atol=1e-6, msg=name)
+    # and the calibration matters: scoring image 1 with image 0's camera changes the depth terms
+    swapped = dict(alone)
+    swapped["P2"] = both["P2"][:1]
+    t_swapped = losses(out_alone, swapped)
+    assert abs(float(t_swapped["keypoint_depth_loss"]) - float(t_alone["keypoint_depth_loss"])) > 1e-3
+
+
+def test_num_positive_reducer_scales_the_normalisers(scene):
+    out = noisy(targets_to_outputs(scene, dim_mean=MEAN))
+    plain = losses(out, scene)
+    doubled = losses(out, scene, num_positive_reducer=lambda c: 2 * c)
+    for name in LOSS_NAMES:
+        torch.testing.assert_close(doubled[name], plain[name] / 2, rtol=1e-5, atol=1e-7, msg=name)
+
+
+def test_y_source_fixed_uses_the_flat_road(scene):
+    out = noisy(targets_to_outputs(scene, dim_mean=MEAN))
+    fixed = losses(out, scene, y_source="fixed")
+    flat = dict(scene)
+    flat["ground_plane"] = flat_plane(1.65, dtype=torch.float32).expand(2, 4)
+    given = losses(out, flat, y_source="plane")
+    torch.testing.assert_close(fixed["compensated_depth_loss"], given["compensated_depth_loss"])
+
+
+def test_focal_losses_run_in_float32_under_autocast(scene):
+    out = noisy(targets_to_outputs(scene, dim_mean=MEAN))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        terms = losses({k: v.to(torch.bfloat16) for k, v in out.items()}, scene)
+    assert terms["hm_loss"].dtype == torch.float32 and terms["horizon_hm_loss"].dtype == torch.float32
+    ref = losses({k: v.to(torch.bfloat16).float() for k, v in out.items()}, scene)
+    torch.testing.assert_close(terms["hm_loss"], ref["hm_loss"], rtol=1e-5, atol=1e-6)
+
+
+def test_optimising_the_outputs_halves_the_loss():
+    torch.manual_seed(0)
+    batch = make_scene([SCENE_BOXES, SCENE_BOXES_2])
+    shapes = {k: v.shape for k, v in targets_to_outputs(batch, dim_mean=MEAN).items()}
+    params = {k: torch.zeros(s) for k, s in shapes.items()}
+    params["heatmap"] -= 4.595  # the heads' prior bias
+    params["horizon"] -= 4.595
+    params["keypoints"] += 0.1 * torch.randn(shapes["keypoints"])
+    params["box2d"] += 1.0  # off the relu kink
+    params = {k: v.requires_grad_(True) for k, v in params.items()}
+    opt = torch.optim.Adam(params.values(), lr=0.05)
+    first = None
+    for _ in range(40):
+        opt.zero_grad()
+        total = sum(losses(params, batch).values())
+        first = float(total.detach()) if first is None else first
+        total.backward()
+        opt.step()
+    final = float(sum(losses(params, batch).values()).detach())
+    assert final < first / 2, (first, final)
