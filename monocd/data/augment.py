@@ -44,7 +44,8 @@ def flip_plane_np(plane: np.ndarray) -> np.ndarray:
 
 def hflip_sample(image: np.ndarray, P2: np.ndarray, objects: LabelArrays, plane: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, LabelArrays, np.ndarray]:
-    """Flip an ``[H, W, 3]`` image with its ``P2``, labels and ground plane."""
+    """Flip an ``[H, W, 3]`` image (returned as a mirrored view, no copy) with its ``P2``, labels and ground
+    plane."""
     width = image.shape[1]
-    return (np.ascontiguousarray(image[:, ::-1]), flip_p2(P2, width), flip_labels(objects, width),
+    return (image[:, ::-1], flip_p2(P2, width), flip_labels(objects, width),
             flip_plane_np(plane))

@@ -37,14 +37,15 @@ LIST_KEYS = ("frame_id", "plane_source")
 
 
 def read_image(path: str | Path) -> np.ndarray:
-    """``[H, W, 3]`` uint8 RGB; a missing or unreadable file raises :class:`FileFormatError` naming it."""
+    """``[H, W, 3]`` uint8 RGB (a channel-reversed view of OpenCV's BGR: no copy); a missing or unreadable
+    file raises :class:`FileFormatError` naming it."""
     path = Path(path)
     if not path.is_file():
         raise FileFormatError(path, None, "image file not found")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise FileFormatError(path, None, "cannot read the image (not a PNG/JPEG cv2 can decode, or truncated)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img[:, :, ::-1]
 
 
 def normalize_and_pad(image: np.ndarray, canvas: tuple[int, int], pad: tuple[int, int]) -> np.ndarray:
