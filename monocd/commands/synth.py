@@ -1,0 +1,50 @@
+"""``monocd synth --out DIR --frames N --seed S``: write a synthetic KITTI-format dataset.
+
+DIR gets ``training/{image_2,label_2,calib,planes}`` and ``ImageSets/{train,val,trainval}.txt`` (ids
+000000...). The same seed, size and options give the same bytes, with any number of workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from monocd.errors import MonocdError
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"1242x375"`` -> ``(1242, 375)``."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise MonocdError(f"--size must look like WIDTHxHEIGHT (e.g. 1242x375), got {text!r}")
+    w, h = int(parts[0]), int(parts[1])
+    if w < 16 or h < 16:
+        raise MonocdError(f"--size {text}: width and height must be at least 16")
+    return w, h
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("synth", help="write a synthetic KITTI-format dataset (images, labels, calib, planes)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, type=Path, help="dataset root to write")
+    p.add_argument("--frames", required=True, type=int, help="number of frames")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--size", default="1242x375", help="image size WIDTHxHEIGHT (default 1242x375, KITTI's)")
+    p.add_argument("--val-fraction", type=float, default=0.2, help="share of frames in ImageSets/val.txt")
+    p.add_argument("--max-objects", type=int, default=12, help="most objects per frame (default 12)")
+    p.add_argument("--classes", default="Car,Pedestrian,Cyclist", help="comma-separated classes to place")
+    p.add_argument("--workers", type=int, default=1, help="processes (output does not depend on it)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from monocd.data.synthetic import generate_dataset
+
+    size = parse_size(args.size)
+    classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
+    summary = generate_dataset(args.out, args.frames, args.seed, size, args.val_fraction, workers=args.workers,
+                               max_objects=args.max_objects, classes=classes)
+    summary["size"] = f"{size[0]}x{size[1]}"
+    print(json.dumps(summary))
+    return 0
