@@ -15,6 +15,9 @@ from monocd.errors import MonocdError
 
 # Order is the order shown by ``monocd --help``.
 COMMANDS: tuple[str, ...] = (
+    "synth",
+    "show",
+    "convert_official",
 )
 
 

@@ -9,7 +9,6 @@ class means and depth transforms belong to the loss and the decoder.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import torch
@@ -91,23 +90,6 @@ class MonoCD(nn.Module):
         return self.heads(features, edge_indices, edge_len)
 
 
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    """Everything :class:`MonoCD` needs, as plain values (the engine maps its YAML onto this)."""
-
-    num_classes: int = 1
-    head_conv: int = 256
-    neck: str = "dcn"
-    dcn_impl: str = "auto"
-    horizon_profile: str = "paper"
-    complementary: bool = True
-    edge_fusion: bool = True
-    pretrained: bool = False
-    pretrained_path: str | None = None
-
-
-def build_model(config: ModelConfig | None = None, **overrides: object) -> MonoCD:
-    """``MonoCD(**asdict(config))`` with keyword overrides, e.g. ``build_model(neck='plain')``."""
-    values = dataclasses.asdict(config or ModelConfig())
-    values.update(overrides)
-    return MonoCD(**values)
+def build_model(**kwargs: object) -> MonoCD:
+    """``MonoCD(**kwargs)``; the engine maps its ``ModelSettings`` (``monocd.engine.config``) onto these."""
+    return MonoCD(**kwargs)  # type: ignore[arg-type]
