@@ -17,6 +17,8 @@ from monocd.errors import MonocdError
 COMMANDS: tuple[str, ...] = (
     "synth",
     "show",
+    "synth",
+    "show",
     "convert_official",
 )
 
