@@ -17,8 +17,6 @@ from monocd.errors import MonocdError
 COMMANDS: tuple[str, ...] = (
     "synth",
     "show",
-    "synth",
-    "show",
     "convert_official",
 )
 
