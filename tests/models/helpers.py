@@ -244,3 +244,58 @@ SCENE_BOXES = [
     (1.0, 8.0, 1.50, 1.60, 3.80, -2.9, 0),
 ]
 SCENE_BOXES_2 = [(2.0, 12.0, 1.55, 1.65, 3.70, 1.3, 0), (-2.5, 30.0, 1.45, 1.60, 4.10, -0.4, 0)]
+
+
+def encoded_fixture_batch(root, ids=("000000", "000001", "000002"), *, classes=("Car", "Pedestrian", "Cyclist"),
+                          lenient: bool = True) -> dict:
+    """The real KITTI fixtures encoded by :func:`monocd.data.targets.encode_targets` and collated (no images)."""
+    from monocd.data.dataset import collate
+    from monocd.data.kitti import objects_to_arrays, read_label, read_p2, read_plane
+    from monocd.data.targets import FilterConfig, encode_targets
+
+    base = root / "training"
+    samples = []
+    for frame in ids:
+        import cv2
+
+        H, W = cv2.imread(str(base / "image_2" / f"{frame}.png"), cv2.IMREAD_UNCHANGED).shape[:2]
+        labels = objects_to_arrays(read_label(base / "label_2" / f"{frame}.txt"))
+        targets = encode_targets(labels, read_p2(base / "calib" / f"{frame}.txt"),
+                                 read_plane(base / "planes" / f"{frame}.txt"), (W, H), classes=classes,
+                                 filters=FilterConfig.lenient() if lenient else None)
+        targets["frame_id"] = frame
+        samples.append(targets)
+    return collate(samples)
+
+
+def encoded_scene(frames, *, P2=KITTI_P2, plane=None, image_size=(1242, 375), canvas=(1280, 384),
+                  classes=("Car", "Pedestrian", "Cyclist")) -> dict:
+    """Hand-made frames encoded by the real :func:`monocd.data.targets.encode_targets` and collated.
+
+    ``frames[b]`` lists ``(x, z, h, w, l, ry, type)``; objects stand on ``plane`` (default
+    :func:`tilted_plane`). The label 2D box is the projected box clipped to the image, so objects may be
+    cut by the border (truncated ones included).
+    """
+    from monocd.data.dataset import collate
+    from monocd.data.kitti import KittiObject, objects_to_arrays
+    from monocd.data.targets import FilterConfig, encode_targets
+
+    plane = tilted_plane() if plane is None else plane
+    calib = Calibration(P2.double())
+    W, H = image_size
+    samples = []
+    for i, objs in enumerate(frames):
+        labels = []
+        for x, z, h, w, l, ry, typ in objs:
+            y = float(plane_y(plane.double(), torch.tensor(x, dtype=torch.float64), torch.tensor(z, dtype=torch.float64)))
+            loc = torch.tensor([x, y, z], dtype=torch.float64)
+            dims = torch.tensor([h, w, l], dtype=torch.float64)
+            uv, _ = calib.project(box_corners(loc, dims, torch.tensor(ry, dtype=torch.float64)))
+            x1, y1, x2, y2 = project_boxes_2d(uv).tolist()
+            box = (min(max(x1, 0), W - 1), min(max(y1, 0), H - 1), min(max(x2, 0), W - 1), min(max(y2, 0), H - 1))
+            labels.append(KittiObject(typ, 0.0, 0, 0.0, box, (h, w, l), (x, y, z), ry))
+        t = encode_targets(objects_to_arrays(labels), P2.double(), plane.double(), image_size, classes=classes,
+                           canvas=canvas, filters=FilterConfig.lenient())
+        t["frame_id"] = f"synthetic{i}"
+        samples.append(t)
+    return collate(samples)
