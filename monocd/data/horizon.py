@@ -180,3 +180,69 @@ def ground_truth_plane(
     if objects is None:
         return PlaneEstimate(flat_plane_np(camera_height), "flat", "no labels (test split)")
     return plane_from_labels(objects, camera_height=camera_height, **fit_kwargs)
+
+
+def horizon_gap_px(plane_a: np.ndarray, plane_b: np.ndarray, P2: np.ndarray, width: int) -> tuple[float, float]:
+    """``(mean, max)`` over the image columns ``u = 0 .. W-1`` of the vertical distance (img px) between the
+    horizons of two planes seen by ``P2``."""
+    import torch
+
+    from monocd.geometry import Calibration, plane_to_horizon
+
+    calib = Calibration(torch.as_tensor(np.asarray(P2, np.float64)))
+    u = np.arange(int(width), dtype=np.float64)
+    vs = []
+    for p in (plane_a, plane_b):
+        k, b = (float(t) for t in plane_to_horizon(torch.as_tensor(np.asarray(p, np.float64)), calib))
+        vs.append(k * u + b)
+    gap = np.abs(vs[0] - vs[1])
+    return float(gap.mean()), float(gap.max())
+
+
+def compare_sources(root: str | Path, ids: list[str] | None = None, *, subset: str = "training",
+                    camera_height: float = 1.65) -> dict:
+    """How far the ``labels`` horizon is from the ``planes`` horizon on a KITTI-format root (frames with a
+    planes file): per frame ``(id, source, reason, mean px, max px)`` and summaries over all frames and
+    over the frames where the fit did not fall back."""
+    import cv2
+
+    from monocd.data.kitti import objects_to_arrays, read_label, read_p2
+
+    base = Path(root) / subset
+    if ids is None:
+        ids = sorted(p.stem for p in (base / "planes").glob("*.txt"))
+    rows = []
+    for fid in ids:
+        planes = read_plane(base / "planes" / f"{fid}.txt")
+        est = plane_from_labels(objects_to_arrays(read_label(base / "label_2" / f"{fid}.txt")),
+                                camera_height=camera_height)
+        P2 = read_p2(base / "calib" / f"{fid}.txt")
+        img = cv2.imread(str(base / "image_2" / f"{fid}.png"), cv2.IMREAD_UNCHANGED)
+        width = img.shape[1] if img is not None else 1242
+        mean, worst = horizon_gap_px(est.plane, planes, P2, width)
+        rows.append({"id": fid, "source": est.source, "reason": est.reason, "inliers": est.inliers,
+                     "mean_px": round(mean, 2), "max_px": round(worst, 2)})
+
+    def summary(sel: list[dict]) -> dict:
+        if not sel:
+            return {"frames": 0}
+        m = np.array([r["mean_px"] for r in sel])
+        return {"frames": len(sel), "mean_px": round(float(m.mean()), 2), "median_px": round(float(np.median(m)), 2),
+                "p90_px": round(float(np.percentile(m, 90)), 2), "max_px": round(float(max(r["max_px"] for r in sel)), 2)}
+
+    return {"root": str(root), "all": summary(rows), "fitted": summary([r for r in rows if r["source"] == "labels"]),
+            "fallback": summary([r for r in rows if r["source"] != "labels"]), "frames": rows}
+
+
+if __name__ == "__main__":
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(description="labels-vs-planes horizon distance (px) on a KITTI-format root")
+    ap.add_argument("root")
+    ap.add_argument("--per-frame", action="store_true")
+    a = ap.parse_args()
+    res = compare_sources(a.root)
+    if not a.per_frame:
+        res.pop("frames")
+    print(json.dumps(res, indent=1))
