@@ -1,0 +1,220 @@
+"""Network latency: the released MonoCD network run as released vs our fast path, equal outputs asserted.
+
+"released" = the released architecture (``horizon_profile='released'``, DCN neck, head width 256) with
+torchvision's deformable convolution in place of DCNv2 and the 11 head stems as separate convolutions.
+"fast" = the same weights with the grid_sample deformable convolution (CPU; torchvision on CUDA) and the
+11 stems fused into one convolution. Random weights (the offset convs get small random weights, so the
+deformable sampling is not the identity), one 1242x375 KITTI-sized image padded onto the canvas.
+
+    .venv/bin/python benchmarks/latency.py [--threads 2] [--repeat 3] [--device cpu|cuda] [--json out.json]
+
+Prints one JSON object: parameters, FLOPs (torch.utils.flop_counter on the fast path: convolutions and
+matrix products; bilinear sampling is not counted), median latency of each part (backbone, neck, heads)
+and of the whole forward for both variants, of decoding (``monocd.models.decode.decode``), the largest
+output difference between the variants, and the machine. On CUDA also fp32 / bf16 / fp16 autocast,
+channels_last and torch.compile of the fast path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from monocd.data.targets import canvas_layout, edge_indices
+from monocd.models.detector import MonoCD
+
+IMAGE_SIZE = (1242, 375)
+P2 = [[721.5377, 0.0, 609.5593, 44.85728], [0.0, 721.5377, 172.854, 0.2163791], [0.0, 0.0, 1.0, 0.002745884]]
+CAR_MEAN_HWL = [[1.5261, 1.6286, 3.8840]]
+
+
+def machine(device: torch.device) -> dict:
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    info = {"cpu": cpu, "cores": os.cpu_count(), "threads": torch.get_num_threads(), "torch": torch.__version__,
+            "python": platform.python_version(), "device": str(device)}
+    if device.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(device)
+    return info
+
+
+def median_time(fn: Callable[[], object], repeat: int, device: torch.device, warmup: int = 1) -> float:
+    """Median wall time of ``fn()`` in seconds (device-synchronised)."""
+    for _ in range(warmup):
+        fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def max_difference(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> tuple[float, float]:
+    """Largest absolute difference over all output maps, and the same relative to that map's scale."""
+    abs_d, rel_d = 0.0, 0.0
+    for key in a:
+        d = (a[key].float() - b[key].float()).abs().max().item()
+        scale = max(1.0, a[key].float().abs().max().item())
+        abs_d, rel_d = max(abs_d, d), max(rel_d, d / scale)
+    return abs_d, rel_d
+
+
+def build(device: torch.device, head_conv: int, seed: int = 0) -> MonoCD:
+    torch.manual_seed(seed)
+    model = MonoCD(horizon_profile="released", neck="dcn", head_conv=head_conv, dcn_impl="torchvision")
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if "offset_mask" in name:
+                p.normal_(std=0.01)
+    return model.eval().to(device)
+
+
+def inputs(device: torch.device, canvas: tuple[int, int]) -> dict[str, torch.Tensor]:
+    # A KITTI-sized image (1242 x 375 on the 1280 x 384 canvas; proportionally less on a smaller one).
+    image_size = (min(IMAGE_SIZE[0], canvas[0] - 38), min(IMAGE_SIZE[1], canvas[1] - 9))
+    pad, out_size = canvas_layout(image_size, canvas, 4)
+    edges, n = edge_indices(image_size, pad, 4, out_size)
+    g = torch.Generator().manual_seed(1)
+    return {
+        "image": torch.randn(1, 3, canvas[1], canvas[0], generator=g).to(device),
+        "edge_indices": torch.from_numpy(edges)[None].to(device),
+        "edge_len": torch.tensor([n], device=device),
+        "P2": torch.tensor([P2], device=device),
+        "pad": torch.tensor([pad], device=device),
+        "image_size": torch.tensor([image_size], device=device),
+    }
+
+
+def set_variant(model: MonoCD, variant: str, device: torch.device) -> None:
+    model.set_fused_stems(variant != "released")
+    model.set_dcn_impl("torchvision" if variant == "released" else "auto")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--head-conv", type=int, default=256)
+    parser.add_argument("--canvas", type=int, nargs=2, default=(1280, 384), metavar=("W", "H"))
+    parser.add_argument("--json", default=None, help="also write the JSON object to this file")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    canvas = (args.canvas[0], args.canvas[1])
+    result: dict = {"machine": machine(device), "input": [1, 3, canvas[1], canvas[0]], "head_conv": args.head_conv,
+                    "repeat": args.repeat}
+    model = build(device, args.head_conv)
+    x = inputs(device, canvas)
+    image, ei, el = x["image"], x["edge_indices"], x["edge_len"]
+    result["parameters"] = sum(p.numel() for p in model.parameters())
+
+    try:
+        from monocd.models.decode import decode
+    except ImportError as err:  # the decoder is another module; the benchmark still times the network
+        decode = None
+        result["decode_note"] = f"decoding skipped: {err}"
+
+    with torch.inference_mode():
+        # Parts, each variant: backbone (shared), neck, heads.
+        levels = model.backbone(image)
+        parts: dict[str, dict[str, float]] = {"released": {}, "fast": {}}
+        t_backbone = median_time(lambda: model.backbone(image), args.repeat, device)
+        outputs: dict[str, dict[str, torch.Tensor]] = {}
+        for variant in ("released", "fast"):
+            set_variant(model, variant, device)
+            feats = model.neck(levels)
+            parts[variant]["backbone_s"] = t_backbone
+            parts[variant]["neck_s"] = median_time(lambda: model.neck(levels), args.repeat, device)  # noqa: B023
+            parts[variant]["heads_s"] = median_time(
+                lambda: model.heads(feats, ei, el), args.repeat, device  # noqa: B023
+            )
+            parts[variant]["forward_s"] = median_time(lambda: model(image, ei, el), args.repeat, device)
+            outputs[variant] = model(image, ei, el)
+        abs_d, rel_d = max_difference(outputs["released"], outputs["fast"])
+        result["max_abs_diff"], result["max_rel_diff"] = abs_d, rel_d
+        if rel_d > 1e-4:
+            raise SystemExit(f"fast path differs from the released computation: {abs_d} (relative {rel_d})")
+
+        if decode is not None:
+            kwargs = {"P2": x["P2"], "pad": x["pad"], "image_size": x["image_size"],
+                      "dim_mean": torch.tensor(CAR_MEAN_HWL, device=device), "complementary": True}
+            out = outputs["fast"]
+            t_decode = median_time(lambda: decode(out, **kwargs), max(args.repeat, 5), device)
+            for variant in parts:
+                parts[variant]["decode_s"] = t_decode
+                parts[variant]["forward_decode_s"] = parts[variant]["forward_s"] + t_decode
+        result["latency"] = parts
+        key = "forward_decode_s" if decode is not None else "forward_s"
+        result["speedup_" + key[:-2]] = parts["released"][key] / parts["fast"][key]
+
+        from torch.utils.flop_counter import FlopCounterMode
+
+        set_variant(model, "fast", device)
+        with FlopCounterMode(display=False) as counter:
+            model(image, ei, el)
+        result["gflops_counted"] = counter.get_total_flops() / 1e9
+
+        if device.type == "cuda":
+            result["cuda"] = cuda_variants(model, image, ei, el, args.repeat, outputs["fast"])
+    print(json.dumps(result, indent=1))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
+
+
+def cuda_variants(model: MonoCD, image, ei, el, repeat: int, ref: dict[str, torch.Tensor]) -> dict:
+    """fp32 / bf16 / fp16 autocast, channels_last and torch.compile of the fast path on a GPU."""
+    device = image.device
+    out: dict[str, dict] = {}
+    n = max(repeat, 20)
+    for name, dtype in (("fp32", None), ("bf16", torch.bfloat16), ("fp16", torch.float16)):
+        for layout in ("contiguous", "channels_last"):
+            fmt = torch.channels_last if layout == "channels_last" else torch.contiguous_format
+            model.to(memory_format=fmt)
+            img = image.contiguous(memory_format=fmt)
+
+            def run(img=img, dtype=dtype):
+                with torch.autocast("cuda", dtype=dtype or torch.float32, enabled=dtype is not None):
+                    return model(img, ei, el)
+
+            entry = {"forward_s": median_time(run, n, device, warmup=3)}
+            entry["max_abs_diff_vs_fp32"] = max_difference(ref, run())[0]
+            out[f"{name}_{layout}"] = entry
+    model.to(memory_format=torch.contiguous_format)
+    try:
+        compiled = torch.compile(model)
+
+        def run_compiled():
+            with torch.autocast("cuda", dtype=torch.bfloat16):
+                return compiled(image, ei, el)
+
+        t0 = time.perf_counter()
+        run_compiled()
+        torch.cuda.synchronize(device)
+        out["compile_bf16"] = {"compile_s": time.perf_counter() - t0,
+                               "forward_s": median_time(run_compiled, n, device, warmup=3),
+                               "max_abs_diff_vs_fp32": max_difference(ref, run_compiled())[0]}
+    except Exception as err:  # noqa: BLE001 - report, do not hide the eager numbers
+        out["compile_bf16"] = {"error": f"{type(err).__name__}: {str(err)[:300]}"}
+    return out
+
+
+if __name__ == "__main__":
+    main()
