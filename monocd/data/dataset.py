@@ -82,7 +82,9 @@ class KittiDataset(Dataset):
         image_dir: ``image_2`` (left colour camera) unless another folder of the same layout.
         ids: frame ids to use instead of the split file.
         known_types: label types accepted (``None``: any).
-        seed: seeds the flip decisions (per worker / sample: ``seed + index``) when not None.
+        seed: when not None, the flip of sample ``i`` in epoch ``e`` (:meth:`set_epoch`) is drawn from
+            ``Random((seed, e, i))``: reproducible whatever the number of workers, and different each epoch.
+            ``None`` uses the process's ``random`` (DataLoader seeds each worker).
     """
 
     def __init__(
@@ -136,6 +138,11 @@ class KittiDataset(Dataset):
         self.image_dir = image_dir
         self.known_types = known_types
         self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch whose seeded flips :meth:`__getitem__` draws (only matters with ``seed``)."""
+        self.epoch = int(epoch)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -164,7 +171,7 @@ class KittiDataset(Dataset):
         frame_id = self.ids[index]
         image, P2, labels, plane, source = self.load_raw(frame_id)
         if self.flip_prob > 0:
-            rng = random.Random(self.seed + index) if self.seed is not None else random
+            rng = random.Random(f"{self.seed}/{self.epoch}/{index}") if self.seed is not None else random
             if rng.random() < self.flip_prob:
                 image, P2, labels, plane = hflip_sample(image, P2, labels, plane)
         H, W = image.shape[:2]

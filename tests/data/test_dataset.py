@@ -90,8 +90,14 @@ def test_flip_applies_to_image_calibration_labels_and_plane(kitti_root):
     def flips(ds):
         return [float(ds[i]["P2"][0, 2]) != cx[i] for i in range(6)]
 
-    f = flips(KittiDataset(kitti_root, ids=ids, seed=3, train=True))
+    ds = KittiDataset(kitti_root, ids=ids, seed=3, train=True)
+    f = flips(ds)
     assert 0 < sum(f) < 6 and f == flips(KittiDataset(kitti_root, ids=ids, seed=3, train=True))
+    per_epoch = []
+    for epoch in range(4):
+        ds.set_epoch(epoch)
+        per_epoch.append(flips(ds))
+    assert per_epoch[0] == f and len({tuple(x) for x in per_epoch}) > 1
 
 
 def test_horizon_sources_and_split_file(kitti_root, tmp_path):
