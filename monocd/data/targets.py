@@ -111,7 +111,7 @@ def canvas_layout(image_size: tuple[int, int], canvas: tuple[int, int], down_rat
     if W > Wc or H > Hc:
         raise MonocdError(
             f"image {W}x{H} is larger than the canvas {Wc}x{Hc}; images are padded, never resized: set the "
-            f"canvas to at least {max(W, Wc)}x{max(H, Hc)} (multiples of {down_ratio}, e.g. "
+            f"canvas (config data.canvas) to at least {max(W, Wc)}x{max(H, Hc)} (multiples of {down_ratio}, e.g. "
             f"{-(-max(W, Wc) // down_ratio) * down_ratio}x{-(-max(H, Hc) // down_ratio) * down_ratio})"
         )
     return ((Wc - W) // 2, (Hc - H) // 2), (Wc // down_ratio, Hc // down_ratio)
