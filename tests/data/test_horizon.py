@@ -121,3 +121,18 @@ def test_sources_planes_labels_auto(tmp_path):
     # a written plane reads back
     write_plane(tmp_path / "p.txt", known_plane())
     np.testing.assert_allclose(read_plane(tmp_path / "p.txt"), known_plane(), atol=1e-6)
+
+
+def test_horizon_gap_and_source_comparison_on_fixtures():
+    from monocd.data.horizon import compare_sources, horizon_gap_px
+    from monocd.data.kitti import read_p2
+
+    P = read_p2(TRAIN / "calib" / "000001.txt")
+    flat = np.array([0.0, -1.0, 0.0, 1.65])
+    assert horizon_gap_px(flat, flat, P, 1242) == (0.0, 0.0)
+    # pitching the plane by 1 deg moves the horizon by fy * tan(1 deg) rows everywhere
+    mean, worst = horizon_gap_px(flat, known_plane(1.0, 0.0), P, 1242)
+    assert mean == pytest.approx(P[1, 1] * math.tan(math.radians(1.0)), rel=1e-6) == pytest.approx(worst)
+    res = compare_sources(KITTI_FIXTURE)
+    assert res["all"]["frames"] == 3 and res["fitted"]["frames"] == 1 and res["fallback"]["frames"] == 2
+    assert [r["source"] for r in res["frames"]] == ["flat", "labels", "flat"]
