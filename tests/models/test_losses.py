@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from monocd.geometry import flat_plane
+from monocd.geometry import Calibration, flat_plane
 from monocd.models.losses import LOSS_NAMES, LossWeights, compute_losses
 from tests.models.helpers import (
     DIM_MEAN,
@@ -174,7 +174,9 @@ def test_focal_losses_run_in_float32_under_autocast(scene):
 
 def test_optimising_the_outputs_halves_the_loss():
     torch.manual_seed(0)
-    batch = make_scene([SCENE_BOXES, SCENE_BOXES_2])
+    half = Calibration(KITTI_P2).scaled(0.5).P  # a half-size camera keeps the maps small
+    batch = make_scene([SCENE_BOXES, SCENE_BOXES_2], P2=half, image_size=(621, 187), canvas=(640, 192))
+    assert int(batch["mask"].sum()) == 6
     shapes = {k: v.shape for k, v in targets_to_outputs(batch, dim_mean=MEAN).items()}
     params = {k: torch.zeros(s) for k, s in shapes.items()}
     params["heatmap"] -= 4.595  # the heads' prior bias
@@ -192,3 +194,54 @@ def test_optimising_the_outputs_halves_the_loss():
         opt.step()
     final = float(sum(losses(params, batch).values()).detach())
     assert final < first / 2, (first, final)
+
+
+# -- with the real network and the real encoder -------------------------------------------------------------
+SMALL_P2 = torch.tensor([[72.0, 0, 62.0, 4.5], [0, 72.0, 24.0, -0.03], [0, 0, 1, 0.005]])
+SMALL_FRAMES = [
+    [(-2.0, 9.0, 1.5, 1.6, 3.9, 0.3, "Car"), (2.5, 14.0, 1.5, 1.6, 3.9, -1.0, "Car")],
+    [(0.5, 7.0, 1.5, 1.6, 3.9, 2.0, "Car"), (-4.5, 4.5, 1.5, 1.6, 3.9, 0.2, "Car")],  # 2nd: centre off-image
+]
+
+
+def small_batch(frames):
+    from tests.models.helpers import encoded_scene
+
+    return encoded_scene(frames, P2=SMALL_P2, image_size=(124, 60), canvas=(128, 64), classes=("Car",))
+
+
+@pytest.mark.parametrize("empty", [False, True])
+def test_gradients_reach_every_parameter_of_a_tiny_network(empty):
+    from monocd.models.detector import MonoCD
+
+    batch = small_batch([[], []] if empty else SMALL_FRAMES)
+    assert int(batch["mask"].sum()) == (0 if empty else 4) and int(batch["trunc"].sum()) == (0 if empty else 1)
+    torch.manual_seed(0)
+    model = MonoCD(num_classes=1, head_conv=8, neck="plain")
+    out = model(torch.randn(2, 3, 64, 128), batch["edge_indices"], batch["edge_len"])
+    terms = losses(out, batch)
+    total = sum(terms.values())
+    total.backward()
+    assert torch.isfinite(total)
+    for name, p in model.named_parameters():
+        assert p.grad is not None, name  # DDP needs every parameter in the graph, even for an empty batch
+        assert torch.isfinite(p.grad).all(), name
+        if empty:
+            assert float(total.detach()) == 0.0 and float(p.grad.abs().sum()) == 0.0, name
+        else:
+            assert float(p.grad.abs().sum()) > 0, name
+
+
+def test_real_fixture_targets_as_predictions(kitti_root):
+    from tests.models.helpers import encoded_fixture_batch
+
+    batch = encoded_fixture_batch(kitti_root)
+    out = targets_to_outputs(batch, dim_mean=DIM_MEAN, log_sigma=0.0)
+    terms = compute_losses(out, batch, weights=LossWeights(), dim_mean=DIM_MEAN, complementary=True,
+                           y_source="plane")
+    for name, value in terms.items():
+        if name in ("compensated_depth_loss", "weighted_avg_depth_loss", "corner_loss"):
+            continue  # the planes files do not pass through the objects' bottoms
+        assert abs(float(value)) < 2e-4, (name, float(value))
+    noisy_terms = compute_losses(noisy(out), batch, weights=LossWeights(), dim_mean=DIM_MEAN, complementary=True)
+    assert all(torch.isfinite(v) for v in noisy_terms.values())
