@@ -36,16 +36,19 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 LIST_KEYS = ("frame_id", "plane_source")
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """``[H, W, 3]`` uint8 RGB (a channel-reversed view of OpenCV's BGR: no copy); a missing or unreadable
-    file raises :class:`FileFormatError` naming it."""
+def read_image(path: str | Path, *, contiguous: bool = True) -> np.ndarray:
+    """``[H, W, 3]`` uint8 RGB; a missing or unreadable file raises :class:`FileFormatError` naming it.
+
+    ``contiguous=False`` returns a channel-reversed view of OpenCV's BGR array instead of a copy (the
+    dataset's fast path: :func:`normalize_and_pad` reads any strides; ``torch.from_numpy`` does not).
+    """
     path = Path(path)
     if not path.is_file():
         raise FileFormatError(path, None, "image file not found")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise FileFormatError(path, None, "cannot read the image (not a PNG/JPEG cv2 can decode, or truncated)")
-    return img[:, :, ::-1]
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if contiguous else img[:, :, ::-1]
 
 
 def normalize_and_pad(image: np.ndarray, canvas: tuple[int, int], pad: tuple[int, int]) -> np.ndarray:
@@ -158,7 +161,7 @@ class KittiDataset(Dataset):
 
     def load_raw(self, frame_id: str) -> tuple[np.ndarray, np.ndarray, LabelArrays, np.ndarray, str]:
         """Image (RGB uint8), P2, labels (empty on a test split), plane and its source, unflipped."""
-        image = read_image(self.path(self.image_dir, frame_id, "png"))
+        image = read_image(self.path(self.image_dir, frame_id, "png"), contiguous=False)
         P2 = read_p2(self.path("calib", frame_id))
         labels = self.load_labels(frame_id)
         est = ground_truth_plane(self.horizon_source, plane_path=self.path("planes", frame_id), objects=labels,
