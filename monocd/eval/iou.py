@@ -136,7 +136,11 @@ def bev_intersection_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     rb = 0.5 * np.hypot(b[:, 2], b[:, 3])
     near = np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]) <= (ra + rb) * (1 + 1e-9)
     if near.any():
-        out[near] = convex_intersection_area(bev_corners_np(a[near]), bev_corners_np(b[near]))
+        # corners relative to b's centre: a far-away pair of tiny boxes keeps its full relative precision
+        an, bn = a[near].copy(), b[near].copy()
+        an[:, :2] -= bn[:, :2]
+        bn[:, :2] = 0.0
+        out[near] = convex_intersection_area(bev_corners_np(an), bev_corners_np(bn))
     return out
 
 
@@ -155,7 +159,8 @@ def bev_iou_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def iou3d_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """3D IoU ``[P]`` of ``a [P, 7]`` against ``b [P, 7]`` = (x, y, z, h, w, l, ry), (x, y, z) the bottom centre.
+    """3D IoU ``[P]`` of ``a [P, 7]`` against ``b [P, 7]`` = (x, y, z, h, w, l, ry), (x, y, z) the bottom
+    centre.
 
     Intersection volume = BEV intersection area x vertical overlap of ``[y - h, y]``; union = the sum of the
     two volumes minus the intersection.
