@@ -468,7 +468,7 @@ def _render_background(rng: np.random.Generator, W: int, H: int, calib: Calibrat
     # ground with road
     grass = np.array([rng.uniform(40, 90), rng.uniform(90, 140), rng.uniform(60, 120)])
     ground = np.empty((H, W, 3), dtype=np.uint8)
-    ground[:] = grass.astype(np.uint8)
+    cv2.rectangle(ground, (0, 0), (W, H), grass.tolist(), -1)  # a fast fill
     hw = road.half_width
     s_near = (2.0 + hw * abs(math.sin(road.heading)) + 1.0) / math.cos(road.heading)
     s_far = 3000.0
@@ -476,6 +476,23 @@ def _render_background(rng: np.random.Generator, W: int, H: int, calib: Calibrat
     road_col = (grey, grey, grey * rng.uniform(0.95, 1.05))
     quads = [_ground_quad(road, -hw, hw, s_near, s_far)]
     cols = [road_col]
+    # texture: flat patches lying on the plane (perspective does the rest; cheap to draw and to compress)
+    n_patch = int(rng.integers(120, 200))
+    pt = rng.uniform(-hw - 30.0, hw + 30.0, n_patch)
+    ps = rng.uniform(s_near + 1.0, 110.0, n_patch)
+    ang = rng.uniform(0, math.pi, n_patch)
+    half = np.stack((rng.uniform(0.2, 1.5, n_patch), rng.uniform(0.3, 2.5, n_patch)), axis=-1)  # [P, 2] t, s
+    sq = np.array([(-1, -1), (1, -1), (1, 1), (-1, 1)], dtype=np.float64)  # [4, 2]
+    ct, st_ = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    lt, ls = sq[None, :, 0] * half[:, None, 0], sq[None, :, 1] * half[:, None, 1]  # [P, 4]
+    ptx, ptz = road.to_xz(pt[:, None] + ct * lt - st_ * ls, ps[:, None] + st_ * lt + ct * ls)
+    on_road = (np.abs(pt) < hw)[:, None]
+    f = np.where(on_road, rng.uniform(0.85, 1.12, (n_patch, 1)), rng.uniform(0.7, 1.3, (n_patch, 1)))
+    tint = np.where(on_road, 0.0, rng.normal(0.0, 0.08, (n_patch, 3)))
+    pcol = np.clip(np.where(on_road, np.array(road_col), grass) * (f + tint), 0, 255)  # [P, 3]
+    for j in np.flatnonzero(ptz.min(-1) > 1.5):
+        quads.append((ptx[j], ptz[j]))
+        cols.append(pcol[j].tolist())
     line_col = (225.0, 225.0, 225.0)
     for t in (-hw + 0.1, hw - 0.25):  # solid edge lines, 15 cm wide
         quads.append(_ground_quad(road, t, t + 0.15, s_near, s_far))
@@ -488,18 +505,14 @@ def _render_background(rng: np.random.Generator, W: int, H: int, calib: Calibrat
             cols.append(line_col)
     qx, qz = np.stack([q[0] for q in quads]), np.stack([q[1] for q in quads])  # [Q, 4] each
     quv, _ = _project(calib, _on_plane(plane, qx, qz))  # [Q, 4, 2]
-    for q, col in zip(quv, cols):
-        cv2.fillConvexPoly(ground, _fixed(q), col, lineType=cv2.LINE_8, shift=4)
-    # texture: low-resolution noise, upsampled, multiplicative
-    noise = rng.normal(1.0, 0.09, (max(H // 6, 2), max(W // 6, 2))).astype(np.float32)
-    noise = cv2.resize(noise, (W, H), interpolation=cv2.INTER_LINEAR)
-    ground = cv2.multiply(ground, cv2.merge((noise, noise, noise)), dtype=cv2.CV_8U)
+    for q, col in zip(_fixed(quv), cols):
+        cv2.fillConvexPoly(ground, q, col, lineType=cv2.LINE_8, shift=4)
     # sky / ground split along the horizon line: ground below v = k u + b_h
     ground_mask = np.zeros((H, W), dtype=np.uint8)
     big = 4 * (W + H)
     poly = np.array([[-big, k * -big + b_h], [W + big, k * (W + big) + b_h], [W + big, H + big], [-big, H + big]])
     cv2.fillConvexPoly(ground_mask, _fixed(poly), 1, lineType=cv2.LINE_8, shift=4)
-    image = cv2.repeat(sky, 1, W)  # [H, W, 3]
+    image = cv2.resize(sky, (W, H), interpolation=cv2.INTER_NEAREST)  # [H, W, 3], rows repeated
     cv2.copyTo(ground, ground_mask, image)
     # blobs: bushes, trees and buildings on the horizon, off the road's image region
     n = int(rng.integers(n_blobs[0], n_blobs[1] + 1))

@@ -69,7 +69,8 @@ def test_label_boxes_cover_their_rendered_objects(frames):
                 uv, _ = _projected(f, o)
                 # the label's 3D box projects onto its 2D box (labels are written with 2 decimals)
                 np.testing.assert_allclose(np.r_[uv.min(0), uv.max(0)], o.box2d, atol=0.6)
-                # and the rendered object spans it
+            if o.truncated == 0 and f.visible_fraction[n] == 1.0:
+                # and the rendered object spans it when nothing hides any of it
                 assert abs(xs.min() - x1) <= 1.5 and abs(xs.max() - x2) <= 1.5
                 assert abs(ys.min() - y1) <= 1.5 and abs(ys.max() - y2) <= 1.5
                 checked_tight += 1
@@ -97,9 +98,15 @@ def test_alpha_truncation_occlusion_follow_kitti_definitions(frames):
             # occlusion from an independent silhouette: the convex hull of the projected corners
             sil = np.zeros((H, W), np.uint8)
             cv2.fillConvexPoly(sil, np.round(hull * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
-            hidden = 1 - np.count_nonzero(f.mask == n + 1) / max(np.count_nonzero(sil), 1)
-            lo, hi = {0: (-0.1, 0.12), 1: (0.08, 0.52), 2: (0.48, 0.92)}[o.occluded]
-            assert lo <= hidden <= hi, (o, hidden)
+            n_sil = max(np.count_nonzero(sil), 1)
+            hidden = 1 - np.count_nonzero(f.mask == n + 1) / n_sil
+            # the two rasterisations may differ on boundary pixels: allow half the boundary's share
+            slack = 0.01 + 0.5 * cv2.arcLength(hull, True) / n_sil
+            lo, hi = {0: (-1.0, 0.1), 1: (0.1, 0.5), 2: (0.5, 0.9)}[o.occluded]
+            assert lo - slack <= hidden <= hi + slack, (o, hidden, slack)
+            # exactly, with the generator's own pixel count (checked against ours above within the slack)
+            own = 1 - f.visible_fraction[n]
+            assert abs(own - hidden) <= slack and lo <= own < hi or (o.occluded == 2 and own == hi)
             levels.add(o.occluded)
     assert levels == {0, 1, 2}
 
