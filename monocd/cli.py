@@ -17,6 +17,7 @@ from monocd.errors import MonocdError
 COMMANDS: tuple[str, ...] = (
     "synth",
     "show",
+    "eval",
     "convert_official",
 )
 
