@@ -96,9 +96,11 @@ def fit_line_ransac(
     norm = torch.sqrt(du * du + dv * dv)
     ok = norm > 0
     norm = torch.where(ok, norm, torch.ones_like(norm))
-    # orthogonal distance of every point to every hypothesis line: |dv (u - u0) - du (v - v0)| / norm
-    dist = (dv[..., None] * (u[:, None, :] - pu[..., :1]) - du[..., None] * (v[:, None, :] - pv[..., :1])).abs()
-    dist = dist / norm[..., None]  # [B, S, N]
+    # orthogonal distance of every point to every hypothesis line, |dv (u - u0) - du (v - v0)| / norm, as one
+    # batched product of the line coefficients [B, S, 3] with the homogeneous points [B, 3, N]
+    coef = torch.stack((dv, -du, du * pv[..., 0] - dv * pu[..., 0]), dim=-1) / norm[..., None]
+    points = torch.stack((u, v, torch.ones_like(u)), dim=1)  # [B, 3, N]
+    dist = torch.bmm(coef, points).abs()  # [B, S, N]
     inlier = (dist <= inlier_threshold) & valid[:, None, :]
     score = torch.where(ok, inlier.sum(dim=2), torch.full_like(n_valid[:, None].expand(B, num_hypotheses), -1))
     best = score.argmax(dim=1)  # [B]
