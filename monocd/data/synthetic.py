@@ -19,7 +19,8 @@ Labels follow KITTI's definitions: the 2D box is the projected 3D box clipped to
 the fraction of the projected box (its convex hull) outside the image; occlusion is 0 / 1 / 2 from the
 fraction of the object's in-image pixels hidden by nearer solids (< 10 %, < 50 %, more), measured on an id
 mask drawn together with the image; objects whose 2D box is lower than ``dontcare_min_height`` or that are
-farther than ``dontcare_depth``, or of which less than 10 % is visible, become ``DontCare`` regions.
+farther than ``dontcare_depth``, or of which less than 10 % is visible, become ``DontCare`` regions, and
+objects hidden entirely are left out.
 Images are BGR uint8 (OpenCV) and written as PNG.
 """
 
@@ -107,7 +108,8 @@ class SyntheticFrame:
     plane: np.ndarray  # [4] float64, unit normal, b < 0, d = camera height
     horizon: tuple[float, float]  # (k, b): v = k u + b
     objects: list[KittiObject]  # the label file's lines, DontCare included
-    mask: np.ndarray  # [H, W] uint8: 0 background, i + 1 = rendered solid of objects[i], >= 200 clutter
+    mask: np.ndarray  # [H, W] uint8: 0 background, 1..N placed objects, >= 200 clutter (poles)
+    mask_ids: list[int] = field(default_factory=list)  # per object: its value in ``mask``
     visible_fraction: list[float] = field(default_factory=list)  # per object: visible / in-image pixels
 
 
@@ -336,7 +338,7 @@ def render_frame(
     pole_ok &= pdepth.min(-1) >= 1.0
 
     # -- draw every solid, far to near -------------------------------------------------------------------
-    light = np.array([-0.35, -0.8, -0.45])
+    light = np.array([rng.uniform(-0.6, 0.6), -0.8, rng.uniform(-0.6, 0.3)])  # sun direction, y down
     light /= np.linalg.norm(light)
     solids = [(float(np.hypot(cand["x"][i], cand["z"][i])), classes[cand["cls"][i]], corners[i], uv[i],
                colours[i], n + 1) for n, i in enumerate(accepted)]
@@ -348,6 +350,7 @@ def render_frame(
     # -- labels ----------------------------------------------------------------------------------------------
     objects: list[KittiObject] = []
     vis_frac: list[float] = []
+    mask_ids: list[int] = []
     ry_t = _t(cand["ry"])
     alpha = alpha_from_ry(ry_t, _t(cand["x"]), _t(cand["z"])).numpy()
     for n, i in enumerate(accepted):
@@ -356,14 +359,15 @@ def render_frame(
         x2, y2 = np.clip(uv[i].max(0), 0, [W - 1, H - 1])
         total, visible = _pixel_counts(mask, faces_of[mid], mid)
         frac = visible / total if total else 0.0
-        vis_frac.append(frac)
         hidden = 1.0 - frac
         occluded = 0 if hidden < 0.1 else 1 if hidden < 0.5 else 2
         name = classes[cand["cls"][i]]
         h, w, l = cand["dims"][i]
         if visible == 0:
-            name = "DontCare"  # entirely hidden: still listed so that object ids match the mask
-        elif y2 - y1 < min_h or cand["z"][i] > dontcare_depth or frac < 0.1:
+            continue  # entirely hidden behind nearer solids: not in the labels
+        vis_frac.append(frac)
+        mask_ids.append(mid)
+        if y2 - y1 < min_h or cand["z"][i] > dontcare_depth or frac < 0.1:
             name = "DontCare"
         if name == "DontCare":
             objects.append(KittiObject("DontCare", -1.0, -1, -10.0, (x1, y1, x2, y2), (-1.0, -1.0, -1.0),
@@ -373,7 +377,7 @@ def render_frame(
                                        (float(x1), float(y1), float(x2), float(y2)), (float(h), float(w), float(l)),
                                        tuple(float(v) for v in loc[i]), float(cand["ry"][i])))
     return SyntheticFrame(image=image, p2=p2, plane=plane, horizon=(k, b_h), objects=objects, mask=mask,
-                          visible_fraction=vis_frac)
+                          mask_ids=mask_ids, visible_fraction=vis_frac)
 
 
 def _pixel_counts(mask: np.ndarray, faces: list[np.ndarray], mid: int) -> tuple[int, int]:

@@ -60,8 +60,11 @@ def test_label_boxes_cover_their_rendered_objects(frames):
     """The object's pixels in the id mask lie inside its 2D box; unoccluded, untruncated objects fill it."""
     checked_tight = 0
     for f in frames:
+        # every object that shows at all is labelled (as itself or as a DontCare region)
+        shown = {int(v) for v in np.unique(f.mask) if 0 < v < 200}
+        assert len(f.mask_ids) == len(f.objects) and shown == set(f.mask_ids)
         for n, o in _labelled(f):
-            ys, xs = np.nonzero(f.mask == n + 1)
+            ys, xs = np.nonzero(f.mask == f.mask_ids[n])
             assert len(xs) > 0, o
             x1, y1, x2, y2 = o.box2d
             assert xs.min() >= x1 - 1 and xs.max() <= x2 + 1 and ys.min() >= y1 - 1 and ys.max() <= y2 + 1
@@ -99,7 +102,7 @@ def test_alpha_truncation_occlusion_follow_kitti_definitions(frames):
             sil = np.zeros((H, W), np.uint8)
             cv2.fillConvexPoly(sil, np.round(hull * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
             n_sil = max(np.count_nonzero(sil), 1)
-            hidden = 1 - np.count_nonzero(f.mask == n + 1) / n_sil
+            hidden = 1 - np.count_nonzero(f.mask == f.mask_ids[n]) / n_sil
             # the two rasterisations may differ on boundary pixels: allow half the boundary's share
             slack = 0.01 + 0.5 * cv2.arcLength(hull, True) / n_sil
             lo, hi = {0: (-1.0, 0.1), 1: (0.1, 0.5), 2: (0.5, 0.9)}[o.occluded]
