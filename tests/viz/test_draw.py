@@ -104,3 +104,16 @@ def test_show_names_the_missing_file(tmp_path: Path, kitti_root: Path, capsys):
     assert main(["show", str(kitti_root), "--id", "000009", "--out", str(tmp_path / "x.png")]) == 2
     assert "000009.png" in capsys.readouterr().err
     assert main(["show", str(tmp_path), "--id", "0", "--out", str(tmp_path / "x.png")]) == 2
+
+
+def test_show_without_labels_or_planes(kitti_root: Path, tmp_path: Path):
+    """A `testing/`-style frame (image and calib only) is drawn without boxes or horizon."""
+    test = tmp_path / "testing"
+    for sub, ext in (("image_2", "png"), ("calib", "txt")):
+        (test / sub).mkdir(parents=True)
+        (test / sub / f"000001.{ext}").write_bytes((kitti_root / "training" / sub / f"000001.{ext}").read_bytes())
+    out = tmp_path / "t.png"
+    assert show_frame(tmp_path, "1", out, split="testing") == (1242 + 4 + MIN_BEV_SIZE, MIN_BEV_SIZE)
+    png = cv2.imread(str(out))
+    col = png[150:200, 300].astype(int)
+    assert not ((col[:, 0] < 90) & (col[:, 1] > 200) & (col[:, 2] > 200)).any()  # no horizon line
