@@ -228,6 +228,8 @@ def decode(
     y_source: str = "horizon",
     plane: Tensor | None = None,
     comp_form: str = "eq14",
+    indices: Tensor | None = None,
+    index_cls: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """Detections of a batch, padded to ``K = max_detections`` (``docs/interfaces.md``, "Decoded detections").
 
@@ -240,6 +242,9 @@ def decode(
             of the combination (the release always uses all 7).
         y_source, plane: where the ground plane comes from (``horizon`` | ``fixed`` | ``plane``).
         comp_form: ``eq14`` | ``z_glo`` | ``eq15`` (see :func:`compensated_depths`).
+        indices, index_cls: ``[B, K]`` flat output pixels (``y * Wo + x``) and their classes: decode at
+            these positions instead of the heatmap peaks (no max-pool, no top-K; the threshold still sets
+            ``valid``).
     Returns:
         dict of ``[B, K, ...]`` tensors (see the module docstring) plus per image ``horizon_line [B, 2]``
         and ``ground_plane [B, 4]`` (NaN when no plane is available: baseline with ``y_source='horizon'``).
@@ -257,12 +262,19 @@ def decode(
 
     # -- peaks ---------------------------------------------------------------------------------------------
     heat = sigmoid_clamped(heat_logits.float())
-    pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
-    heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
-    K = min(max_detections, C * Ho * Wo)
-    score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # [B, K]
-    cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
-    pix = flat - cls * (Ho * Wo)
+    if indices is None:
+        pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
+        heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
+        K = min(max_detections, C * Ho * Wo)
+        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # [B, K]
+        cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
+        pix = flat - cls * (Ho * Wo)
+    else:  # read out at given pixels (e.g. the ground-truth centres, for the per-branch analysis)
+        pix = indices.to(device=heat.device, dtype=torch.long).clamp(0, Ho * Wo - 1)  # [B, K]
+        cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
+        cls = cls.clamp(0, C - 1)
+        K = pix.shape[1]
+        score_heat = heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix)  # [B, K]
     ys = torch.div(pix, Wo, rounding_mode="floor")
     xs = pix - ys * Wo
     peak = torch.stack((xs, ys), dim=-1).to(dtype)  # [B, K, 2] out px

@@ -203,3 +203,15 @@ def test_decode_keeps_the_outputs_device_and_needs_no_grad(scene):
     with torch.no_grad():
         dec = run(scene, out)
     assert all(v.device == out["heatmap"].device for v in dec.values())
+
+
+def test_decode_at_given_indices(scene):
+    # the analysis decodes at the ground-truth centres; the padded slots are decoded too (caller masks them)
+    out = targets_to_outputs(scene, dim_mean=MEAN)
+    idx = scene["center"][..., 1] * 320 + scene["center"][..., 0]  # [B, M]
+    dec = run(scene, out, indices=idx, index_cls=scene["cls"], y_source="plane", plane=scene["ground_plane"])
+    m = scene["mask"][0]
+    assert torch.equal(dec["valid"], scene["mask"]) and dec["depths"].shape == (1, 8, 7)  # threshold still applies
+    torch.testing.assert_close(dec["location"][0][m], scene["location"][0][m], atol=2e-3, rtol=0)
+    torch.testing.assert_close(dec["peak"][0][m], scene["center"][0][m].float())
+    torch.testing.assert_close(dec["depths"][0][m], scene["depth"][0][m, None].expand(-1, 7), rtol=1e-4, atol=1e-4)
