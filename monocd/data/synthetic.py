@@ -292,7 +292,7 @@ def render_frame(
     mask = np.zeros((H, W), dtype=np.uint8)
 
     # -- objects: candidates, then greedy acceptance (in view, not too truncated, no BEV overlap) --------
-    n_target = int(rng.integers(min_objects, max_objects + 1)) if max_objects > 0 else 0
+    n_target = int(rng.integers(min(min_objects, max_objects), max_objects + 1)) if max_objects > 0 else 0
     n_cand = max(6 * n_target, 1)
     cand = _sample_objects(rng, n_cand, road, classes, probs, depth_range)
     colours = [_colour(rng, classes[c]) for c in cand["cls"]]
