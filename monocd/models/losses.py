@@ -97,6 +97,40 @@ def _masked_sum(values: Tensor, mask: Tensor) -> Tensor:
     return torch.where(mask, values, torch.zeros_like(values)).sum()
 
 
+def training_y_glo(
+    outputs: dict[str, Tensor],
+    batch: dict[str, Tensor],
+    *,
+    camera_height: float = 1.65,
+    down_ratio: int = 4,
+    y_range: tuple[float, float] = (-2.14, 4.09),
+    y_source: str = "horizon",
+    horizon_fit: str = "ls",
+) -> Tensor:
+    """The training-time ground height ``y_glo [B, M]`` (no gradient; DESIGN §3).
+
+    Evaluated once at each object's ground-truth bottom-centre keypoint ``center + keypoints[8]`` (img px),
+    on the plane of its own image: fitted to the current predicted horizon heatmap (``y_source='horizon'``),
+    the flat road (``fixed``) or ``batch['ground_plane']`` (``plane``). Clamped to ``y_range``.
+    """
+    device = outputs["heatmap"].device
+    P2 = batch["P2"].to(device=device, dtype=torch.float32)
+    pad = batch["pad"].to(device=device, dtype=torch.float32)
+    with torch.no_grad():
+        _, plane = ground_planes(
+            outputs, Calibration(P2), pad=pad, image_size=batch["image_size"].to(device), down_ratio=down_ratio,
+            camera_height=camera_height, y_source=y_source, plane=batch.get("ground_plane"),
+            horizon_fit=horizon_fit)
+        if plane is None:
+            raise ValueError("complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')")
+        center = batch["center"].to(device=device, dtype=torch.float32)
+        kp8 = batch["keypoints"].to(device=device, dtype=torch.float32)[..., 8, :]
+        bottom = (center + kp8) * down_ratio - pad[:, None, :]  # [B, M, 2] GT bottom centre, img px
+        y = y_glo(plane[:, None, :], Calibration(P2[:, None]), bottom[..., 0], bottom[..., 1])
+        y = torch.nan_to_num(y, nan=y_range[1], posinf=y_range[1], neginf=y_range[0])
+    return y.clamp(*y_range)
+
+
 def compute_losses(
     outputs: dict[str, Tensor],
     batch: dict[str, Tensor],
@@ -143,7 +177,6 @@ def compute_losses(
     index = center[..., 1] * Wo + center[..., 0]  # [B, M]
     P2 = batch["P2"].to(device=device, dtype=torch.float32)
     pad = batch["pad"].to(device=device, dtype=torch.float32)  # [B, 2]
-    calib = Calibration(P2)
     calib_m = Calibration(P2[:, None])  # [B, 1]
     pad_m = pad[:, None, :]  # [B, 1, 2]
     lo_u, hi_u = uncertainty_range
@@ -211,17 +244,8 @@ def compute_losses(
     kp_v = (center_f[..., None, 1] + kp_pred[..., 1]) * down_ratio - pad_m[..., 1:2]  # [B, M, 10] img px
     y_ground = None
     if complementary:
-        _, plane = ground_planes(
-            outputs, calib, pad=pad, image_size=batch["image_size"].to(device), down_ratio=down_ratio,
-            camera_height=camera_height, y_source=y_source,
-            plane=batch.get("ground_plane"), horizon_fit=horizon_fit)
-        if plane is None:
-            raise ValueError("complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')")
-        with torch.no_grad():
-            bottom = (center_f + kp_gt[..., 8, :]) * down_ratio - pad_m  # [B, M, 2] GT bottom centre, img px
-            y_ground = y_glo(plane[:, None, :], calib_m, bottom[..., 0], bottom[..., 1])
-            y_ground = torch.nan_to_num(y_ground, nan=y_range[1], posinf=y_range[1], neginf=y_range[0])
-            y_ground = y_ground.clamp(*y_range)
+        y_ground = training_y_glo(outputs, batch, camera_height=camera_height, down_ratio=down_ratio,
+                                  y_range=y_range, y_source=y_source, horizon_fit=horizon_fit)
     z_branch = branch_depths(kp_v, height, calib_m, y_ground=y_ground, comp_form=comp_form,
                              depth_range=depth_range)  # [B, M, 3 or 6]
     depth_valid = gt("depth_valid", torch.bool)  # [B, M, 3]
@@ -267,6 +291,11 @@ def compute_losses(
 
     ordered = {name: losses[name] for name in LOSS_NAMES if name in losses}
     if zero_if_empty:
-        has_obj = mask.any().to(torch.float32)
+        # under DDP the guard looks at the whole global batch: a rank whose images are empty still
+        # contributes its heatmap / horizon terms when other ranks have objects (as one process would)
+        total_obj = mask.sum().to(torch.float32)
+        if num_positive_reducer is not None:
+            total_obj = num_positive_reducer(total_obj)
+        has_obj = (total_obj > 0).to(torch.float32)
         ordered = {name: value * has_obj for name, value in ordered.items()}
     return ordered

@@ -245,3 +245,26 @@ def test_real_fixture_targets_as_predictions(kitti_root):
         assert abs(float(value)) < 2e-4, (name, float(value))
     noisy_terms = compute_losses(noisy(out), batch, weights=LossWeights(), dim_mean=DIM_MEAN, complementary=True)
     assert all(torch.isfinite(v) for v in noisy_terms.values())
+
+
+def test_training_y_glo_is_taken_once_at_the_gt_bottom_keypoint():
+    from monocd.models.losses import training_y_glo
+
+    # objects stand on the plane: at the GT bottom pixel the plane height is the label's bottom y exactly
+    # (the release's doubled centre offset would land far below the horizon and give another height)
+    batch = make_scene([SCENE_BOXES, SCENE_BOXES_2])
+    out = targets_to_outputs(batch, dim_mean=MEAN)
+    y = training_y_glo(out, batch, y_source="plane")
+    m = batch["mask"]
+    torch.testing.assert_close(y[m], batch["location"][..., 1][m], atol=1e-4, rtol=0)
+    # from the predicted horizon heatmap of the same image: the GT heatmap gives nearly the same heights
+    y_h = training_y_glo(out, batch, y_source="horizon")
+    assert (y_h[m] - batch["location"][..., 1][m]).abs().max() < 0.02
+    # and another predicted horizon moves them (the plane comes from the prediction, not from the batch)
+    shifted = dict(out)
+    shifted["horizon"] = torch.roll(out["horizon"], shifts=4, dims=2)
+    assert (training_y_glo(shifted, batch, y_source="horizon")[m] - y_h[m]).abs().min() > 0.05
+    # predicted keypoints do not enter y_glo
+    moved = dict(out)
+    moved["keypoints"] = out["keypoints"] + 3.0
+    torch.testing.assert_close(training_y_glo(moved, batch, y_source="horizon"), y_h)
