@@ -331,7 +331,11 @@ def render_frame(
     pdims = np.stack((rng.uniform(3.0, 7.0, n_p), 2 * pr, 2 * pr), axis=-1)
     pry = rng.uniform(-math.pi, math.pi, n_p)
     pfoot = _inflated_bev(px, pz, pdims[:, 1], pdims[:, 2], pry, 0.25)
-    pole_ok = np.array([_bev_separated(pfoot[j], feet).all() for j in range(n_p)], dtype=bool).reshape(n_p)
+    pole_ok = np.zeros(n_p, dtype=bool)
+    for j in range(n_p):  # poles stand clear of the objects and of each other
+        if _bev_separated(pfoot[j], feet).all():
+            pole_ok[j] = True
+            feet = np.concatenate((feet, pfoot[j][None]), axis=0)
     ploc = _on_plane(plane, px, pz)
     pcorners = box_corners(_t(ploc), _t(pdims), _t(pry)).numpy()
     puv, pdepth = _project(calib, pcorners)
@@ -344,7 +348,8 @@ def render_frame(
                colours[i], n + 1) for n, i in enumerate(accepted)]
     solids += [(float(np.hypot(px[j], pz[j])), "Pole", pcorners[j], puv[j], _colour(rng, "Pole"),
                 _SKY_ID0 + j % 50) for j in range(n_p) if pole_ok[j]]
-    solids.sort(key=lambda s: -s[0])
+    order = _depth_order(feet, np.array([s[0] for s in solids]), [s[3] for s in solids])
+    solids = [solids[i] for i in order]
     faces_of = _draw_solids(image, mask, calib, solids, light)
 
     # -- labels ----------------------------------------------------------------------------------------------
@@ -378,6 +383,47 @@ def render_frame(
                                        tuple(float(v) for v in loc[i]), float(cand["ry"][i])))
     return SyntheticFrame(image=image, p2=p2, plane=plane, horizon=(k, b_h), objects=objects, mask=mask,
                           mask_ids=mask_ids, visible_fraction=vis_frac)
+
+
+def _depth_order(feet: np.ndarray, dist: np.ndarray, uv: list[np.ndarray]) -> list[int]:
+    """Painter's order (far to near) of solids with disjoint convex BEV footprints ``feet [S, 4, 2]``.
+
+    For two solids whose images overlap, a line separating their footprints tells which is in front: every
+    camera ray (the camera is at the BEV origin) meets the one on the camera's side of the line first. The
+    pairwise relations are sorted topologically, ties broken by distance (far first).
+    """
+    n = len(dist)
+    if n < 2:
+        return list(range(n))
+    lo = np.stack([p.min(0) for p in uv])  # [S, 2] image extents
+    hi = np.stack([p.max(0) for p in uv])
+    behind: list[set[int]] = [set() for _ in range(n)]  # behind[i]: solids that must be drawn before i
+    for i in range(n):
+        for j in range(i + 1, n):
+            if (lo[i] > hi[j]).any() or (lo[j] > hi[i]).any():
+                continue
+            p, q = feet[i], feet[j]
+            edges = np.concatenate((np.roll(p, -1, 0) - p, np.roll(q, -1, 0) - q))  # [8, 2]
+            axes = np.stack((-edges[:, 1], edges[:, 0]), axis=-1)
+            pp, qq = p @ axes.T, q @ axes.T  # [4, 8]
+            gap_pq, gap_qp = qq.min(0) - pp.max(0), pp.min(0) - qq.max(0)  # [8]
+            a = int(np.argmax(np.maximum(gap_pq, gap_qp)))
+            if max(gap_pq[a], gap_qp[a]) <= 0:
+                near_i = dist[i] < dist[j]  # not separated (cannot happen for accepted solids)
+            elif gap_pq[a] > 0:  # p below q along axis a; the camera (0) is on p's side if below the line
+                near_i = 0.0 < (pp.max(0)[a] + qq.min(0)[a]) / 2
+            else:
+                near_i = 0.0 > (qq.max(0)[a] + pp.min(0)[a]) / 2
+            (behind[i] if near_i else behind[j]).add(j if near_i else i)
+    order, done = [], np.zeros(n, dtype=bool)
+    for _ in range(n):
+        ready = [k for k in range(n) if not done[k] and all(done[m] for m in behind[k])]
+        if not ready:  # a cycle (not expected): fall back to distance for the rest
+            ready = [k for k in range(n) if not done[k]]
+        k = max(ready, key=lambda m: dist[m])
+        order.append(k)
+        done[k] = True
+    return order
 
 
 def _pixel_counts(mask: np.ndarray, faces: list[np.ndarray], mid: int) -> tuple[int, int]:

@@ -221,3 +221,18 @@ def test_synth_command_writes_the_dataset(tmp_path: Path, capsys):
     assert (tmp_path / "training" / "planes" / "000001.txt").is_file()
     assert '"frames": 2' in capsys.readouterr().out
     assert main(["synth", "--out", str(tmp_path), "--frames", "2", "--size", "256by80"]) == 2
+
+
+def test_painter_order_uses_the_separating_line_not_the_centre_distance():
+    """A long wall along z at x = 2 hides a box at (4, 12) whose centre is nearer than the wall's."""
+    from monocd.data.synthetic import _depth_order
+
+    wall = bev_corners(_t(2.0), _t(15.0), _t(1.0), _t(20.0), _t(-math.pi / 2)).numpy()  # x 1.5..2.5, z 5..25
+    box = bev_corners(_t(4.0), _t(12.0), _t(0.6), _t(0.6), _t(0.0)).numpy()
+    assert wall[:, 0].max() == pytest.approx(2.5) and wall[:, 1].min() == pytest.approx(5.0)
+    uv = [np.array([[0.0, 0.0], [10.0, 10.0]])] * 2  # overlapping in the image
+    dist = np.array([math.hypot(2, 15), math.hypot(4, 12)])
+    assert _depth_order(np.stack([wall, box]), dist, uv) == [1, 0]  # box first, the wall drawn over it
+    assert _depth_order(np.stack([box, wall]), dist[::-1], uv) == [0, 1]
+    far = bev_corners(_t(0.0), _t(40.0), _t(1.6), _t(4.0), _t(0.0)).numpy()
+    assert _depth_order(np.stack([far, box]), np.array([40.0, 12.6]), uv) == [0, 1]
