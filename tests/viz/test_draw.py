@@ -117,3 +117,16 @@ def test_show_without_labels_or_planes(kitti_root: Path, tmp_path: Path):
     png = cv2.imread(str(out))
     col = png[150:200, 300].astype(int)
     assert not ((col[:, 0] < 90) & (col[:, 1] > 200) & (col[:, 2] > 200)).any()  # no horizon line
+
+
+def test_heatmap_overlay_is_aligned_with_the_image():
+    from monocd.viz import heatmap_to_image, overlay_heatmap
+
+    heat = np.zeros((96, 320), np.float32)
+    heat[50, 100] = 1.0  # output pixel (100, 50) = padded (400, 200) = image (381, 196) with pad (19, 4)
+    up = heatmap_to_image(heat, (1242, 375), pad=(19, 4))
+    assert up.shape == (375, 1242)
+    assert np.unravel_index(np.argmax(up), up.shape) == (196, 381) and up.max() == 1.0
+    img = np.full((375, 1242, 3), 100, np.uint8)
+    out = overlay_heatmap(img, heat, pad=(19, 4))
+    assert (out[0, 0] == 100).all() and not (out[196, 381] == 100).all()
