@@ -10,12 +10,14 @@ bytes for the same seed whatever the number of workers. A frame has
   so that the markings converge to a vanishing point on that horizon;
 - Cars, Pedestrians and Cyclists with KITTI's size statistics at depths 3-70 m, each standing with its
   bottom-face centre on the plane (:func:`plane_y`), none overlapping another in the bird's-eye view;
-- clutter: poles (3D, they occlude) and textured blobs near the horizon (background);
-- every solid drawn as its camera-facing box faces, far to near (painter's order), flat shaded with a
-  light direction; front and back differ (car headlights and windshield at the front, red tail lights and
+- texture and clutter: flat patches lying on the ground (they shrink towards the horizon), poles (3D, they
+  occlude), bushes, trees and buildings near the horizon (background);
+- every solid drawn as its camera-facing box faces, far to near (painter's order from lines separating the
+  solids' bird's-eye-view footprints), flat shaded with a random sun direction; front and back differ (car headlights and windshield at the front, red tail lights and
   rear window at the back; faces and hair for people), so the heading is visible.
 
-Labels follow KITTI's definitions: the 2D box is the projected 3D box clipped to the image; truncation is
+Labels follow KITTI's definitions: the 2D box is the projected 3D box clipped to the image (the whole
+object's extent, occluded parts included); truncation is
 the fraction of the projected box (its convex hull) outside the image; occlusion is 0 / 1 / 2 from the
 fraction of the object's in-image pixels hidden by nearer solids (< 10 %, < 50 %, more), measured on an id
 mask drawn together with the image; objects whose 2D box is lower than ``dontcare_min_height`` or that are
@@ -40,7 +42,7 @@ import torch
 
 from monocd.data.kitti import KittiObject, write_calib, write_label, write_plane, write_split
 from monocd.errors import MonocdError
-from monocd.geometry import Calibration, alpha_from_ry, box_corners, plane_to_horizon, plane_y
+from monocd.geometry import Calibration, alpha_from_ry, bev_corners, box_corners, plane_to_horizon, plane_y
 
 #: KITTI's image size; the intrinsics below are for it and are scaled to other sizes.
 KITTI_IMAGE_SIZE: tuple[int, int] = (1242, 375)
@@ -195,8 +197,6 @@ def _bev_separated(poly: np.ndarray, others: np.ndarray) -> np.ndarray:
 
 def _inflated_bev(x, z, w, l, ry, margin: float) -> np.ndarray:
     """BEV footprints ``[N, 4, 2]`` in (x, z), grown by ``margin`` on every side."""
-    from monocd.geometry import bev_corners
-
     return bev_corners(_t(x), _t(z), _t(w + 2 * margin), _t(l + 2 * margin), _t(ry)).numpy()
 
 
