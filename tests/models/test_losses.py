@@ -268,3 +268,26 @@ def test_training_y_glo_is_taken_once_at_the_gt_bottom_keypoint():
     moved = dict(out)
     moved["keypoints"] = out["keypoints"] + 3.0
     torch.testing.assert_close(training_y_glo(moved, batch, y_source="horizon"), y_h)
+
+
+def test_split_batch_with_averaged_counts_equals_the_whole_batch():
+    # what DDP sees: each rank normalises its half by the all-reduced mean count, gradients are averaged,
+    # so the mean of the ranks' losses must equal the loss of the whole batch on one process
+    batch = make_scene([SCENE_BOXES, SCENE_BOXES_2[:1], SCENE_BOXES_2, SCENE_BOXES[:3]])
+    out = noisy(targets_to_outputs(batch, dim_mean=MEAN), scale=0.2)
+    halves = [{k: v[i:i + 2] for k, v in batch.items()} for i in (0, 2)]
+    outs = [{k: v[i:i + 2] for k, v in out.items()} for i in (0, 2)]
+    counts = []
+    for h, o in zip(halves, outs):
+        rec = []
+        losses(o, h, num_positive_reducer=lambda c, rec=rec: rec.append(c) or c)
+        counts.append(rec)
+    means = [(a + b) / 2 for a, b in zip(*counts)]
+    per_rank = []
+    for h, o in zip(halves, outs):
+        it = iter(means)
+        per_rank.append(losses(o, h, num_positive_reducer=lambda c, it=it: next(it)))
+    whole = losses(out, batch)
+    for name in LOSS_NAMES:
+        torch.testing.assert_close((per_rank[0][name] + per_rank[1][name]) / 2, whole[name], rtol=1e-5, atol=1e-6,
+                                   msg=name)
