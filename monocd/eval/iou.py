@@ -30,7 +30,8 @@ import numpy as np
 
 __all__ = [
     "bev_corners_np", "polygon_area", "convex_intersection_area", "bev_intersection_pairs",
-    "bev_iou_pairs", "bev_iou", "iou3d_pairs", "iou3d", "iou2d_pairs", "iou2d", "box2d_overlap_pairs",
+    "bev_iou_pairs", "bev_iou", "iou3d_pairs", "bev_and_3d_iou_pairs", "iou3d", "iou2d_pairs", "iou2d",
+    "box2d_overlap_pairs",
 ]
 
 
@@ -179,6 +180,21 @@ def iou3d_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     vol_a = np.abs(a[:, 3] * a[:, 4] * a[:, 5])
     vol_b = np.abs(b[:, 3] * b[:, 4] * b[:, 5])
     return _ratio(inter, vol_a + vol_b - inter)
+
+
+def bev_and_3d_iou_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(BEV IoU [P], 3D IoU [P])`` of 3D boxes ``a [P, 7]`` and ``b [P, 7]``, sharing one BEV intersection
+    (what the evaluator needs; equal to :func:`bev_iou_pairs` and :func:`iou3d_pairs`)."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 7)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 7)
+    inter = bev_intersection_pairs(a[:, [0, 2, 4, 5, 6]], b[:, [0, 2, 4, 5, 6]])
+    bev = _ratio(inter, np.abs(a[:, 4] * a[:, 5]) + np.abs(b[:, 4] * b[:, 5]) - inter)
+    overlap_y = np.minimum(a[:, 1], b[:, 1]) - np.maximum(a[:, 1] - a[:, 3], b[:, 1] - b[:, 3])
+    overlap_y = np.maximum(overlap_y, 0.0)
+    inter3 = inter * overlap_y
+    vol_a = np.abs(a[:, 3] * a[:, 4] * a[:, 5])
+    vol_b = np.abs(b[:, 3] * b[:, 4] * b[:, 5])
+    return bev, _ratio(inter3, vol_a + vol_b - inter3)
 
 
 def box2d_overlap_pairs(a: np.ndarray, b: np.ndarray, criterion: str = "union") -> np.ndarray:

@@ -63,7 +63,7 @@ import numpy as np
 
 from monocd.data.kitti import LabelArrays, objects_to_arrays, read_label
 from monocd.errors import MonocdError
-from monocd.eval.iou import bev_iou_pairs, box2d_overlap_pairs, iou3d_pairs
+from monocd.eval.iou import bev_and_3d_iou_pairs, box2d_overlap_pairs
 
 CLASSES: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
 #: The neighbouring class of each evaluated class: its objects are ignored, not counted as misses.
@@ -161,10 +161,6 @@ class _Flat:
     def __len__(self) -> int:
         return len(self.frame)
 
-    def bev(self, idx: np.ndarray) -> np.ndarray:  # [n, 5] x z w l ry
-        return np.stack((self.location[idx, 0], self.location[idx, 2], self.dims[idx, 1], self.dims[idx, 2],
-                         self.ry[idx]), axis=1)
-
     def box3d(self, idx: np.ndarray) -> np.ndarray:  # [n, 7] x y z h w l ry
         return np.concatenate((self.location[idx], self.dims[idx], self.ry[idx, None]), axis=1)
 
@@ -172,16 +168,24 @@ class _Flat:
 def _flatten(frames: Sequence[LabelArrays | None]) -> _Flat:
     arrays = [a for a in frames if a is not None and len(a)]
     counts = [0 if a is None else len(a) for a in frames]
+    total = sum(counts)
 
     def cat(name: str, shape: tuple[int, ...]) -> np.ndarray:
         if not arrays:
             return np.zeros((0, *shape))
-        return np.concatenate([np.asarray(getattr(a, name), dtype=np.float64).reshape(len(a), *shape)
-                               for a in arrays])
+        parts = [getattr(a, name) for a in arrays]
+        try:
+            out = np.concatenate(parts, axis=0)
+        except ValueError:  # ragged or oddly shaped fields: let the size check below explain
+            out = np.concatenate([np.ravel(p) for p in parts])
+        out = out.astype(np.float64, copy=False)
+        if out.size != total * int(np.prod(shape)):
+            raise MonocdError(f"LabelArrays field {name!r} does not hold {shape or 1} values per object")
+        return out.reshape(total, *shape)
 
     scores = []
     for a in arrays:
-        s = np.asarray(a.score, dtype=np.float64).reshape(-1)
+        s = np.ravel(a.score)
         scores.append(s if len(s) == len(a) else np.ones(len(a)))
     types = [t.lower() for a in arrays for t in a.types]
     return _Flat(
@@ -242,17 +246,24 @@ def _recall_thresholds(tp_scores: np.ndarray, n_gt: int) -> np.ndarray:
     return v[j[j < len(v)]]
 
 
-def _steps(e_gt: np.ndarray, e_det: np.ndarray, gt_frame: np.ndarray) -> list[tuple[np.ndarray, int, int]]:
+def _steps(e_gt: np.ndarray, e_det: np.ndarray,
+           gt_frame: np.ndarray) -> tuple[np.ndarray, list[tuple[np.ndarray, int, int]]]:
     """Order edges into steps that reproduce the devkit's sequential, file-order matching.
 
-    A ground-truth object competes with another only through a shared candidate detection. Objects with
-    no shared candidate are all processed in the first step; the others step through their rank among
-    the competing objects of their frame (file order), so competing objects meet in devkit order and no
-    step holds two objects that share a detection. Returns ``(edge order, lo, hi)`` slices.
+    A ground-truth object competes with another only through a shared candidate detection. The common
+    case, an object with a single candidate that no other object shares, is *simple*: it is matched
+    at a threshold exactly when the candidate's score reaches it, whatever the order (returned as an edge
+    mask). The other objects with no shared candidate are all processed in the first step; the rest step
+    through their rank among the competing objects of their frame (file order), so competing objects meet
+    in devkit order and no step holds two objects that share a detection. Returns ``(simple [E], steps)``
+    with steps as ``(edge order, lo, hi)`` slices over the non-simple edges.
     """
     if len(e_gt) == 0:
-        return []
+        return np.zeros(0, dtype=bool), []
     deg = np.bincount(e_det)
+    simple = (np.bincount(e_gt, minlength=len(gt_frame))[e_gt] == 1) & (deg[e_det] == 1)
+    if simple.all():
+        return simple, []
     conflict = np.zeros(len(gt_frame), dtype=bool)
     conflict[e_gt[deg[e_det] > 1]] = True
     ids = np.flatnonzero(conflict)
@@ -262,11 +273,12 @@ def _steps(e_gt: np.ndarray, e_det: np.ndarray, gt_frame: np.ndarray) -> list[tu
         first = np.r_[True, f[1:] != f[:-1]]
         start = np.maximum.accumulate(np.where(first, np.arange(len(ids)), 0))
         rank_gt[ids] = np.arange(len(ids)) - start
-    step = rank_gt[e_gt]
-    order = np.argsort(step, kind="stable")
-    bounds = np.searchsorted(step[order], np.arange(step.max() + 2))
-    return [(order, int(bounds[s]), int(bounds[s + 1])) for s in range(len(bounds) - 1)
-            if bounds[s + 1] > bounds[s]]
+    rest = np.flatnonzero(~simple)
+    step = rank_gt[e_gt[rest]]
+    order = rest[np.argsort(step, kind="stable")]
+    bounds = np.searchsorted(np.sort(step, kind="stable"), np.arange(step.max() + 2))
+    return simple, [(order, int(bounds[s]), int(bounds[s + 1])) for s in range(len(bounds) - 1)
+                    if bounds[s + 1] > bounds[s]]
 
 
 def _segments(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -291,10 +303,11 @@ class _Edges:
     n_det: int
 
 
-def _tp_scores(edges: _Edges, steps, gt_valid: np.ndarray) -> np.ndarray:
+def _tp_scores(edges: _Edges, simple: np.ndarray, steps, gt_valid: np.ndarray) -> np.ndarray:
     """First devkit pass: greedy highest-score matching without threshold; scores of the true positives."""
     assigned = np.zeros(edges.n_det, dtype=bool)
-    out = []
+    fast = simple & gt_valid[edges.gt] & edges.det_valid & (edges.score > _NO_DETECTION)
+    out = [edges.score[fast]]
     for order, lo, hi in steps:
         e = order[lo:hi]
         g, d = edges.gt[e], edges.det[e]
@@ -311,17 +324,33 @@ def _tp_scores(edges: _Edges, steps, gt_valid: np.ndarray) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros(0)
 
 
-def _curve_counts(edges: _Edges, steps, gt_valid: np.ndarray, thresholds: np.ndarray,
+def _above(score: np.ndarray, weights: list[np.ndarray], thresholds: np.ndarray) -> list[np.ndarray]:
+    """For every threshold, the sum of each weight over the entries with ``score >= threshold``."""
+    order = np.argsort(score, kind="stable")
+    first = np.searchsorted(score[order], thresholds, side="left")  # [T]
+    out = []
+    for w in weights:
+        suffix = np.r_[np.cumsum(w[order][::-1])[::-1], 0.0]  # suffix[i] = sum of sorted w[i:]
+        out.append(suffix[first])
+    return out
+
+
+def _curve_counts(edges: _Edges, simple: np.ndarray, steps, gt_valid: np.ndarray, thresholds: np.ndarray,
                   with_aos: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Second devkit pass for all thresholds at once: per threshold the true positives, the valid
     counted detections that were assigned, the valid ground truth that was matched, and the summed
     orientation similarity of the true positives."""
     t = len(thresholds)
+    # simple objects: matched to their only candidate exactly when its score reaches the threshold
+    gv = gt_valid[edges.gt[simple]]
+    is_tp = gv & edges.det_valid[simple]
+    w = np.zeros(len(gv))
+    if with_aos:
+        w = np.where(is_tp, (1.0 + np.cos(edges.delta_alpha[simple])) / 2.0, 0.0)
+    counted = edges.det_counted[simple].astype(float)
+    tp, used, matched, sim = _above(edges.score[simple], [is_tp.astype(float), counted, gv.astype(float), w],
+                                    thresholds)
     assigned = np.zeros((t, edges.n_det), dtype=bool)
-    tp = np.zeros(t)
-    used = np.zeros(t)
-    matched = np.zeros(t)
-    sim = np.zeros(t)
     for order, lo, hi in steps:
         e = order[lo:hi]
         g, d = edges.gt[e], edges.det[e]
@@ -436,13 +465,10 @@ def evaluate(
         ia, ib = _frame_pairs(g.frame[g_sel], d.frame[d_sel], n_frames)
         gi, di = g_sel[ia], d_sel[ib]
         ious: dict[str, np.ndarray] = {}
-        for m in match_metrics:
-            if m == "bbox":
-                ious[m] = box2d_overlap_pairs(d.box2d[di], g.box2d[gi], "union")
-            elif m == "bev":
-                ious[m] = bev_iou_pairs(d.bev(di), g.bev(gi))
-            else:
-                ious[m] = iou3d_pairs(d.box3d(di), g.box3d(gi))
+        if "bbox" in match_metrics:
+            ious["bbox"] = box2d_overlap_pairs(d.box2d[di], g.box2d[gi], "union")
+        if "bev" in match_metrics or "3d" in match_metrics:
+            ious["bev"], ious["3d"] = bev_and_3d_iou_pairs(d.box3d(di), g.box3d(gi))
         # DontCare: valid-class detections against the frame's DontCare boxes (2D metrics only)
         cls_det = np.flatnonzero(d_is_cls_all)
         ja, jb = _frame_pairs(d.frame[cls_det], g.frame[dontcare], n_frames)
@@ -485,10 +511,11 @@ def evaluate(
                         delta_alpha=g.alpha[gi[keep]] - d.alpha[cd], det_counted=counted_all[cd],
                         n_det=len(uniq),
                     )
-                    steps = _steps(edges.gt, edges.det, g.frame[g_sel])
-                    thresholds = sample(_tp_scores(edges, steps, gt_valid), n_gt)
+                    simple, steps = _steps(edges.gt, edges.det, g.frame[g_sel])
+                    thresholds = sample(_tp_scores(edges, simple, steps, gt_valid), n_gt)
                     with_aos = m == "bbox" and "aos" in metrics
-                    tp, used, matched, sim = _curve_counts(edges, steps, gt_valid, thresholds, with_aos)
+                    tp, used, matched, sim = _curve_counts(edges, simple, steps, gt_valid, thresholds,
+                                                           with_aos)
                     counted_scores = np.sort(d.score[counted_all])
                     n_counted = len(counted_scores) - np.searchsorted(counted_scores, thresholds, side="left")
                     fp = n_counted - used

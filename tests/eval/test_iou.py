@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from shapely.geometry import Polygon, box
 
 from monocd.eval.iou import (
+    bev_and_3d_iou_pairs,
     bev_corners_np,
     bev_intersection_pairs,
     bev_iou,
@@ -69,8 +70,8 @@ def test_intersection_matches_shapely_hypothesis(pairs):
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.floats(-3, 3), st.floats(-3, 3), st.lists(st.tuples(box_st, st.floats(1e-3, 1e3), st.floats(1e-3, 1e3)),
-                                                     min_size=1, max_size=8))
+@given(st.floats(-3, 3), st.floats(-3, 3),
+       st.lists(st.tuples(box_st, st.floats(1e-3, 1e3), st.floats(1e-3, 1e3)), min_size=1, max_size=8))
 def test_intersection_matches_shapely_any_scale(sx, sz, pairs):
     """Tiny to huge boxes: box b is box a's neighbour scaled by 10**sx / 10**sz around (x, z)."""
     a = np.array([p[0] for p in pairs])
@@ -83,7 +84,8 @@ def test_intersection_matches_shapely_any_scale(sx, sz, pairs):
     b[:, 2] *= 10 ** sx
     b[:, 4] += sz
     got = bev_intersection_pairs(a, b)
-    ref = shapely_inter(a - np.c_[a[:, :2], np.zeros((len(a), 3))], b - np.c_[a[:, :2], np.zeros((len(a), 3))])
+    shift = np.c_[a[:, :2], np.zeros((len(a), 3))]  # shapely on boxes moved next to the origin
+    ref = shapely_inter(a - shift, b - shift)
     scale = np.minimum(a[:, 2] * a[:, 3], b[:, 2] * b[:, 3])
     np.testing.assert_allclose(got, ref, rtol=1e-7, atol=1e-12 * scale.max())
     assert np.all(got <= scale * (1 + 1e-9))
@@ -157,6 +159,9 @@ def test_pairwise_matrices_and_3d():
     inter = shapely_inter(bev_p, bev_q) * dy
     ref = inter / (np.prod(p[:, 3:6], 1) + np.prod(q[:, 3:6], 1) - inter)
     np.testing.assert_allclose(iou3d_pairs(p, q), ref, rtol=1e-9, atol=1e-12)
+    bev, i3 = bev_and_3d_iou_pairs(p, q)
+    np.testing.assert_allclose(bev, bev_iou_pairs(bev_p, bev_q), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(i3, iou3d_pairs(p, q), rtol=1e-12, atol=1e-15)
 
 
 def test_2d_overlaps_against_shapely():

@@ -99,7 +99,7 @@ def test_reference_comparison_is_not_trivial(monkeypatch):
 
     n_steps = []
     steps = kitti._steps
-    monkeypatch.setattr(kitti, "_steps", lambda *a: n_steps.append(len(steps(*a))) or steps(*a))
+    monkeypatch.setattr(kitti, "_steps", lambda *a: n_steps.append(len(steps(*a)[1])) or steps(*a))
     gts, dts = random_set(0)
     evaluate({str(i): a for i, a in enumerate(gts)}, {str(i): a for i, a in enumerate(dts)})
     assert max(n_steps) >= 3
@@ -290,3 +290,7 @@ def test_bad_arguments():
         evaluate(gt, gt, classes=("Tram",))
     with pytest.raises(MonocdError, match="metric"):
         evaluate(gt, gt, metrics=("iou",))
+    bad = arrays(["Car"], [[100, 100, 150, 150]])
+    bad.dims = np.zeros(2)
+    with pytest.raises(MonocdError, match="dims"):
+        evaluate(gt, {"000000": bad})
