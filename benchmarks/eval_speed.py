@@ -1,0 +1,222 @@
+"""Speed of the KITTI evaluator on a KITTI-val-sized synthetic set (3769 frames, 3 classes, 4 metrics).
+
+The ground truth follows KITTI val statistics roughly (per frame about 3.8 Car, 0.35 Van, 0.6 Pedestrian,
+0.25 Cyclist, 0.1 Person_sitting, a few Truck / Misc / Tram and about 3 DontCare regions; objects placed on
+the road 4-70 m ahead, non-overlapping, projected through a KITTI P2 for the 2D boxes, truncation from
+the part of the projected box outside the image, occlusion 0/1/2). Detections perturb the ground truth
+(depth-proportional location noise, size, yaw with occasional flips, 2D box jitter, 10-30 % missed, about
+4 false positives per frame, scores correlated with the error). Seeded, so every run scores the same set.
+
+    .venv/bin/python benchmarks/eval_speed.py [--frames 3769] [--repeat 3] [--seed 0] [--files DIR]
+
+Prints one JSON object: the evaluation wall time of each repeat (generation not counted), the median, a
+few AP values as a sanity check, and the machine. ``--files DIR`` also writes the set as KITTI label /
+result files under DIR and times ``evaluate_folders`` (reading the 2 x 3769 files included), i.e. what
+``monocd eval --gt-dir DIR/label_2 --pred-dir DIR/pred`` costs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+import numpy as np
+
+from monocd.data.kitti import LabelArrays
+from monocd.eval.kitti import evaluate, evaluate_folders
+
+P2 = np.array([[721.5377, 0.0, 609.5593, 44.85728], [0.0, 721.5377, 172.854, 0.2163791],
+               [0.0, 0.0, 1.0, 0.002745884]])
+IMAGE_W, IMAGE_H = 1242.0, 375.0
+# type: (mean objects per frame, mean h, w, l)
+CLASS_STATS = {
+    "Car": (3.8, 1.53, 1.63, 3.88), "Van": (0.35, 2.21, 1.90, 5.08), "Truck": (0.12, 3.25, 2.59, 10.1),
+    "Pedestrian": (0.6, 1.76, 0.66, 0.84), "Person_sitting": (0.1, 1.27, 0.54, 0.80),
+    "Cyclist": (0.25, 1.74, 0.60, 1.76), "Tram": (0.05, 3.53, 2.54, 16.1), "Misc": (0.12, 1.91, 1.51, 3.58),
+}
+DETECTED = {"Car": "Car", "Van": "Car", "Pedestrian": "Pedestrian", "Person_sitting": "Pedestrian",
+            "Cyclist": "Cyclist"}
+
+
+def _boxes2d(loc: np.ndarray, dims: np.ndarray, ry: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unclipped projected 2D boxes [N, 4] and truncation [N] of 3D boxes (bottom centre, h w l, ry)."""
+    h, w, l = dims[:, 0:1], dims[:, 1:2], dims[:, 2:3]
+    sx = np.array([1, 1, -1, -1, 1, 1, -1, -1]) / 2
+    sz = np.array([1, -1, -1, 1, 1, -1, -1, 1]) / 2
+    sy = np.array([0, 0, 0, 0, -1, -1, -1, -1])
+    dx, dy, dz = l * sx, h * sy, w * sz  # [N, 8]
+    c, s = np.cos(ry)[:, None], np.sin(ry)[:, None]
+    pts = np.stack((c * dx + s * dz + loc[:, 0:1], dy + loc[:, 1:2], -s * dx + c * dz + loc[:, 2:3],
+                    np.ones_like(dx)), axis=-1)  # [N, 8, 4]
+    uvw = pts @ P2.T
+    uv = uvw[..., :2] / np.maximum(uvw[..., 2:3], 0.1)
+    box = np.concatenate((uv.min(1), uv.max(1)), axis=1)
+    clipped = np.clip(box, [0, 0, 0, 0], [IMAGE_W - 1, IMAGE_H - 1, IMAGE_W - 1, IMAGE_H - 1])
+    area = np.prod(box[:, 2:] - box[:, :2], axis=1)
+    area_c = np.prod(np.maximum(clipped[:, 2:] - clipped[:, :2], 0), axis=1)
+    return box, 1 - area_c / np.maximum(area, 1e-9)
+
+
+def _arrays(types, trunc, occ, alpha, box, dims, loc, ry, score) -> LabelArrays:
+    return LabelArrays(types=list(types), truncated=np.asarray(trunc, float),
+                       occluded=np.asarray(occ, np.int64), alpha=np.asarray(alpha, float),
+                       box2d=np.asarray(box, float).reshape(-1, 4),
+                       dims=np.asarray(dims, float).reshape(-1, 3),
+                       location=np.asarray(loc, float).reshape(-1, 3), ry=np.asarray(ry, float),
+                       score=np.asarray(score, float))
+
+
+def make_frame(rng: np.random.Generator) -> tuple[LabelArrays, LabelArrays]:
+    """One ground-truth frame and its perturbed detections."""
+    types, dims, locs = [], [], []
+    for name, (mean, h, w, l) in CLASS_STATS.items():
+        for _ in range(rng.poisson(mean)):
+            for _try in range(10):  # rejection: objects do not overlap on the ground
+                z = rng.uniform(4, 70)
+                x = z * np.tan(rng.uniform(-0.7, 0.7))
+                if all(np.hypot(x - p[0], z - p[2]) > 2.5 for p in locs):
+                    break
+            size = np.array([h, w, l]) * rng.normal(1, 0.07, 3)
+            types.append(name)
+            dims.append(size)
+            locs.append(np.array([x, 1.65 + 0.03 * z * rng.normal(0, 0.1) + rng.normal(0, 0.05), z]))
+    n = len(types)
+    dims_a, loc_a = np.array(dims).reshape(n, 3), np.array(locs).reshape(n, 3)
+    ry = rng.uniform(-np.pi, np.pi, n)
+    box, trunc = _boxes2d(loc_a, dims_a, ry)
+    inside = (trunc < 0.9) & (box[:, 2] > 0) & (box[:, 0] < IMAGE_W)
+    types = [t for t, k in zip(types, inside) if k]
+    dims_a, loc_a, ry, box, trunc = dims_a[inside], loc_a[inside], ry[inside], box[inside], trunc[inside]
+    n = len(types)
+    box = np.clip(box, 0, [IMAGE_W - 1, IMAGE_H - 1, IMAGE_W - 1, IMAGE_H - 1])
+    occ = rng.choice(3, n, p=[0.55, 0.3, 0.15])
+    alpha = ry - np.arctan2(loc_a[:, 0], loc_a[:, 2])
+    alpha = np.arctan2(np.sin(alpha), np.cos(alpha))
+    # DontCare regions: 2D boxes, no 3D extent
+    n_dc = rng.poisson(2.9)
+    x1 = rng.uniform(0, IMAGE_W - 60, n_dc)
+    y1 = rng.uniform(150, 200, n_dc)
+    dc_box = np.stack((x1, y1, x1 + rng.uniform(8, 60, n_dc), y1 + rng.uniform(6, 25, n_dc)), axis=1)
+    gt = _arrays(types + ["DontCare"] * n_dc, np.r_[np.round(trunc, 2), -np.ones(n_dc)],
+                 np.r_[occ, -np.ones(n_dc)], np.r_[alpha, -10 * np.ones(n_dc)], np.r_[box, dc_box],
+                 np.r_[dims_a, -np.ones((n_dc, 3))], np.r_[loc_a, -1000 * np.ones((n_dc, 3))],
+                 np.r_[ry, -10 * np.ones(n_dc)], np.ones(n + n_dc))
+
+    # detections: perturbed ground truth
+    det_t, det_dims, det_loc, det_ry, det_box, det_score = [], [], [], [], [], []
+    for i, t in enumerate(types):
+        if t not in DETECTED or rng.uniform() < 0.1 + 0.1 * occ[i] + 0.1 * (loc_a[i, 2] > 45):
+            continue
+        z = loc_a[i, 2]
+        err = rng.normal(0, 0.02 * z + 0.05)
+        loc = loc_a[i] + np.array([rng.normal(0, 0.1), rng.normal(0, 0.05), err])
+        yaw = ry[i] + rng.normal(0, 0.15) + (np.pi if rng.uniform() < 0.05 else 0.0)
+        det_t.append(DETECTED[t])
+        det_dims.append(dims_a[i] * rng.normal(1, 0.05, 3))
+        det_loc.append(loc)
+        det_ry.append(yaw)
+        det_box.append(box[i] + rng.normal(0, 3, 4))
+        det_score.append(np.clip(0.9 - 0.02 * abs(err) * 5 - 0.1 * occ[i] + rng.normal(0, 0.08), 0.05, 1))
+    for _ in range(rng.poisson(4)):  # false positives
+        t = rng.choice(["Car", "Car", "Car", "Pedestrian", "Cyclist"])
+        _, h, w, l = CLASS_STATS[t]
+        z = rng.uniform(5, 60)
+        loc = np.array([z * np.tan(rng.uniform(-0.6, 0.6)), 1.65, z])
+        b, _ = _boxes2d(loc[None], np.array([[h, w, l]]), np.array([rng.uniform(-3, 3)]))
+        det_t.append(t)
+        det_dims.append(np.array([h, w, l]))
+        det_loc.append(loc)
+        det_ry.append(rng.uniform(-np.pi, np.pi))
+        det_box.append(np.clip(b[0], 0, [IMAGE_W - 1, IMAGE_H - 1, IMAGE_W - 1, IMAGE_H - 1]))
+        det_score.append(rng.uniform(0.05, 0.6))
+    m = len(det_t)
+    dl = np.array(det_loc).reshape(m, 3)
+    dry = np.array(det_ry)
+    dalpha = dry - np.arctan2(dl[:, 0], dl[:, 2]) if m else np.zeros(0)
+    det = _arrays(det_t, np.zeros(m), np.zeros(m), dalpha, np.array(det_box).reshape(m, 4),
+                  np.array(det_dims).reshape(m, 3), dl, dry, np.array(det_score))
+    return gt, det
+
+
+def make_set(n_frames: int, seed: int) -> tuple[dict[str, LabelArrays], dict[str, LabelArrays]]:
+    rng = np.random.default_rng(seed)
+    gt, dt = {}, {}
+    for i in range(n_frames):
+        gt[f"{i:06d}"], dt[f"{i:06d}"] = make_frame(rng)
+    return gt, dt
+
+
+def write_folder(folder, frames: dict[str, LabelArrays], with_score: bool) -> None:
+    """Write frames as KITTI label (or, with the score, result) files."""
+    os.makedirs(folder, exist_ok=True)
+    for fid, a in frames.items():
+        lines = []
+        for i, t in enumerate(a.types):
+            v = [a.truncated[i], a.alpha[i], *a.box2d[i], *a.dims[i], *a.location[i], a.ry[i]]
+            line = f"{t} {v[0]:.2f} {int(a.occluded[i])} " + " ".join(f"{x:.2f}" for x in v[1:])
+            lines.append(line + (f" {a.score[i]:.4f}" if with_score else ""))
+        with open(os.path.join(folder, f"{fid}.txt"), "w") as f:
+            f.write("".join(ln + "\n" for ln in lines))
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    try:
+        import torch
+        torch_version = torch.__version__
+    except ImportError:  # pragma: no cover
+        torch_version = None
+    return {"cpu": cpu, "cores": os.cpu_count(), "numpy": np.__version__, "torch": torch_version,
+            "python": platform.python_version(), "device": "cpu"}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=3769)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--files", default=None, help="also write KITTI files here and time evaluate_folders")
+    args = parser.parse_args()
+    t0 = time.perf_counter()
+    gt, dt = make_set(args.frames, args.seed)
+    gen_s = time.perf_counter() - t0
+    times, result = [], None
+    for _ in range(args.repeat):
+        t = time.perf_counter()
+        result = evaluate(gt, dt)
+        times.append(time.perf_counter() - t)
+    files = None
+    if args.files:
+        write_folder(os.path.join(args.files, "label_2"), gt, with_score=False)
+        write_folder(os.path.join(args.files, "pred"), dt, with_score=True)
+        t = time.perf_counter()
+        res_f = evaluate_folders(os.path.join(args.files, "label_2"), os.path.join(args.files, "pred"))
+        car = res_f.ap["Car"]["strict"]["3d"]["R40"]
+        files = {"total_s": round(time.perf_counter() - t, 3), "scoring_s": round(res_f.seconds, 3),
+                 "car_3d_R40_strict": {k: round(v, 3) for k, v in car.items()}}
+    n_gt = sum(len(a) for a in gt.values())
+    n_dt = sum(len(a) for a in dt.values())
+    print(json.dumps({
+        "benchmark": "eval_speed", "frames": args.frames, "gt_objects": n_gt, "detections": n_dt,
+        "classes": 3, "metrics": 4, "settings": 2, "recall_points": ["R40", "R11"],
+        "seconds": [round(t, 3) for t in times], "median_s": round(statistics.median(times), 3),
+        "generate_s": round(gen_s, 2), "from_files": files,
+        "car_3d_R40_strict": {k: round(v, 3) for k, v in result.ap["Car"]["strict"]["3d"]["R40"].items()},
+        "car_bbox_R40_strict": {k: round(v, 3) for k, v in result.ap["Car"]["strict"]["bbox"]["R40"].items()},
+        "pedestrian_3d_R40_strict": {k: round(v, 3) for k, v in
+                                     result.ap["Pedestrian"]["strict"]["3d"]["R40"].items()},
+        "machine": machine(),
+    }))
+
+
+if __name__ == "__main__":
+    main()
