@@ -2,8 +2,8 @@
 
 "released" = the released architecture (``horizon_profile='released'``, DCN neck, head width 256) with
 torchvision's deformable convolution in place of DCNv2 and the 11 head stems as separate convolutions.
-"fast" = the same weights with the grid_sample deformable convolution (CPU; torchvision on CUDA) and the
-11 stems fused into one convolution. Random weights (the offset convs get small random weights, so the
+"fast" = the same weights with ``dcn_impl='auto'`` (the gather deformable convolution on CPU, torchvision
+on CUDA) and the 11 stems fused into one convolution (BN folded into it at inference). Random weights (the offset convs get small random weights, so the
 deformable sampling is not the identity), one 1242x375 KITTI-sized image padded onto the canvas.
 
     .venv/bin/python benchmarks/latency.py [--threads 2] [--repeat 3] [--device cpu|cuda] [--json out.json]
@@ -147,6 +147,14 @@ def main() -> None:
             )
             parts[variant]["forward_s"] = median_time(lambda: model(image, ei, el), args.repeat, device)
             outputs[variant] = model(image, ei, el)
+        # The three deformable-convolution implementations on the same neck input.
+        result["neck_impls_s"] = {}
+        for impl in ("torchvision", "grid_sample", "gather"):
+            model.set_dcn_impl(impl)
+            result["neck_impls_s"][impl] = (
+                parts["released"]["neck_s"] if impl == "torchvision"
+                else median_time(lambda: model.neck(levels), args.repeat, device)
+            )
         abs_d, rel_d = max_difference(outputs["released"], outputs["fast"])
         result["max_abs_diff"], result["max_rel_diff"] = abs_d, rel_d
         if rel_d > 1e-4:

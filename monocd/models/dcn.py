@@ -9,17 +9,22 @@ with the offsets ``dp`` and the mask ``m = sigmoid(.)`` predicted by a 3x3 conv 
 kernel: 18 offsets laid out as interleaved (dy, dx) per tap, then 9 mask logits) that starts at zero, so
 at initialisation the layer is a plain convolution scaled by sigmoid(0) = 0.5.
 
-Two implementations of the same operator:
+Three implementations of the same operator (``dcn_impl``):
 
 - ``torchvision``: :func:`torchvision.ops.deform_conv2d` (same offset layout and mask semantics as
   DCNv2). The reference, and the better kernel on CUDA.
-- ``grid_sample``: the K taps are sampled with one bilinear :func:`torch.nn.functional.grid_sample` call
-  (zero padding, which is exactly torchvision's out-of-image rule), multiplied by the mask and contracted
-  with the weights in one matrix product (when the layer narrows, C > O, the input is first projected to
-  the O outputs of every tap and those are sampled instead, which is the same sum in another order). On CPU this is several times faster than torchvision's kernel
-  at the neck's sizes, with outputs equal to ~1e-5.
+- ``gather`` (:func:`deform_conv2d_gather`): bilinear sampling as weighted gathers of rows of a
+  channels-last table (``F.embedding_bag``), the mask folded into the weights, then one matrix product.
+  The fastest on CPU (several times torchvision's CPU kernel at the neck's sizes), equal to ~1e-6.
+- ``grid_sample`` (:func:`deform_conv2d_grid_sample`): the K taps sampled with one bilinear
+  :func:`torch.nn.functional.grid_sample` call (zero padding is exactly torchvision's out-of-image
+  rule), times the mask, then one contraction with the weights; equal to ~1e-5 (the coordinate
+  normalisation rounds). Kept as a second, independent formulation.
 
-``auto`` picks ``grid_sample`` for CPU tensors and ``torchvision`` otherwise. The layer always computes in
+When the layer narrows (C > O), ``gather`` and ``grid_sample`` first project the input to the O outputs
+of every tap and sample those (the same sum in another order, fewer samples).
+
+``auto`` picks ``gather`` for CPU tensors and ``torchvision`` otherwise. The layer always computes in
 float32, also under autocast, because sampling positions in half precision lose sub-pixel accuracy.
 """
 
@@ -34,7 +39,7 @@ from torchvision.ops import deform_conv2d as tv_deform_conv2d
 
 from monocd.errors import MonocdError
 
-DCN_IMPLS = ("torchvision", "grid_sample", "auto")
+DCN_IMPLS = ("torchvision", "grid_sample", "gather", "auto")
 
 
 def deform_conv2d_grid_sample(
@@ -101,6 +106,87 @@ def deform_conv2d_grid_sample(
     return out.view(b, o, ho, wo)
 
 
+def deform_conv2d_gather(
+    x: torch.Tensor,  # [B, C, H, W]
+    offset: torch.Tensor,  # [B, 2K, Ho, Wo], (dy, dx) interleaved per tap
+    mask: torch.Tensor,  # [B, K, Ho, Wo], already in [0, 1]
+    weight: torch.Tensor,  # [O, C, kh, kw]
+    bias: torch.Tensor | None,  # [O]
+    padding: int = 1,
+    dilation: int = 1,
+) -> torch.Tensor:  # [B, O, Ho, Wo] (channels_last strides)
+    """Stride-1 modulated deformable convolution as weighted row gathers (``F.embedding_bag``).
+
+    Bilinear sampling of a channels-last map is a weighted sum of 4 rows of the ``[pixels, C]`` table;
+    the mask folds into those 4 weights. With the table zero-padded by one row/column before and two
+    after the image, clamping the sampling position to [-1, size] reproduces torchvision's rule (a
+    position at or beyond -1 / size samples 0; corners off the image contribute 0) with no extra test.
+    When the layer narrows (C > O) the table is first projected to the O outputs of every tap and each
+    output pixel is ONE bag of K*4 rows; otherwise each (pixel, tap) is a bag of 4 input rows, followed
+    by one matrix product with the weights. Weights are computed in float32 arithmetic directly, so this
+    matches torchvision more closely (~1e-6) than the grid_sample route, whose coordinate normalisation
+    rounds.
+    """
+    b, c, h, w = x.shape
+    o, c_w, kh, kw = weight.shape
+    if c_w != c:
+        raise MonocdError(f"deformable conv: input has {c} channels, weight expects {c_w}")
+    k = kh * kw
+    ho = h + 2 * padding - dilation * (kh - 1)
+    wo = w + 2 * padding - dilation * (kw - 1)
+    if offset.shape != (b, 2 * k, ho, wo) or mask.shape != (b, k, ho, wo):
+        raise MonocdError(
+            f"deformable conv: offset {tuple(offset.shape)} / mask {tuple(mask.shape)} do not match "
+            f"{(b, 2 * k, ho, wo)} / {(b, k, ho, wo)}"
+        )
+    dtype, device = x.dtype, x.device
+    hp, wp = h + 3, w + 3  # padded table: 1 zero row/column before the image, 2 after
+    narrow = o < c
+    rows = b * hp * wp * (k if narrow else 1)
+    itype = torch.int32 if rows < 2**31 - 1 else torch.int64
+    ky, kx = torch.meshgrid(
+        torch.arange(kh, device=device, dtype=dtype) * dilation,
+        torch.arange(kw, device=device, dtype=dtype) * dilation,
+        indexing="ij",
+    )
+    off = offset.view(b, k, 2, ho, wo).permute(0, 3, 4, 1, 2).contiguous()  # [B, Ho, Wo, K, 2]
+    m = mask.permute(0, 2, 3, 1).contiguous()  # [B, Ho, Wo, K]
+    base_y = (torch.arange(ho, device=device, dtype=dtype) - padding).view(ho, 1, 1) + ky.reshape(k)  # [Ho,1,K]
+    base_x = (torch.arange(wo, device=device, dtype=dtype) - padding).view(1, wo, 1) + kx.reshape(k)  # [1,Wo,K]
+    py = (base_y + off[..., 0]).clamp_(-1.0, float(h))  # [B, Ho, Wo, K]
+    px = (base_x + off[..., 1]).clamp_(-1.0, float(w))  # [B, Ho, Wo, K]
+    y0 = py.floor()
+    x0 = px.floor()
+    fx = px - x0
+    wy1 = (py - y0) * m  # mask folded into the row weights
+    wy = torch.stack((m - wy1, wy1), dim=-1)  # [B, Ho, Wo, K, 2]
+    wx = torch.stack((1 - fx, fx), dim=-1)  # [B, Ho, Wo, K, 2]
+    wts = (wy.unsqueeze(-1) * wx.unsqueeze(-2)).view(b, ho, wo, k, 4)  # corners (0,0) (0,1) (1,0) (1,1)
+    # Table row of corner (0, 0): padded (y0 + 1, x0 + 1) of image b; exact in float (< 2**24 per image).
+    first = torch.add(x0, y0, alpha=wp).to(itype)  # [B, Ho, Wo, K]
+    first += (torch.arange(b, device=device, dtype=itype) * (hp * wp) + (wp + 1)).view(b, 1, 1, 1)
+    corner = torch.tensor([0, 1, wp, wp + 1], device=device, dtype=itype)  # [4]
+    table = F.pad(x.permute(0, 2, 3, 1), (0, 0, 1, 2, 1, 2)).reshape(b * hp * wp, c)  # [B*Hp*Wp, C]
+    if narrow:
+        # Rows of the projected table are (pixel, tap): index = pixel * K + tap.
+        w_taps = weight.permute(1, 2, 3, 0).reshape(c, k * o)  # [C, K*O]
+        table = torch.matmul(table, w_taps).view(rows, o)  # [B*Hp*Wp*K, O]
+        const = corner * k + torch.arange(k, device=device, dtype=itype).view(k, 1)  # [K, 4]
+        idx = (first * k).unsqueeze(-1) + const  # [B, Ho, Wo, K, 4]
+        out = F.embedding_bag(
+            idx.view(b * ho * wo, k * 4), table, per_sample_weights=wts.view(b * ho * wo, k * 4), mode="sum"
+        )  # [B*Ho*Wo, O]
+    else:
+        idx = first.unsqueeze(-1) + corner  # [B, Ho, Wo, K, 4]
+        sampled = F.embedding_bag(
+            idx.view(b * ho * wo * k, 4), table, per_sample_weights=wts.view(b * ho * wo * k, 4), mode="sum"
+        )  # [B*Ho*Wo*K, C]
+        out = torch.matmul(sampled.view(b * ho * wo, k * c), weight.permute(2, 3, 1, 0).reshape(k * c, o))
+    if bias is not None:
+        out = out + bias
+    return out.view(b, ho, wo, o).permute(0, 3, 1, 2)
+
+
 class ModulatedDeformConv2d(nn.Module):
     """DCNv2 layer: an offset/mask predictor (zero-initialised) and the deformable convolution.
 
@@ -142,7 +228,7 @@ class ModulatedDeformConv2d(nn.Module):
 
     def resolved_impl(self, device: torch.device) -> str:
         if self.impl == "auto":
-            return "grid_sample" if device.type == "cpu" else "torchvision"
+            return "gather" if device.type == "cpu" else "torchvision"
         return self.impl
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [B, C, H, W] -> [B, O, Ho, Wo]
@@ -157,7 +243,12 @@ class ModulatedDeformConv2d(nn.Module):
         om = self.offset_mask(x)  # [B, 3K, Ho, Wo]
         offset = om[:, : 2 * k]  # [B, 2K, Ho, Wo]
         mask = torch.sigmoid(om[:, 2 * k :])  # [B, K, Ho, Wo]
-        if self.resolved_impl(x.device) == "grid_sample":
+        impl = self.resolved_impl(x.device)
+        if impl == "gather":
+            return deform_conv2d_gather(
+                x, offset, mask, self.weight, self.bias, padding=self.padding, dilation=self.dilation
+            )
+        if impl == "grid_sample":
             return deform_conv2d_grid_sample(
                 x, offset, mask, self.weight, self.bias, padding=self.padding, dilation=self.dilation
             )

@@ -61,7 +61,8 @@ class FusedStems(nn.Module):
 
     Parameters are those of the N branches stacked along the output channels in the order of
     ``names``: ``conv.weight [N*W, C, 3, 3]``, ``bn.* [N*W]``. BN is per channel, so fusing changes no
-    number. ``fused = False`` runs N convolutions and N batch norms on slices of the same parameters.
+    number. In eval mode the BN is folded into the conv. ``fused = False`` runs N convolutions and N
+    batch norms on slices of the same parameters (the release's computation).
     """
 
     def __init__(self, in_channels: int, width: int, names: tuple[str, ...]) -> None:
@@ -79,10 +80,18 @@ class FusedStems(nn.Module):
         return slice(i * self.width, (i + 1) * self.width)
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:  # [B, C, H, W] -> name: [B, W, H, W]
-        if self.fused:
-            y = F.leaky_relu(self.bn(self.conv(x)), LEAKY_SLOPE)  # [B, N*W, H, W]
-            return dict(zip(self.names, torch.split(y, self.width, dim=1)))
         bn = self.bn
+        if self.fused:
+            if not bn.training and bn.running_mean is not None and bn.running_var is not None:
+                # Inference: fold BN into the conv (per-channel scale and shift), one pass less over the
+                # largest tensor of the network.
+                scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # [N*W]
+                y = F.conv2d(x, self.conv.weight * scale.view(-1, 1, 1, 1), bn.bias - bn.running_mean * scale,
+                             padding=1)
+                y = F.leaky_relu(y, LEAKY_SLOPE, inplace=True)  # [B, N*W, H, W]
+            else:
+                y = F.leaky_relu(bn(self.conv(x)), LEAKY_SLOPE)  # [B, N*W, H, W]
+            return dict(zip(self.names, torch.split(y, self.width, dim=1)))
         use_batch_stats = bn.training or bn.running_mean is None
         if bn.training and bn.num_batches_tracked is not None:
             bn.num_batches_tracked.add_(1)

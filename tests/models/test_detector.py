@@ -101,12 +101,14 @@ def test_channels_last_and_fast_paths_give_equal_outputs() -> None:
         ref = model(image, edges, lens)
         model.set_fused_stems(True)
         model.set_dcn_impl("grid_sample")
-        fast = model(image, edges, lens)
+        fast = {"grid_sample": model(image, edges, lens)}
+        model.set_dcn_impl("auto")  # gather on CPU
+        fast["gather"] = model(image, edges, lens)
         model = model.to(memory_format=torch.channels_last)
-        cl = model(image.contiguous(memory_format=torch.channels_last), edges, lens)
-    for key in ref:
-        torch.testing.assert_close(fast[key], ref[key], atol=1e-4, rtol=1e-4, msg=key)
-        torch.testing.assert_close(cl[key], ref[key], atol=1e-4, rtol=1e-4, msg=key)
+        fast["channels_last"] = model(image.contiguous(memory_format=torch.channels_last), edges, lens)
+    for name, out in fast.items():
+        for key in ref:
+            torch.testing.assert_close(out[key], ref[key], atol=1e-4, rtol=1e-4, msg=f"{name} {key}")
     with pytest.raises(MonocdError):
         model.set_dcn_impl("nope")
 

@@ -58,7 +58,7 @@ def test_up_convolution_is_bilinear_upsampling_inside(factor: int) -> None:
     torch.testing.assert_close(y[..., m:-m, m:-m], ref[..., m:-m, m:-m], atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("impl", ["torchvision", "grid_sample"])
+@pytest.mark.parametrize("impl", ["torchvision", "grid_sample", "gather"])
 def test_dcn_neck_at_init_equals_plain_neck_with_half_weights(impl: str) -> None:
     """Zero offsets and mask sigmoid(0) = 0.5 (spec §3.1): each DCN is a conv with half its weights."""
     torch.manual_seed(0)
