@@ -73,14 +73,17 @@ def build_model(cfg: Config) -> MonoCD:
     )
 
 
-def build_loss(cfg: Config, reducer: Callable | None = None) -> Callable[[dict, dict], dict]:
-    """``loss_fn(outputs, batch) -> dict of named terms`` with the config's weights."""
+def build_loss(cfg: Config, reducer: Callable | None = None, num_replicas: int = 1
+               ) -> Callable[[dict, dict], dict]:
+    """``loss_fn(outputs, batch) -> dict of named terms`` with the config's weights; under DDP ``reducer``
+    sums the normalising counts over the ``num_replicas`` processes."""
     means = dim_mean(cfg.data.classes)
 
     def loss_fn(outputs: dict, batch: dict) -> dict:
         return compute_losses(outputs, batch, weights=cfg.loss, dim_mean=means.to(batch["image"].device),
                               complementary=cfg.model.complementary, camera_height=cfg.data.camera_height,
                               down_ratio=cfg.data.down_ratio, num_positive_reducer=reducer,
+                              num_replicas=num_replicas,
                               horizon_fit=cfg.decode.horizon_fit)
 
     return loss_fn

@@ -82,6 +82,7 @@ class SolverSettings:
     amp: Literal["off", "bf16", "fp16"] = "off"
     channels_last: bool = False
     sync_bn: bool = False
+    freeze_bn: bool = False  # keep BatchNorm statistics fixed (small per-GPU batches; exact DDP tests on CPU)
     max_bad_steps: int = 10  # non-finite losses in a row before training stops
 
 

@@ -56,6 +56,15 @@ def all_reduce_mean(value: torch.Tensor) -> torch.Tensor:
     return value / world_size()
 
 
+def all_reduce_sum(value: torch.Tensor) -> torch.Tensor:
+    """Sum over ranks of a detached copy (loss normalisers, counts)."""
+    if not is_dist():
+        return value
+    value = value.detach().clone()
+    dist.all_reduce(value, op=dist.ReduceOp.SUM)
+    return value
+
+
 def all_gather_objects(obj: Any) -> list[Any]:
     """Every rank's ``obj`` in rank order (a one-element list without a process group)."""
     if not is_dist():

@@ -41,6 +41,8 @@ class TrainResult:
     last_losses: dict[str, float] = field(default_factory=dict)
     history: list[dict] = field(default_factory=list)  # one entry per evaluation
     skipped_steps: int = 0
+    loss_history: list[float] = field(default_factory=list)  # total loss per step (mean over ranks)
+    model: torch.nn.Module | None = None  # the trained network (unwrapped from DDP)
 
 
 def seed_everything(seed: int, deterministic: bool = False) -> None:
@@ -73,6 +75,15 @@ def step_lr_lambda(iters_per_epoch: int, decay_epochs: tuple[int, ...], factor: 
         return factor ** sum(epoch >= e for e in decay_epochs)
 
     return fn
+
+
+def set_train_mode(model: torch.nn.Module, freeze_bn: bool) -> None:
+    """``model.train()``, keeping BatchNorm layers in eval mode (running statistics) when ``freeze_bn``."""
+    model.train()
+    if freeze_bn:
+        for m in model.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.eval()
 
 
 def _autocast(device: torch.device, amp: str):
@@ -134,7 +145,7 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, step_lr_lambda(iters_per_epoch, s.decay_epochs,
                                                                             s.decay_factor))
     scaler = torch.amp.GradScaler(dev.type, enabled=s.amp == "fp16")
-    loss_fn = build.build_loss(cfg, reducer=distributed.all_reduce_mean if world > 1 else None)
+    loss_fn = build.build_loss(cfg, reducer=distributed.all_reduce_sum if world > 1 else None, num_replicas=world)
 
     iteration, best_score, history, skipped = 0, -math.inf, [], 0
     if resume:
@@ -168,9 +179,10 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
                    desc="train", dynamic_ncols=True, mininterval=2.0)
     bad_in_row = 0
     last: dict[str, float] = {}
+    loss_history: list[float] = []
     end = total_iters if stop_at is None else min(stop_at, total_iters)
     t_start = time.time()
-    net.train()
+    set_train_mode(net, s.freeze_bn)
     while iteration < end:
         epoch, start_batch = divmod(iteration, iters_per_epoch)
         sampler.set_epoch(epoch, start_batch)
@@ -185,11 +197,14 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
                 outputs = net(batch["image"], batch["edge_indices"], batch["edge_len"])
             losses = loss_fn(outputs, batch)
             total = sum(losses.values())
-            finite = torch.isfinite(total.detach()).float()
-            if world > 1:
-                finite = distributed.all_reduce_mean(finite)
+            # [loss, finite] averaged over ranks: one sync per step, and every rank skips together
+            stat = torch.stack((total.detach().float(), torch.isfinite(total.detach()).float()))
+            stat = distributed.all_reduce_mean(torch.nan_to_num(stat, nan=0.0, posinf=0.0, neginf=0.0)
+                                               if world > 1 else stat)
+            mean_loss, finite = stat.tolist()
+            loss_history.append(mean_loss)
             optimizer.zero_grad(set_to_none=True)
-            if float(finite) < 1.0:  # one sync per step; every rank skips together
+            if finite < 1.0:
                 skipped += 1
                 bad_in_row += 1
                 if main:
@@ -209,15 +224,15 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
             scheduler.step()
             iteration += 1
             if main and (iteration % cfg.log_interval == 0 or iteration == end):
-                last = {k: float(v) for k, v in losses.items()}
-                last["total"] = float(total)
+                last = {k: float(v.detach()) for k, v in losses.items()}
+                last["total"] = mean_loss
                 if writer is not None:
                     for k, v in last.items():
                         writer.add_scalar(f"loss/{k}", v, iteration)
                     writer.add_scalar("lr", optimizer.param_groups[0]["lr"], iteration)
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{float(total):.3f}", refresh=False)
+                bar.set_postfix(loss=f"{mean_loss:.3f}", refresh=False)
             if iteration >= end or iteration % iters_per_epoch == 0:
                 break
         epoch_done = iteration % iters_per_epoch == 0
@@ -240,7 +255,7 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
                     if score > best_score:
                         best_score = score
                         save("best.pth", rngs)
-                net.train()
+                set_train_mode(net, s.freeze_bn)
             save("last.pth", rngs)
         elif iteration >= end:
             save("last.pth", rngs)
@@ -252,4 +267,5 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
     if main:
         log(f"trained {iteration} iterations in {time.time() - t_start:.0f} s; checkpoints in {out_dir}")
     return TrainResult(out_dir=out_dir, iterations=iteration, epochs=iteration // iters_per_epoch,
-                       last_losses=last, history=history, skipped_steps=skipped)
+                       last_losses=last, history=history, skipped_steps=skipped, loss_history=loss_history,
+                       model=model)

@@ -92,3 +92,52 @@ class DLA34Backbone(nn.Module):
 
     def forward(self, image: torch.Tensor) -> list[torch.Tensor]:  # [B, 3, H, W] -> 6 maps
         return list(self.base(image))
+
+
+class TimmBackbone(nn.Module):
+    """Any timm ``features_only`` model with maps at strides 4, 8, 16 and 32, as a stand-in for DLA-34.
+
+    The neck only reads levels 2..5 (strides 4..32), so levels 0 and 1 are returned as ``None`` (width 0 in
+    ``channels``). This exists for CPU work: e.g. ``resnet18`` has DLA-34's widths at those strides
+    (64, 128, 256, 512) and trains about 10x faster on a CPU, because DLA-34 runs its first three blocks at
+    full and half resolution. The paper's model is DLA-34 (:class:`DLA34Backbone`).
+    """
+
+    def __init__(self, name: str, pretrained: bool = False, pretrained_path: str | Path | None = None) -> None:
+        super().__init__()
+        try:
+            probe = timm.create_model(name, features_only=True, pretrained=False)
+        except Exception as err:  # unknown names raise RuntimeError; bad kwargs others
+            raise MonocdError(f"backbone {name!r}: not a timm model with features_only support ({err})") from err
+        reductions = list(probe.feature_info.reduction())
+        missing = [s for s in (4, 8, 16, 32) if s not in reductions]
+        if missing:
+            raise MonocdError(f"backbone {name!r} has no feature maps at strides {missing} (it has {reductions})")
+        indices = tuple(reductions.index(s) for s in (4, 8, 16, 32))
+        kwargs = {"features_only": True, "out_indices": indices}
+        if pretrained and pretrained_path is None:
+            try:
+                self.base = timm.create_model(name, pretrained=True, **kwargs)
+            except Exception as err:  # network, hub and cache errors come in many types
+                raise MonocdError(f"could not fetch ImageNet weights for {name!r} through timm ({err}); pass "
+                                  "pretrained_path=<file> or pretrained=False") from err
+        else:
+            self.base = timm.create_model(name, pretrained=False, **kwargs)
+            if pretrained_path is not None:
+                state = _load_backbone_state(Path(pretrained_path))
+                result = self.base.load_state_dict(state, strict=False)
+                if result.missing_keys:
+                    raise MonocdError(f"{pretrained_path}: {len(result.missing_keys)} weights of {name} missing "
+                                      f"(e.g. {result.missing_keys[:3]})")
+        self.channels = (0, 0, *self.base.feature_info.channels())
+
+    def forward(self, image: torch.Tensor) -> list[torch.Tensor | None]:  # [B, 3, H, W] -> 6 slots
+        return [None, None, *self.base(image)]
+
+
+def make_backbone(name: str = "dla34", pretrained: bool = False,
+                  pretrained_path: str | Path | None = None) -> nn.Module:
+    """``dla34`` (the paper's backbone) or any timm model with stride 4..32 features (:class:`TimmBackbone`)."""
+    if name == "dla34":
+        return DLA34Backbone(pretrained=pretrained, pretrained_path=pretrained_path)
+    return TimmBackbone(name, pretrained=pretrained, pretrained_path=pretrained_path)

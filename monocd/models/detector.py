@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from monocd.models.backbone import DLA34Backbone
+from monocd.models.backbone import make_backbone
 from monocd.models.heads import ComplementaryBranch, MonoFlexHead
 from monocd.models.neck import DLANeck
 
@@ -35,6 +35,8 @@ class MonoCD(nn.Module):
         complementary: MonoCD (True) or the MonoFlex baseline (False).
         edge_fusion: learned corrections on the border of the valid image region (spec §3.4).
         pretrained / pretrained_path: ImageNet DLA-34 weights from timm's hub / from a local file.
+        backbone: ``'dla34'`` (the paper) or another timm model with stride 4..32 features, e.g.
+            ``'resnet18'`` for fast CPU training (:class:`~monocd.models.backbone.TimmBackbone`).
     """
 
     down_ratio: int = DOWN_RATIO
@@ -51,11 +53,12 @@ class MonoCD(nn.Module):
         edge_fusion: bool = True,
         pretrained: bool = False,
         pretrained_path: str | Path | None = None,
+        backbone: str = "dla34",
     ) -> None:
         super().__init__()
         self.num_classes = num_classes
         self.complementary = complementary
-        self.backbone = DLA34Backbone(pretrained=pretrained, pretrained_path=pretrained_path)
+        self.backbone = make_backbone(backbone, pretrained=pretrained, pretrained_path=pretrained_path)
         self.neck = DLANeck(self.backbone.channels, kind=neck, dcn_impl=dcn_impl)
         branch = (
             ComplementaryBranch(self.neck.out_channels, head_conv, horizon_profile) if complementary else None

@@ -3,8 +3,10 @@
 Predictions are read at the ground-truth integer centres of the ``M`` object slots of every image and the
 losses are computed on ``[B, M, ...]`` tensors under the slot mask, so every object uses the calibration,
 padding and ground plane of its own image (the released code shifts them when an image has no object).
-Means are sums divided by ``max(1, count)``; under DDP ``num_positive_reducer`` (e.g. an all-reduce
-average) is applied to each count first, so every process divides by the same global figure.
+Means are sums divided by ``max(1, count)``. Under DDP ``num_positive_reducer`` sums each count over the
+``num_replicas`` processes and every process divides by ``max(1, global count) / num_replicas``: DDP's
+gradient average then equals one process on the whole batch, also when a rank has no objects (the clamp
+is applied to the global count, never to a rank's share).
 
 The fixes against the release: ``y_glo`` is evaluated once at the ground-truth bottom-centre keypoint
 ``center + keypoints[8]`` (not the doubled centre), on the plane fitted without gradient to the current
@@ -147,6 +149,7 @@ def compute_losses(
     y_source: str = "horizon",
     horizon_fit: str = "ls",
     num_positive_reducer: Callable[[Tensor], Tensor] | None = None,
+    num_replicas: int = 1,
     zero_if_empty: bool = True,
 ) -> dict[str, Tensor]:
     """Named, weighted loss terms; the training objective is their sum.
@@ -157,7 +160,8 @@ def compute_losses(
         complementary: MonoCD (7 depths, horizon loss) or the MonoFlex baseline (4 depths).
         y_source: plane for the training-time ``y_glo``: ``horizon`` (fitted to the current prediction),
             ``fixed`` (flat road at ``camera_height``) or ``plane`` (``batch['ground_plane']``).
-        num_positive_reducer: applied to every normaliser count (float tensor) before ``max(1, .)``.
+        num_positive_reducer: maps a local count (float tensor) to its sum over the ``num_replicas``
+            processes (an all-reduce sum under DDP), before ``max(1, .)``.
         zero_if_empty: a batch with no object returns all terms as zeros (still in the graph), like the
             release's guard.
     """
@@ -165,7 +169,7 @@ def compute_losses(
         c = count.to(torch.float32)
         if num_positive_reducer is not None:
             c = num_positive_reducer(c)
-        return c.clamp(min=1.0)
+        return c.clamp(min=1.0) / num_replicas
 
     heat_logits = outputs["heatmap"]
     device = heat_logits.device

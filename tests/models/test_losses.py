@@ -271,7 +271,7 @@ def test_training_y_glo_is_taken_once_at_the_gt_bottom_keypoint():
 
 
 def test_split_batch_with_averaged_counts_equals_the_whole_batch():
-    # what DDP sees: each rank normalises its half by the all-reduced mean count, gradients are averaged,
+    # what DDP sees: each rank normalises its half by the all-reduced count / 2, gradients are averaged,
     # so the mean of the ranks' losses must equal the loss of the whole batch on one process
     batch = make_scene([SCENE_BOXES, SCENE_BOXES_2[:1], SCENE_BOXES_2, SCENE_BOXES[:3]])
     out = noisy(targets_to_outputs(batch, dim_mean=MEAN), scale=0.2)
@@ -282,11 +282,11 @@ def test_split_batch_with_averaged_counts_equals_the_whole_batch():
         rec = []
         losses(o, h, num_positive_reducer=lambda c, rec=rec: rec.append(c) or c)
         counts.append(rec)
-    means = [(a + b) / 2 for a, b in zip(*counts)]
+    sums = [a + b for a, b in zip(*counts)]
     per_rank = []
     for h, o in zip(halves, outs):
-        it = iter(means)
-        per_rank.append(losses(o, h, num_positive_reducer=lambda c, it=it: next(it)))
+        it = iter(sums)
+        per_rank.append(losses(o, h, num_positive_reducer=lambda c, it=it: next(it), num_replicas=2))
     whole = losses(out, batch)
     for name in LOSS_NAMES:
         torch.testing.assert_close((per_rank[0][name] + per_rank[1][name]) / 2, whole[name], rtol=1e-5, atol=1e-6,
