@@ -44,7 +44,7 @@ Behaviour we chose where the devkit has none (each is reported in :attr:`KittiEv
   sets (see :func:`evaluate`); the default stays the devkit's;
 * the *loose* setting applies its thresholds (Car 0.5, Pedestrian / Cyclist 0.25) to all four metrics;
   the widely used python evaluators keep the 2D box at 0.7 / 0.5 / 0.5 in their second table - pass
-  ``overlaps`` to get that.
+  ``overlaps=OVERLAPS_2D_STRICT`` to get that.
 
 Speed: IoUs are computed once per class and metric for all candidate pairs of all frames; the greedy
 matching runs for all frames and all 41 thresholds at once, stepping through the ground-truth objects in
@@ -74,10 +74,16 @@ MAX_OCCLUSION: tuple[int, ...] = (0, 1, 2)
 MAX_TRUNCATION: tuple[float, ...] = (0.15, 0.30, 0.50)
 METRICS: tuple[str, ...] = ("bbox", "aos", "bev", "3d")
 SETTINGS: tuple[str, ...] = ("strict", "loose")
-#: Minimum overlap per setting and class (applied to every metric, see the module docstring).
-OVERLAPS: dict[str, dict[str, float]] = {
+#: Minimum overlap per setting and class, applied to every metric (see the module docstring). A value
+#: may also be a ``{metric: threshold}`` dict ("bbox", "bev", "3d"; AOS uses "bbox").
+OVERLAPS: dict[str, dict[str, float | dict[str, float]]] = {
     "strict": {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5},
     "loose": {"Car": 0.5, "Pedestrian": 0.25, "Cyclist": 0.25},
+}
+#: The second table of the widely used python evaluators: loose BEV / 3D, but the 2D box stays strict.
+OVERLAPS_2D_STRICT: dict[str, dict[str, float | dict[str, float]]] = {
+    "strict": dict(OVERLAPS["strict"]),
+    "loose": {c: {"bbox": OVERLAPS["strict"][c], "bev": t, "3d": t} for c, t in OVERLAPS["loose"].items()},
 }
 N_SAMPLE_PTS = 41
 _NO_DETECTION = -10000000.0  # the devkit's "no candidate yet" score
@@ -94,8 +100,8 @@ class KittiEvalResult:
 
     ``ap[cls][setting][metric][R40|R11][difficulty]`` is AP in percent; ``precision[cls][setting][metric]
     [difficulty]`` the monotone 41-point curve (orientation similarity for ``aos``), ``recall`` the matching
-    recall at each of the curve's thresholds (zeros where there is no threshold). ``overlaps[setting][cls]``
-    are the thresholds used; ``num_gt[cls][difficulty]`` the valid ground-truth objects; ``seconds`` the wall
+    recall at each of the curve's thresholds (zeros where there is no threshold).
+    ``overlaps[setting][cls][bbox|bev|3d]`` are the thresholds used; ``num_gt[cls][difficulty]`` the valid ground-truth objects; ``seconds`` the wall
     time of the scoring (the files already read); ``flags`` lists every result that was decided by a
     convention rather than by data (see the module docstring).
     """
@@ -126,7 +132,8 @@ class KittiEvalResult:
             for setting, per_m in per_s.items():
                 thr = self.overlaps[setting][cls]
                 for rec in ("R40", "R11"):
-                    lines.append(f"{cls} AP_{rec}@{thr:.2f}, {thr:.2f}, {thr:.2f} ({setting}):")
+                    lines.append(f"{cls} AP_{rec}@{thr['bbox']:.2f}, {thr['bev']:.2f}, {thr['3d']:.2f} "
+                                 f"({setting}):")
                     for metric in METRICS:
                         if metric not in per_m:
                             continue
@@ -378,6 +385,16 @@ def _curve_counts(edges: _Edges, simple: np.ndarray, steps, gt_valid: np.ndarray
     return tp, used, matched, sim
 
 
+def _per_metric(value, setting: str, cls: str) -> dict[str, float]:
+    """A setting's threshold for a class as ``{"bbox", "bev", "3d"}`` (one number means all three)."""
+    if isinstance(value, Mapping):
+        missing = [m for m in ("bbox", "bev", "3d") if m not in value]
+        if missing:
+            raise MonocdError(f"{setting} overlaps of {cls} lack {', '.join(missing)}")
+        return {m: float(value[m]) for m in ("bbox", "bev", "3d")}
+    return {m: float(value) for m in ("bbox", "bev", "3d")}
+
+
 def _ap(curve: np.ndarray) -> dict[str, float]:
     s40 = 0.0
     for v in curve[1:]:
@@ -411,7 +428,8 @@ def evaluate(
         classes: any of ``overlaps``' classes (default Car, Pedestrian, Cyclist); case as in KITTI.
         metrics: a subset of ``("bbox", "aos", "bev", "3d")``.
         settings: a subset of ``overlaps``' keys (``"strict"``, ``"loose"``).
-        overlaps: minimum overlap per setting and class.
+        overlaps: minimum overlap per setting and class (a number, or ``{metric: number}`` for bbox / bev /
+            3d; :data:`OVERLAPS_2D_STRICT` reproduces the python evaluators' second table).
         sampling: ``"devkit"`` (default) takes the curve's score thresholds exactly as the devkit does. Its
             point i is the i-th sampled threshold, which sits at recall i/40 only when a class has at least
             41 valid objects: with n < 41 objects even a perfect detector gets only n curve points
@@ -441,8 +459,8 @@ def evaluate(
     g = _flatten([gt[k] for k in frame_ids])
     d = _flatten([dt.get(k) for k in frame_ids])
     n_frames = len(frame_ids)
-    result = KittiEvalResult(num_frames=n_frames,
-                             overlaps={s: {c: float(overlaps[s][c]) for c in classes} for s in settings})
+    thresholds_of = {s: {c: _per_metric(overlaps[s][c], s, c) for c in classes} for s in settings}
+    result = KittiEvalResult(num_frames=n_frames, overlaps=thresholds_of)
     if len(d) and np.any(d.alpha == -10):
         result.flags.append("some detections have alpha = -10 (no orientation): AOS is not meaningful")
 
@@ -496,10 +514,10 @@ def evaluate(
             det_active = det_valid | small  # ignored flag != -1
             valid_all = d_is_cls_all & (d_height >= MIN_HEIGHT[k])  # [Nd] valid detections, all frames
             for s in settings:
-                thr = float(overlaps[s][cls])
                 in_dc = np.zeros(len(d), dtype=bool)
-                in_dc[cls_det[ja[dc_overlap > thr]]] = True
+                in_dc[cls_det[ja[dc_overlap > thresholds_of[s][cls]["bbox"]]]] = True
                 for m in match_metrics:
+                    thr = thresholds_of[s][cls][m]
                     keep = (ious[m] > thr) & det_active[ib]
                     cd = d_sel[ib[keep]]  # detection row of each edge
                     uniq, det_local = np.unique(ib[keep], return_inverse=True)

@@ -9,7 +9,7 @@ import pytest
 
 from monocd.data.kitti import LabelArrays
 from monocd.errors import MonocdError
-from monocd.eval.kitti import DIFFICULTIES, METRICS, OVERLAPS, evaluate
+from monocd.eval.kitti import DIFFICULTIES, METRICS, OVERLAPS, OVERLAPS_2D_STRICT, evaluate
 from tests.eval.reference_devkit import reference_curves
 
 TYPES_GT = ["Car", "Car", "Car", "Van", "Pedestrian", "Pedestrian", "Person_sitting", "Cyclist", "Truck",
@@ -294,3 +294,21 @@ def test_bad_arguments():
     bad.dims = np.zeros(2)
     with pytest.raises(MonocdError, match="dims"):
         evaluate(gt, {"000000": bad})
+
+
+def test_per_metric_overlaps_python_tools_table():
+    """Loose 3D, strict 2D: a box with 2D IoU ~0.6 is a TP in loose 3D under both tables, but a 2D TP
+    only with the issue's loose setting (0.5), not with OVERLAPS_2D_STRICT (0.7)."""
+    n = 41
+    gt = easy_objects(n)
+    dt = {k: arrays(["Car"], v.box2d + [[0, 0, -20, 0]], v.dims, v.location, v.ry, v.alpha)
+          for k, v in gt.items()}  # 2D IoU 30/50 = 0.6
+    loose = evaluate(gt, dt, classes=("Car",))
+    tools = evaluate(gt, dt, classes=("Car",), overlaps=OVERLAPS_2D_STRICT)
+    assert loose.ap["Car"]["loose"]["bbox"]["R40"]["easy"] == pytest.approx(100.0)
+    assert tools.ap["Car"]["loose"]["bbox"]["R40"]["easy"] == 0.0
+    assert tools.ap["Car"]["loose"]["3d"]["R40"]["easy"] == pytest.approx(100.0)
+    assert tools.overlaps["loose"]["Car"] == {"bbox": 0.7, "bev": 0.5, "3d": 0.5}
+    assert "Car AP_R40@0.70, 0.50, 0.50 (loose):" in tools.format_table()
+    with pytest.raises(MonocdError, match="lack"):
+        evaluate(gt, dt, classes=("Car",), overlaps={"strict": {"Car": {"bbox": 0.7}}}, settings=("strict",))
