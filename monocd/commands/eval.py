@@ -60,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
                               sampling=args.sampling)
     total = time.perf_counter() - t0
     print(result.format_table())
-    print(f"scored {result.num_frames} frames in {result.seconds:.2f} s ({total:.2f} s with reading the files)")
+    print(f"scored {result.num_frames} frames in {result.seconds:.2f} s "
+          f"({total:.2f} s with reading the files)")
     if args.json:
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -41,8 +41,8 @@ from monocd.eval.kitti import (
 )
 
 __all__ = [
-    "CLASSES", "DIFFICULTIES", "METRICS", "OVERLAPS", "OVERLAPS_2D_STRICT", "SETTINGS", "KittiEvalResult", "ap_summary",
-    "bev_and_3d_iou_pairs", "bev_iou", "bev_iou_pairs", "branch_maes",
+    "CLASSES", "DIFFICULTIES", "METRICS", "OVERLAPS", "OVERLAPS_2D_STRICT", "SETTINGS", "KittiEvalResult",
+    "ap_summary", "bev_and_3d_iou_pairs", "bev_iou", "bev_iou_pairs", "branch_maes",
     "complementarity_score", "depth_mae", "esop", "esop_table", "evaluate", "evaluate_folders", "flip_depths",
     "iou2d", "iou2d_pairs", "iou3d", "iou3d_pairs", "mae_by_distance", "robustness_table", "y_glo_mae",
 ]

@@ -101,9 +101,9 @@ class KittiEvalResult:
     ``ap[cls][setting][metric][R40|R11][difficulty]`` is AP in percent; ``precision[cls][setting][metric]
     [difficulty]`` the monotone 41-point curve (orientation similarity for ``aos``), ``recall`` the matching
     recall at each of the curve's thresholds (zeros where there is no threshold).
-    ``overlaps[setting][cls][bbox|bev|3d]`` are the thresholds used; ``num_gt[cls][difficulty]`` the valid ground-truth objects; ``seconds`` the wall
-    time of the scoring (the files already read); ``flags`` lists every result that was decided by a
-    convention rather than by data (see the module docstring).
+    ``overlaps[setting][cls][bbox|bev|3d]`` are the thresholds used; ``num_gt[cls][difficulty]`` the valid
+    ground-truth objects; ``seconds`` the wall time of the scoring (the files already read); ``flags``
+    lists every result that was decided by a convention rather than by data (see the module docstring).
     """
 
     ap: dict = field(default_factory=dict)
