@@ -106,6 +106,42 @@ def set_variant(model: MonoCD, variant: str, device: torch.device) -> None:
     model.set_dcn_impl("torchvision" if variant == "released" else "auto")
 
 
+def variant_fn(model: MonoCD, variant: str, device: torch.device, fn: Callable[[], object]) -> Callable[[], object]:
+    def run() -> object:
+        set_variant(model, variant, device)
+        return fn()
+
+    return run
+
+
+def impl_fn(model: MonoCD, impl: str, fn: Callable[[], object]) -> Callable[[], object]:
+    def run() -> object:
+        model.set_dcn_impl(impl)
+        return fn()
+
+    return run
+
+
+def interleaved_times(fns: dict[str, Callable[[], object]], repeat: int, device: torch.device,
+                      warmup: int = 1) -> dict[str, list[float]]:
+    """Wall times (s) of each function, ``repeat`` rounds; the order alternates every round, so a load
+    change on a shared machine hits all of them alike."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for r in range(repeat):
+        for key in list(fns) if r % 2 == 0 else list(fns)[::-1]:
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            t0 = time.perf_counter()
+            fns[key]()
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            times[key].append(time.perf_counter() - t0)
+    return times
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
@@ -131,34 +167,41 @@ def main() -> None:
         decode = None
         result["decode_note"] = f"decoding skipped: {err}"
 
+    result["load_average_before"] = os.getloadavg()
     with torch.inference_mode():
-        # Parts, each variant: backbone (shared), neck, heads.
-        levels = model.backbone(image)
-        parts: dict[str, dict[str, float]] = {"released": {}, "fast": {}}
-        t_backbone = median_time(lambda: model.backbone(image), args.repeat, device)
         outputs: dict[str, dict[str, torch.Tensor]] = {}
         for variant in ("released", "fast"):
             set_variant(model, variant, device)
-            feats = model.neck(levels)
-            parts[variant]["backbone_s"] = t_backbone
-            parts[variant]["neck_s"] = median_time(lambda: model.neck(levels), args.repeat, device)  # noqa: B023
-            parts[variant]["heads_s"] = median_time(
-                lambda: model.heads(feats, ei, el), args.repeat, device  # noqa: B023
-            )
-            parts[variant]["forward_s"] = median_time(lambda: model(image, ei, el), args.repeat, device)
             outputs[variant] = model(image, ei, el)
-        # The three deformable-convolution implementations on the same neck input.
-        result["neck_impls_s"] = {}
-        for impl in ("torchvision", "grid_sample", "gather"):
-            model.set_dcn_impl(impl)
-            result["neck_impls_s"][impl] = (
-                parts["released"]["neck_s"] if impl == "torchvision"
-                else median_time(lambda: model.neck(levels), args.repeat, device)
-            )
         abs_d, rel_d = max_difference(outputs["released"], outputs["fast"])
         result["max_abs_diff"], result["max_rel_diff"] = abs_d, rel_d
         if rel_d > 1e-4:
             raise SystemExit(f"fast path differs from the released computation: {abs_d} (relative {rel_d})")
+
+        # Whole forward, the two variants interleaved so that both see the same machine load.
+        fwd = interleaved_times({v: variant_fn(model, v, device, lambda: model(image, ei, el))
+                                 for v in ("released", "fast")}, args.repeat, device)
+        # Parts: backbone (shared), neck per deformable-conv implementation, heads separate vs fused.
+        levels = model.backbone(image)
+        feats = model.neck(levels)
+        backbone = interleaved_times({"backbone": lambda: model.backbone(image)}, args.repeat, device)
+        neck = interleaved_times({impl: impl_fn(model, impl, lambda: model.neck(levels))
+                                  for impl in ("torchvision", "grid_sample", "gather")}, args.repeat, device)
+        heads = interleaved_times({v: variant_fn(model, v, device, lambda: model.heads(feats, ei, el))
+                                   for v in ("released", "fast")}, args.repeat, device)
+        set_variant(model, "fast", device)
+        fast_impl = model.neck.dla_up.ida_0.proj_1.conv.resolved_impl(device)  # what 'auto' picks here
+        parts: dict[str, dict[str, float]] = {}
+        for v, impl in (("released", "torchvision"), ("fast", fast_impl)):
+            parts[v] = {"backbone_s": statistics.median(backbone["backbone"]),
+                        "neck_s": statistics.median(neck[impl]),
+                        "heads_s": statistics.median(heads[v]),
+                        "forward_s": statistics.median(fwd[v])}
+        result["neck_impls_s"] = {impl: statistics.median(t) for impl, t in neck.items()}
+        result["forward_speedup_paired"] = statistics.median(
+            r / f for r, f in zip(fwd["released"], fwd["fast"])
+        )
+        result["forward_times_s"] = fwd
 
         if decode is not None:
             kwargs = {"P2": x["P2"], "pad": x["pad"], "image_size": x["image_size"],
@@ -181,6 +224,7 @@ def main() -> None:
 
         if device.type == "cuda":
             result["cuda"] = cuda_variants(model, image, ei, el, args.repeat, outputs["fast"])
+    result["load_average_after"] = os.getloadavg()
     print(json.dumps(result, indent=1))
     if args.json:
         with open(args.json, "w") as f:

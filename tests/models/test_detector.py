@@ -75,10 +75,10 @@ def test_initial_outputs_follow_release_init() -> None:
         assert out[key].abs().max() < 0.2  # sigma ~ 1 at init
 
 
-@pytest.mark.parametrize("complementary", [True, False])
-def test_gradients_reach_every_parameter(complementary: bool) -> None:
+@pytest.mark.parametrize(("complementary", "profile"), [(True, "paper"), (True, "released"), (False, "paper")])
+def test_gradients_reach_every_parameter(complementary: bool, profile: str) -> None:
     torch.manual_seed(0)
-    model = build_model(head_conv=4, complementary=complementary, horizon_profile="paper", neck="dcn").train()
+    model = build_model(head_conv=4, complementary=complementary, horizon_profile=profile, neck="dcn").train()
     edges, lens = edge_loop(2, 16, 16)
     out = model(torch.randn(2, 3, 64, 64), edges, lens)
     sum(v.square().mean() for v in out.values()).backward()
