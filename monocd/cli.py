@@ -15,9 +15,13 @@ from monocd.errors import MonocdError
 
 # Order is the order shown by ``monocd --help``.
 COMMANDS: tuple[str, ...] = (
+    "demo",
     "synth",
     "show",
+    "train",
     "eval",
+    "predict",
+    "analyze",
     "convert_official",
 )
 

@@ -9,8 +9,14 @@ prints the familiar table (class x metric x difficulty, AP|R40 and AP|R11, stric
 optionally writes ``{class: {"strict"|"loose": {"bbox"|"aos"|"bev"|"3d": {"R40"|"R11": {difficulty: AP}}}},
 "seconds": ...}``. The scoring itself is :func:`monocd.eval.kitti.evaluate_folders`.
 
-Checkpoint mode (``monocd eval CONFIG --ckpt CKPT``) is reserved for the engine: the positional ``CONFIG``
-is parsed already, and is refused until the engine provides it.
+Checkpoint mode::
+
+    monocd eval CONFIG --ckpt CKPT [--split val|test] [--data-root DIR] [--out DIR] [--set key=value]
+
+runs the checkpoint on the split of the config's dataset. On a labelled split it writes the result files to
+``--out`` (default ``<ckpt folder>/eval_<split>``), scores them with the same evaluator as folder mode and
+prints the depth diagnostics; on ``test`` it writes a KITTI test-server submission folder (one result file
+per frame id, zipped for upload by the user).
 """
 
 from __future__ import annotations
@@ -30,12 +36,18 @@ def register(sub) -> None:
         "eval", help="score KITTI result files against label_2 (official-equivalent AP)",
         description="Score a folder of KITTI result files (one <id>.txt per frame, 16 fields with the score) "
                     "against ground-truth label_2 files: 2D, AOS, BEV and 3D AP, R40 and R11.")
-    p.add_argument("config", nargs="?", default=None,
-                   help="YAML config: checkpoint mode with --ckpt (not available yet)")
+    p.add_argument("config", nargs="?", default=None, help="YAML config: checkpoint mode with --ckpt")
     p.add_argument("--ckpt", default=None, help="checkpoint to run (checkpoint mode)")
+    p.add_argument("--data-root", default=None, help="checkpoint mode: dataset root (overrides data.root)")
+    p.add_argument("--out", default=None, help="checkpoint mode: folder for the result files")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="checkpoint mode: dotted config override (repeatable)")
+    p.add_argument("--device", default="cpu", help="checkpoint mode: cpu | cuda")
     p.add_argument("--gt-dir", default=None, help="folder of ground-truth label files (label_2)")
     p.add_argument("--pred-dir", default=None, help="folder of result files; a missing file = no detections")
-    p.add_argument("--split", default=None, help="ImageSets file of frame ids (default: every label file)")
+    p.add_argument("--split", default=None,
+                   help="folder mode: ImageSets file of frame ids (default: every label file); "
+                        "checkpoint mode: split name, val (default) or test")
     p.add_argument("--classes", nargs="+", default=list(CLASSES), metavar="CLASS",
                    help=f"classes to score (default {' '.join(CLASSES)})")
     p.add_argument("--json", default=None, metavar="OUT", help="also write the APs as JSON to OUT")
@@ -47,8 +59,9 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.config is not None or args.ckpt is not None:
-        raise MonocdError("checkpoint mode not available (monocd eval CONFIG --ckpt CKPT needs the engine); "
-                          "score result files with --gt-dir and --pred-dir")
+        if args.config is None or args.ckpt is None:
+            raise MonocdError("checkpoint mode needs both CONFIG and --ckpt")
+        return run_checkpoint(args)
     if not args.gt_dir or not args.pred_dir:
         raise MonocdError("folder mode needs both --gt-dir and --pred-dir")
     from monocd.data.kitti import read_split
@@ -67,4 +80,38 @@ def run(args: argparse.Namespace) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(result.to_json() + "\n")
         print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def run_checkpoint(args: argparse.Namespace) -> int:
+    import torch
+
+    from monocd.commands.train import config_from_args
+    from monocd.engine import build, inference
+    from monocd.engine.checkpoint import load_checkpoint, model_state_from
+    from monocd.engine.predictor import build_without_pretrained
+
+    cfg = config_from_args(args)
+    split = args.split or cfg.data.val_split
+    model = build.build_model(build_without_pretrained(cfg))
+    model.load_state_dict(model_state_from(load_checkpoint(args.ckpt), args.ckpt))
+    device = torch.device(args.device)
+    model.to(device)
+    out = Path(args.out) if args.out else Path(args.ckpt).parent / f"eval_{split}"
+    dataset = build.build_dataset(cfg, split=split, train=False)
+    preds = inference.predict_split(cfg, model, device, dataset, progress=True)
+    inference.write_results(preds.detections, out)
+    if not dataset.has_labels:
+        print(f"wrote {len(preds.detections)} result files for the KITTI test server to {out} "
+              f"(zip the .txt files: cd {out} && zip ../submission.zip *.txt)")
+        return 0
+    from monocd.eval.kitti import evaluate_folders
+
+    classes = tuple(c for c in args.classes if c in cfg.data.classes) or tuple(cfg.data.classes)
+    result = evaluate_folders(dataset.base / "label_2", out, dataset.ids, classes=classes, sampling=args.sampling)
+    print(result.format_table())
+    print(inference.format_metrics({"depth": inference.depth_metrics(preds.records)}))
+    if args.json:
+        Path(args.json).write_text(result.to_json() + "\n")
+    print(f"result files in {out}")
     return 0

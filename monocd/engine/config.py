@@ -91,6 +91,8 @@ class EvalSettings:
     interval: int = 1  # epochs between evaluations on val (0: only at the end)
     select_metric: str = "Car/strict/3d/R40/moderate"  # the "best" checkpoint's criterion (best on val)
     max_frames: int = 0  # 0: all val frames
+    # AP curve sampling: "devkit" (official; needs >= 41 objects per class and difficulty) or "recall"
+    sampling: Literal["devkit", "recall"] = "devkit"
 
 
 @dataclass(frozen=True)

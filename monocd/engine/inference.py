@@ -56,10 +56,30 @@ class BranchRecords:
 
 
 @dataclass
+class DetectionRecords:
+    """The valid detections of one frame as arrays (D rows), with the depth of every branch, for the flip
+    experiment: ``z_match`` is the depth of the ground-truth object whose integer target centre is nearest
+    to the detection's peak (as the release does; nan when the frame has no filtered object)."""
+
+    cls: np.ndarray  # [D] int
+    score: np.ndarray  # [D]
+    heat: np.ndarray  # [D]
+    box2d: np.ndarray  # [D, 4]
+    dims: np.ndarray  # [D, 3] h w l
+    location: np.ndarray  # [D, 3] bottom centre
+    alpha: np.ndarray  # [D]
+    depths: np.ndarray  # [D, n]
+    sigmas: np.ndarray  # [D, n]
+    z_match: np.ndarray  # [D]
+    P2: np.ndarray  # [3, 4]
+
+
+@dataclass
 class SplitPredictions:
     detections: dict[str, list]  # frame id -> list[KittiObject]
     records: BranchRecords | None
     horizons: dict[str, tuple[float, float]]  # frame id -> predicted (k, b) img px
+    frames: dict[str, DetectionRecords] = field(default_factory=dict)
 
 
 def _shard(n: int) -> list[int]:
@@ -69,7 +89,7 @@ def _shard(n: int) -> list[int]:
 @torch.no_grad()
 def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dataset, *,
                   batch_size: int = 4, records: bool = True, decode_overrides: dict | None = None,
-                  progress: bool = False) -> SplitPredictions:
+                  progress: bool = False, detection_records: bool = False) -> SplitPredictions:
     """Run ``model`` over ``dataset`` (any :class:`~monocd.data.dataset.KittiDataset`), gathered on rank 0."""
     was_training = model.training
     model.eval()
@@ -85,6 +105,7 @@ def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dat
         loader = tqdm(loader, desc="inference", dynamic_ncols=True, mininterval=2.0)
     detections: dict[str, list] = {}
     horizons: dict[str, tuple[float, float]] = {}
+    frames: dict[str, DetectionRecords] = {}
     parts: list[BranchRecords] = []
     branches = BRANCHES_MONOCD if cfg.model.complementary else BRANCHES_BASELINE
     for batch in loader:
@@ -97,6 +118,8 @@ def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dat
         for b, fid in enumerate(batch["frame_id"]):
             detections[fid] = to_kitti_objects(det, b, cfg.data.classes)
             horizons[fid] = tuple(float(v) for v in det["horizon_line"][b].cpu())
+        if detection_records:
+            frames.update(_detection_records(det, batch))
         if records and batch["mask"].any():
             Wo = outputs["heatmap"].shape[-1]
             idx = batch["center"][..., 1] * Wo + batch["center"][..., 0]  # [B, M] flat out px
@@ -110,19 +133,43 @@ def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dat
                 frame=[fid for b, fid in enumerate(batch["frame_id"]) for _ in range(int(m[b].sum()))],
             ))
     model.train(was_training)
-    gathered = distributed.all_gather_objects((detections, horizons, parts))
-    all_det, all_hz, all_parts = {}, {}, []
-    for d, h, p in gathered:
+    gathered = distributed.all_gather_objects((detections, horizons, parts, frames))
+    all_det, all_hz, all_parts, all_frames = {}, {}, [], {}
+    for d, h, p, f in gathered:
         all_det.update(d)
         all_hz.update(h)
         all_parts.extend(p)
+        all_frames.update(f)
     rec = BranchRecords.concat(all_parts) if all_parts else None
-    return SplitPredictions(detections=all_det, records=rec, horizons=all_hz)
+    return SplitPredictions(detections=all_det, records=rec, horizons=all_hz, frames=all_frames)
+
+
+def _detection_records(det: dict, batch: dict) -> dict[str, DetectionRecords]:
+    """Per frame, the valid detections and the nearest filtered ground truth's depth (batched match)."""
+    peak = det["peak"]  # [B, K, 2] out px
+    gt_c = batch["center"].to(peak.dtype)  # [B, M, 2]
+    dist = (peak[:, :, None, :] - gt_c[:, None, :, :]).norm(dim=-1)  # [B, K, M]
+    dist = dist.masked_fill(~batch["mask"][:, None, :], float("inf"))
+    nearest = dist.argmin(-1)  # [B, K]
+    z_match = batch["depth"].gather(1, nearest).to(peak.dtype)  # [B, K]
+    z_match = torch.where(batch["mask"].any(-1, keepdim=True), z_match, torch.full_like(z_match, float("nan")))
+    out = {}
+    for b, fid in enumerate(batch["frame_id"]):
+        v = det["valid"][b]
+        out[fid] = DetectionRecords(
+            **{k: det[k][b][v].cpu().numpy() for k in ("cls", "score", "heat", "box2d", "dims", "location",
+                                                       "alpha", "depths", "sigmas")},
+            z_match=z_match[b][v].cpu().numpy(), P2=batch["P2"][b].cpu().numpy())
+    return out
+
+
+def read_ground_truth_frame(dataset, frame_id: str) -> LabelArrays:
+    return objects_to_arrays(read_label(dataset.path("label_2", frame_id), known_types=dataset.known_types))
 
 
 def read_ground_truth(dataset) -> dict[str, LabelArrays]:
     """Every object of each frame's label file (the evaluator applies its own rules)."""
-    return {fid: objects_to_arrays(read_label(dataset.path("label_2", fid))) for fid in dataset.ids}
+    return {fid: read_ground_truth_frame(dataset, fid) for fid in dataset.ids}
 
 
 def depth_metrics(rec: BranchRecords | None) -> dict:
@@ -157,7 +204,7 @@ def evaluate_split(cfg: Config, model: torch.nn.Module, device: torch.device, *,
     gt = read_ground_truth(dataset)
     dt = {fid: objects_to_arrays(objs) for fid, objs in preds.detections.items()}
     classes = [c for c in cfg.data.classes if c in ("Car", "Pedestrian", "Cyclist")]
-    result = evaluate(gt, dt, classes)
+    result = evaluate(gt, dt, classes, sampling=cfg.eval.sampling)
     return {"ap": result.to_json_dict(), "depth": depth_metrics(preds.records), "frames": len(dataset.ids),
             "table": result.format_table()}
 

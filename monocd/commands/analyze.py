@@ -1,0 +1,55 @@
+"""``monocd analyze CONFIG --ckpt CKPT``: the paper's complementarity study on the validation split."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(sub) -> None:
+    from monocd.commands.train import add_config_args
+
+    p = sub.add_parser("analyze", help="complementarity study: per-branch depth errors, ESOP, CS, flip experiment",
+                       description="Per-branch depth MAE, ESOP of every branch vs the direct depth, CS, y_glo "
+                                   "MAE, depth MAE by distance, the robustness table by y_glo error, the flip "
+                                   "experiment (paper Sec. 3.2) with a Fig. 2-like plot, and the decode-time "
+                                   "ablations of Tables 3-4, on the config's validation split.")
+    add_config_args(p)
+    p.add_argument("--ckpt", required=True, help="checkpoint to analyse")
+    p.add_argument("--split", default=None, help="split name (default: the config's val split)")
+    p.add_argument("--out", default=None, help="folder for analysis.md / analysis.json / flip.png "
+                                              "(default <ckpt folder>/analysis)")
+    p.add_argument("--metric", default="Car/strict/3d/R40/moderate",
+                   help="the AP reported by the flip and ablation tables (Class/setting/metric/R40|R11/difficulty)")
+    p.add_argument("--max-frames", type=int, default=0, help="analyse only the first N frames (0: all)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the flipped-object choice")
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import torch
+
+    from monocd.commands.train import config_from_args
+    from monocd.engine import analysis, build
+    from monocd.engine.checkpoint import load_checkpoint, model_state_from
+    from monocd.engine.predictor import build_without_pretrained
+
+    cfg = config_from_args(args)
+    model = build.build_model(build_without_pretrained(cfg))
+    model.load_state_dict(model_state_from(load_checkpoint(args.ckpt), args.ckpt))
+    device = torch.device(args.device)
+    res = analysis.analyze(cfg, model.to(device), device, split=args.split, metric=args.metric, seed=args.seed,
+                           max_frames=args.max_frames)
+    out = Path(args.out) if args.out else Path(args.ckpt).parent / "analysis"
+    out.mkdir(parents=True, exist_ok=True)
+    text = analysis.format_markdown(res)
+    (out / "analysis.md").write_text(text + "\n")
+    (out / "analysis.json").write_text(json.dumps(dataclasses.asdict(res), indent=1, default=float))
+    analysis.plot_flip(res, out / "flip.png")
+    print(text)
+    print(f"wrote {out / 'analysis.md'}, analysis.json and flip.png")
+    return 0

@@ -1,0 +1,141 @@
+"""The engine's commands end to end on tiny inputs: predict, eval (checkpoint mode), analyze."""
+
+import json
+import shutil
+
+import pytest
+import torch
+
+from monocd.cli import main
+from monocd.data.kitti import read_label
+from monocd.engine import build
+from monocd.engine.checkpoint import atomic_save
+from monocd.engine.config import config_to_dict, load_config
+from monocd.eval.kitti import evaluate_folders
+from tests.conftest import KITTI_FIXTURE
+
+TINY = "configs/tiny_cpu.yaml"
+
+
+def write_checkpoint(path, *overrides):
+    cfg = load_config(TINY, list(overrides))
+    torch.manual_seed(0)
+    model = build.build_model(cfg)
+    atomic_save({"model": model.state_dict(), "config": config_to_dict(cfg)}, path)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "random.pth"
+    # a low threshold so that the random network produces some boxes
+    write_checkpoint(path, "decode.score_threshold=0.0", "decode.max_detections=5")
+    return path
+
+
+def test_predict_on_real_fixtures(ckpt, tmp_path, capsys):
+    images = KITTI_FIXTURE / "training" / "image_2"
+    calib = KITTI_FIXTURE / "training" / "calib" / "000001.txt"
+    rc = main(["predict", "--ckpt", str(ckpt), "--images", str(images / "*.png"), "--calib", str(calib),
+               "--out", str(tmp_path), "--viz"])
+    assert rc == 0
+    for fid in ("000000", "000001", "000002"):
+        objs = read_label(tmp_path / f"{fid}.txt", require_score=True)
+        assert len(objs) == 5
+        rec = json.loads((tmp_path / f"{fid}.json").read_text())
+        assert rec["fit"].startswith("resized")  # 1242x375 does not fit the tiny 256x96 canvas
+        assert len(rec["objects"]) == 5 and len(rec["objects"][0]["branch_depths"]) == 7
+        # boxes are in the original image's pixels
+        W, H = rec["image_size"]
+        for o in objs:
+            assert 0 <= o.box2d[0] <= o.box2d[2] <= W - 1 and 0 <= o.box2d[1] <= o.box2d[3] <= H - 1
+        assert (tmp_path / f"{fid}.png").is_file()
+    assert "resized" in capsys.readouterr().out
+
+
+def test_predict_with_intrinsics_pads_small_images(ckpt, tmp_path):
+    import cv2
+
+    img = cv2.imread(str(KITTI_FIXTURE / "training" / "image_2" / "000001.png"))
+    small = cv2.resize(img, (248, 75))
+    cv2.imwrite(str(tmp_path / "mine.jpg"), small)
+    rc = main(["predict", "--ckpt", str(ckpt), "--images", str(tmp_path / "mine.jpg"),
+               "--intrinsics", "144.3,144.3,121.9,34.6", "--out", str(tmp_path / "out")])
+    assert rc == 0
+    assert json.loads((tmp_path / "out" / "mine.json").read_text())["fit"] == "padded"
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--calib", "missing_calib.txt"], "calibration file not found"),
+    (["--intrinsics", "1,2,3"], "fx,fy,cx,cy"),
+])
+def test_predict_bad_camera(ckpt, tmp_path, capsys, args, match):
+    img = KITTI_FIXTURE / "training" / "image_2" / "000000.png"
+    rc = main(["predict", "--ckpt", str(ckpt), "--images", str(img), "--out", str(tmp_path), *args])
+    assert rc == 2 and match in capsys.readouterr().err
+
+
+def test_predict_missing_or_broken_image(ckpt, tmp_path, capsys):
+    calib = KITTI_FIXTURE / "training" / "calib" / "000000.txt"
+    rc = main(["predict", "--ckpt", str(ckpt), "--images", str(tmp_path / "nope.png"), "--calib", str(calib),
+               "--out", str(tmp_path)])
+    assert rc == 2 and "nope.png: image file not found" in capsys.readouterr().err
+    (tmp_path / "broken.png").write_bytes(b"\x89PNG not really")
+    rc = main(["predict", "--ckpt", str(ckpt), "--images", str(tmp_path / "broken.png"), "--calib", str(calib),
+               "--out", str(tmp_path)])
+    assert rc == 2 and "broken.png" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    from monocd.data.synthetic import generate_dataset
+
+    root = tmp_path_factory.mktemp("tinyeval") / "data"
+    generate_dataset(root, frames=10, seed=5, size=(256, 96), val_fraction=0.3)
+    return root
+
+
+def test_eval_checkpoint_mode_equals_the_evaluator(ckpt, tiny_root, tmp_path, capsys):
+    out = tmp_path / "results"
+    js = tmp_path / "ap.json"
+    rc = main(["eval", TINY, "--ckpt", str(ckpt), "--data-root", str(tiny_root), "--set", "data.synthetic=false",
+               "--set", "decode.score_threshold=0.0", "--out", str(out), "--json", str(js)])
+    assert rc == 0
+    ids = sorted(p.stem for p in out.glob("*.txt"))
+    assert ids == sorted((tiny_root / "ImageSets" / "val.txt").read_text().split())
+    direct = evaluate_folders(tiny_root / "training" / "label_2", out, ids, classes=("Car",))
+    assert json.loads(js.read_text())["Car"] == json.loads(direct.to_json())["Car"]
+    assert "depth MAE" in capsys.readouterr().out
+
+
+def test_eval_checkpoint_on_test_split_writes_a_submission(ckpt, tiny_root, tmp_path):
+    root = tmp_path / "kitti"
+    shutil.copytree(tiny_root, root)
+    (root / "training").rename(root / "testing")
+    shutil.rmtree(root / "testing" / "label_2")
+    (root / "ImageSets" / "test.txt").write_text((root / "ImageSets" / "val.txt").read_text())
+    rc = main(["eval", TINY, "--ckpt", str(ckpt), "--data-root", str(root), "--set", "data.synthetic=false",
+               "--split", "test", "--out", str(tmp_path / "sub")])
+    assert rc == 0
+    assert len(list((tmp_path / "sub").glob("*.txt"))) == len((root / "ImageSets" / "test.txt").read_text().split())
+
+
+def test_analyze_writes_every_section(ckpt, tiny_root, tmp_path):
+    rc = main(["analyze", TINY, "--ckpt", str(ckpt), "--data-root", str(tiny_root), "--set", "data.synthetic=false",
+               "--set", "decode.score_threshold=0.0", "--set", "eval.sampling=recall", "--out", str(tmp_path)])
+    assert rc == 0
+    text = (tmp_path / "analysis.md").read_text()
+    for section in ("Depth branches", "Depth MAE by distance", "Robustness", "Flip experiment",
+                    "Decode-time ablations"):
+        assert section in text
+    data = json.loads((tmp_path / "analysis.json").read_text())
+    assert set(data["flip_count"]) == {str(k) for k in range(8)}
+    assert (tmp_path / "flip.png").is_file()
+
+
+def test_cli_help_lists_every_command(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    for name in ("demo", "synth", "show", "train", "eval", "predict", "analyze", "convert-official"):
+        assert name in text
