@@ -7,6 +7,7 @@ on CUDA) and the 11 stems fused into one convolution (BN folded into it at infer
 deformable sampling is not the identity), one 1242x375 KITTI-sized image padded onto the canvas.
 
     .venv/bin/python benchmarks/latency.py [--threads 2] [--repeat 3] [--device cpu|cuda] [--json out.json]
+        [--train-step N]
 
 Prints one JSON object: parameters, FLOPs (torch.utils.flop_counter on the fast path: convolutions and
 matrix products; bilinear sampling is not counted), median latency of each part (backbone, neck, heads)
@@ -150,6 +151,9 @@ def main() -> None:
     parser.add_argument("--head-conv", type=int, default=256)
     parser.add_argument("--canvas", type=int, nargs=2, default=(1280, 384), metavar=("W", "H"))
     parser.add_argument("--json", default=None, help="also write the JSON object to this file")
+    parser.add_argument("--train-step", type=int, default=0, metavar="N",
+                        help="also time N interleaved training steps (forward + backward of a proxy loss, "
+                        "batch 1, train mode) per variant")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -224,11 +228,28 @@ def main() -> None:
 
         if device.type == "cuda":
             result["cuda"] = cuda_variants(model, image, ei, el, args.repeat, outputs["fast"])
+    if args.train_step:
+        result["train_step_s"] = train_steps(model, image, ei, el, args.train_step, device)
     result["load_average_after"] = os.getloadavg()
     print(json.dumps(result, indent=1))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)
+
+
+def train_steps(model: MonoCD, image, ei, el, n: int, device: torch.device) -> dict[str, list[float]]:
+    """Forward + backward (sum of squared outputs as a stand-in loss) in train mode, per variant."""
+    model.train()
+
+    def step() -> None:
+        model.zero_grad(set_to_none=True)
+        out = model(image, ei, el)
+        sum(v.float().square().mean() for v in out.values()).backward()
+
+    fns = {v: variant_fn(model, v, device, step) for v in ("released", "fast")}
+    times = interleaved_times(fns, n, device, warmup=0)
+    model.eval()
+    return times
 
 
 def cuda_variants(model: MonoCD, image, ei, el, repeat: int, ref: dict[str, torch.Tensor]) -> dict:

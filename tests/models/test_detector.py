@@ -46,13 +46,14 @@ def test_small_canvas_shapes(profile: str, complementary: bool, b: int) -> None:
     assert (model.heads.complementary is not None) == complementary
 
 
-def test_full_canvas_shapes() -> None:
-    """The released canvas 1280 x 384 -> 320 x 96 maps (one forward at this size: slow on CPU)."""
+@pytest.mark.parametrize("b", [1, 2])
+def test_full_canvas_shapes(b: int) -> None:
+    """The released canvas 1280 x 384 -> 320 x 96 maps (one forward per batch size: slow on CPU)."""
     model = build_model(head_conv=4, neck="plain").eval()
-    edges, lens = edge_loop(2, 96, 320, x_min=5, y_min=1)
+    edges, lens = edge_loop(b, 96, 320, x_min=5, y_min=1)
     with torch.no_grad():
-        out = model(torch.randn(2, 3, 384, 1280), edges, lens)
-    _check(out, 2, 96, 320, True)
+        out = model(torch.randn(b, 3, 384, 1280), edges, lens)
+    _check(out, b, 96, 320, True)
 
 
 def test_released_size_and_parameters() -> None:
