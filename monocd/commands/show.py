@@ -9,11 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import cv2
-
-from monocd.data.kitti import read_label, read_p2, read_plane
 from monocd.errors import FileFormatError, MonocdError
-from monocd.viz.scene import display_scale, frame_view
 
 
 def register(subparsers) -> None:
@@ -34,6 +30,11 @@ def show_frame(root: Path, frame_id: str, out: Path, *, split: str = "training",
 
     Images under 300 rows are enlarged by an integer factor (:func:`display_scale`) so boxes stay legible.
     """
+    import cv2
+
+    from monocd.data.kitti import read_label, read_p2, read_plane
+    from monocd.viz.scene import display_scale, frame_view
+
     base = Path(root) / split
     if not base.is_dir():
         raise MonocdError(f"{base}: no such folder (ROOT must hold '{split}/')")

@@ -87,7 +87,9 @@ def test_malformed_prediction_line_names_file_and_line(kitti_root, tmp_path, lin
 
 def test_checkpoint_mode_and_missing_folders(tmp_path, capsys):
     assert main(["eval", "configs/x.yaml", "--ckpt", "model.pth"]) == 2
-    assert "checkpoint mode not available" in capsys.readouterr().err
+    assert "config file not found" in capsys.readouterr().err
+    assert main(["eval", "configs/tiny_cpu.yaml"]) == 2
+    assert "needs both CONFIG and --ckpt" in capsys.readouterr().err
     assert main(["eval", "--gt-dir", str(tmp_path)]) == 2
     assert main(["eval", "--gt-dir", str(tmp_path / "no"), "--pred-dir", str(tmp_path)]) == 2
     assert "not found" in capsys.readouterr().err
