@@ -48,7 +48,7 @@ def ensure_data(cfg: Config, root: str | Path | None = None) -> Path:
         from monocd.data.synthetic import generate_dataset
 
         generate_dataset(root, frames=cfg.data.synthetic_frames, seed=cfg.data.synthetic_seed,
-                         size=tuple(cfg.data.synthetic_size))
+                         size=tuple(cfg.data.synthetic_size), val_fraction=cfg.data.synthetic_val_fraction)
     if not root.is_dir():
         raise MonocdError(f"dataset root {root} does not exist (set data.root or --data-root)")
     return root
@@ -139,6 +139,43 @@ def log_metrics(writer, metrics: dict, step: int) -> None:
     for name, v in metrics.get("depth", {}).items():
         if isinstance(v, (int, float)):
             writer.add_scalar(f"val_depth/{name}", v, step)
+
+
+def log_images(writer, cfg: Config, model: torch.nn.Module, device: torch.device, step: int) -> None:
+    """TensorBoard pictures of the first val frame: detections (front view + BEV) and the predicted horizon
+    heatmap over the image."""
+    import cv2
+
+    from monocd.engine.pictures import prediction_view
+    from monocd.models.decode import decode, to_kitti_objects
+    from monocd.viz import overlay_heatmap
+
+    dataset = build_dataset(cfg, split=cfg.data.val_split, train=False)
+    if not len(dataset):
+        return
+    sample = collate([dataset[0]])
+    was = model.training
+    model.eval()
+    with torch.no_grad():
+        out = model(sample["image"].to(device), sample["edge_indices"].to(device), sample["edge_len"].to(device))
+        kw = decode_kwargs(cfg)
+        kw["dim_mean"] = kw["dim_mean"].to(device)
+        det = decode(out, P2=sample["P2"].to(device), pad=sample["pad"].to(device),
+                     image_size=sample["image_size"].to(device), **kw)
+    model.train(was)
+    fid = sample["frame_id"][0]
+    from monocd.data.dataset import read_image
+
+    bgr = cv2.cvtColor(read_image(dataset.path(dataset.image_dir, fid, "png")), cv2.COLOR_RGB2BGR)
+    P2 = sample["P2"][0].double().numpy()
+    plane = det["ground_plane"][0].double().cpu().numpy()
+    view = prediction_view(bgr, P2, to_kitti_objects(det, 0, cfg.data.classes),
+                           gt=dataset.load_labels(fid), plane=plane if (plane == plane).all() else None)
+    writer.add_image("val/detections", cv2.cvtColor(view, cv2.COLOR_BGR2RGB), step, dataformats="HWC")
+    if "horizon" in out:
+        heat = torch.sigmoid(out["horizon"][0, 0]).cpu().numpy()
+        over = overlay_heatmap(bgr, heat, pad=tuple(int(v) for v in sample["pad"][0]), down_ratio=cfg.data.down_ratio)
+        writer.add_image("val/horizon_heatmap", cv2.cvtColor(over, cv2.COLOR_BGR2RGB), step, dataformats="HWC")
 
 
 def format_metrics(metrics: dict, title: str = "") -> str:

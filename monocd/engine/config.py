@@ -43,6 +43,7 @@ class DataSettings:
     synthetic_frames: int = 0
     synthetic_size: tuple[int, int] = (1242, 375)
     synthetic_seed: int = 0
+    synthetic_val_fraction: float = 0.2
 
 
 @dataclass(frozen=True)

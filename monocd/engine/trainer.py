@@ -251,7 +251,8 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
                         f.write(json.dumps(metrics) + "\n")
                     if writer is not None:
                         build.log_metrics(writer, metrics, iteration)
-                    log(build.format_metrics(metrics, title=f"epoch {ep} (val)"))
+                        build.log_images(writer, cfg, model, dev, iteration)
+                    log(build.format_metrics(metrics, title=f"epoch {ep}: last model on val"))
                     if score > best_score:
                         best_score = score
                         save("best.pth", rngs)
@@ -266,6 +267,11 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
     distributed.barrier()
     if main:
         log(f"trained {iteration} iterations in {time.time() - t_start:.0f} s; checkpoints in {out_dir}")
+        if history:
+            best = max(history, key=lambda m: build.select_score(m, cfg.eval.select_metric))
+            log(f"{cfg.eval.select_metric}: last epoch ({history[-1]['epoch']}) "
+                f"{build.select_score(history[-1], cfg.eval.select_metric):.2f}; best on val (epoch {best['epoch']}, "
+                f"best.pth, selected on the validation split) {build.select_score(best, cfg.eval.select_metric):.2f}")
     return TrainResult(out_dir=out_dir, iterations=iteration, epochs=iteration // iters_per_epoch,
                        last_losses=last, history=history, skipped_steps=skipped, loss_history=loss_history,
                        model=model)

@@ -131,3 +131,25 @@ def test_ddp_two_gloo_processes_match_one_process(tiny_root, tmp_path):
     diffs = torch.cat([(a[k].double() - b[k].double()).abs().flatten() for k in a])
     assert float(diffs.max()) <= 2 * cfg.solver.lr * 2
     assert float((diffs > 1e-6).double().mean()) < 1e-3
+
+
+def test_periodic_evaluation_writes_best_metrics_and_pictures(tiny_root, tmp_path):
+    import json
+
+    logs = []
+    cfg = tiny_cfg(tiny_root, "solver.epochs=2", "eval.interval=1", "decode.score_threshold=0.0",
+                   "eval.sampling=recall")
+    res = train(cfg, tmp_path / "run", progress=False, log=logs.append, device="cpu")
+    lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 2 and len(res.history) == 2
+    m = json.loads(lines[-1])
+    assert m["epoch"] == 2 and "Car" in m["ap"] and m["depth"]["objects"] > 0
+    assert {"direct_mae", "comp_center_mae", "esop_comp_center", "cs", "y_glo_mae"} <= set(m["depth"])
+    assert (tmp_path / "run" / "best.pth").is_file()
+    assert any("best on val" in s for s in logs) and any("last model on val" in s for s in logs)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ea = EventAccumulator(str(tmp_path / "run" / "tb"))
+    ea.Reload()
+    assert {"val/detections", "val/horizon_heatmap"} <= set(ea.Tags()["images"])
+    assert "loss/horizon_hm_loss" in ea.Tags()["scalars"] and "lr" in ea.Tags()["scalars"]

@@ -1,0 +1,35 @@
+"""The synthetic complementary-depth benchmark at tiny sizes: every section, finite numbers."""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def load_benchmark():
+    spec = importlib.util.spec_from_file_location("complementary", ROOT / "benchmarks" / "complementary.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_smoke_run_produces_every_section(tmp_path):
+    bench = load_benchmark()
+    out = tmp_path / "complementary.md"
+    assert bench.main(["--smoke", "--seeds", "2", "--work", str(tmp_path / "work"), "--out", str(out)]) == 0
+    text = out.read_text()
+    for section in ("## AP|R40, Car", "## Depth at the ground-truth centres", "## Combined-depth MAE by distance",
+                    "## Robustness", "## Decode-time ablations", "## Flip experiment", "## Reading"):
+        assert section in text, section
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert set(data["models"]) == {"MonoFlex baseline", "MonoCD (paper)"}
+    for runs in data["models"].values():
+        assert len(runs) == 2
+        for r in runs:
+            assert math.isfinite(r["depth"]["combined_mae"]) and math.isfinite(r["depth"]["cs"])
+            assert all(math.isfinite(v) for v in r["flip_count"].values())
+    mono = data["models"]["MonoCD (paper)"][0]
+    assert math.isfinite(mono["depth"]["y_glo_mae"]) and len(mono["ablations"]) == 6
+    assert (tmp_path / "complementary_flip.png").is_file()
