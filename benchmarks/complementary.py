@@ -26,7 +26,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from monocd.engine import analysis, build, inference  # noqa: E402
+from monocd.engine import analysis, build  # noqa: E402
 from monocd.engine.config import load_config  # noqa: E402
 from monocd.engine.trainer import train  # noqa: E402
 
