@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
 import sys
 import time
 from pathlib import Path
@@ -25,6 +24,9 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from machine import machine_info  # noqa: E402  (benchmarks/machine.py)
 
 from monocd.engine import analysis, build  # noqa: E402
 from monocd.engine.config import load_config  # noqa: E402
@@ -36,19 +38,6 @@ SMOKE = ["data.synthetic_frames=12", "data.synthetic_size=[256,96]", "data.canva
          "data.num_workers=0"]
 AP_KEYS = [(m, s) for s in ("loose", "strict") for m in ("bbox", "bev", "3d")]
 DIFFS = ("easy", "moderate", "hard")
-
-
-def machine() -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "threads": torch.get_num_threads(), "torch": torch.__version__, "python": platform.python_version(),
-            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:
@@ -68,7 +57,7 @@ def run(args: argparse.Namespace) -> dict:
     overrides = [f"data.root={work / 'data'}", *(SMOKE if args.smoke else []), *args.overrides]
     device = torch.device(args.device)
     t0 = time.time()
-    results: dict = {"models": {}, "machine": machine(), "command": " ".join(["python", *sys.argv])}
+    results: dict = {"models": {}, "machine": machine_info(args.device), "command": " ".join(["python", *sys.argv])}
     for name, path in MODELS.items():
         per_seed = []
         for seed in range(args.seeds):

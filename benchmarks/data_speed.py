@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shutil
 import statistics
 import tempfile
@@ -27,6 +25,7 @@ from pathlib import Path
 
 import cv2
 import torch
+from machine import machine_info  # benchmarks/machine.py: the script folder is on sys.path
 
 from monocd.data import dataset as ds_mod
 from monocd.data import targets as tg_mod
@@ -34,16 +33,6 @@ from monocd.data.dataset import KittiDataset, collate
 from monocd.data.kitti import write_split
 
 FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "kitti"
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def make_data(kind: str, frames: int, tmp: Path) -> tuple[Path, str]:
@@ -132,8 +121,7 @@ def main() -> None:
             count = sum(len(b["frame_id"]) for b in loader)
             result["loader"] = {"workers": args.loader_workers, "batch_size": 8,
                                 "samples_per_s": round(count / (time.perf_counter() - t), 1)}
-        result["machine"] = {"cpu": cpu_model(), "cores": os.cpu_count(), "torch": torch.__version__,
-                             "opencv": cv2.__version__, "python": platform.python_version(), "device": "cpu"}
+        result["machine"] = {**machine_info("cpu"), "opencv": cv2.__version__}
         print(json.dumps(result))
 
 

@@ -20,11 +20,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import time
 
 import numpy as np
+from machine import machine_info  # benchmarks/machine.py: the script folder is on sys.path
 
 from monocd.data.kitti import LabelArrays
 from monocd.eval.kitti import evaluate, evaluate_folders
@@ -163,22 +163,6 @@ def write_folder(folder, frames: dict[str, LabelArrays], with_score: bool) -> No
             f.write("".join(ln + "\n" for ln in lines))
 
 
-def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
-    except OSError:
-        pass
-    try:
-        import torch
-        torch_version = torch.__version__
-    except ImportError:  # pragma: no cover
-        torch_version = None
-    return {"cpu": cpu, "cores": os.cpu_count(), "numpy": np.__version__, "torch": torch_version,
-            "python": platform.python_version(), "device": "cpu"}
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=3769)
@@ -214,7 +198,7 @@ def main() -> None:
         "car_bbox_R40_strict": {k: round(v, 3) for k, v in result.ap["Car"]["strict"]["bbox"]["R40"].items()},
         "pedestrian_3d_R40_strict": {k: round(v, 3) for k, v in
                                      result.ap["Pedestrian"]["strict"]["3d"]["R40"].items()},
-        "machine": machine(),
+        "machine": machine_info("cpu"),
     }))
 
 

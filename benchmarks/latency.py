@@ -21,12 +21,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
 
 import torch
+from machine import machine_info  # benchmarks/machine.py: the script folder is on sys.path
 
 from monocd.data.targets import canvas_layout, edge_indices
 from monocd.models.detector import MonoCD
@@ -34,20 +34,6 @@ from monocd.models.detector import MonoCD
 IMAGE_SIZE = (1242, 375)
 P2 = [[721.5377, 0.0, 609.5593, 44.85728], [0.0, 721.5377, 172.854, 0.2163791], [0.0, 0.0, 1.0, 0.002745884]]
 CAR_MEAN_HWL = [[1.5261, 1.6286, 3.8840]]
-
-
-def machine(device: torch.device) -> dict:
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
-    except OSError:
-        pass
-    info = {"cpu": cpu, "cores": os.cpu_count(), "threads": torch.get_num_threads(), "torch": torch.__version__,
-            "python": platform.python_version(), "device": str(device)}
-    if device.type == "cuda":
-        info["gpu"] = torch.cuda.get_device_name(device)
-    return info
 
 
 def median_time(fn: Callable[[], object], repeat: int, device: torch.device, warmup: int = 1) -> float:
@@ -158,7 +144,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     canvas = (args.canvas[0], args.canvas[1])
-    result: dict = {"machine": machine(device), "input": [1, 3, canvas[1], canvas[0]], "head_conv": args.head_conv,
+    result: dict = {"machine": machine_info(str(device)), "input": [1, 3, canvas[1], canvas[0]], "head_conv": args.head_conv,
                     "repeat": args.repeat}
     model = build(device, args.head_conv)
     x = inputs(device, canvas)

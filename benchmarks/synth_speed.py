@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import tempfile
 import time
@@ -20,18 +18,9 @@ from pathlib import Path
 
 import cv2
 import torch
+from machine import machine_info  # benchmarks/machine.py: the script folder is on sys.path
 
 from monocd.data.synthetic import frame_rng, generate_dataset, render_frame
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def main() -> None:
@@ -62,8 +51,7 @@ def main() -> None:
             "write_fps_median": round(statistics.median(write_fps), 1), "write_fps_best": round(max(write_fps), 1),
             "labels_per_frame": round(n_obj / (args.frames * args.repeat), 2),
         }
-    result["machine"] = {"cpu": cpu_model(), "cores": os.cpu_count(), "torch": torch.__version__,
-                         "opencv": cv2.__version__, "threads": 1, "device": "cpu"}
+    result["machine"] = {**machine_info("cpu"), "opencv": cv2.__version__, "threads": 1}
     print(json.dumps(result))
 
 

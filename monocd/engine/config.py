@@ -54,7 +54,7 @@ class ModelSettings:
     pretrained: bool = True
     pretrained_path: str | None = None
     neck: Literal["dcn", "plain"] = "dcn"
-    dcn_impl: Literal["auto", "torchvision", "grid_sample"] = "auto"
+    dcn_impl: Literal["auto", "torchvision", "grid_sample", "gather"] = "auto"
     head_conv: int = 256
     edge_fusion: bool = True
 
