@@ -1,29 +1,37 @@
-# `monocd demo` (= `make demo`): MonoCD trained from scratch on a CPU in minutes, on synthetic KITTI-format
-# scenes rendered at 640x192 (about half KITTI's resolution). A reduced network (resnet18 features in place of
-# DLA-34, plain-conv neck, narrow heads) so that a 2-core machine trains it in a few minutes; the detector,
+# `monocd demo` (= `make demo`): MonoCD trained from scratch on a 2-core CPU in about 6 minutes, on synthetic
+# KITTI-format scenes rendered at 416x128 (a third of KITTI's resolution). The network is reduced so that a
+# CPU can train it (resnet18 features in place of DLA-34, plain-conv neck, narrow heads); the detector, its
 # targets, losses and decoder are the paper's.
 base: monocd_kitti.yaml
 data:
   root: runs/demo/data
   synthetic: true
-  synthetic_frames: 1200
-  synthetic_size: [640, 192]
+  synthetic_frames: 640
+  synthetic_val_fraction: 0.157    # 540 train, 100 val
+  synthetic_size: [416, 128]
   synthetic_seed: 2024
-  canvas: [640, 192]
+  synthetic_classes: [Car]         # car-only scenes: more positives per step
+  synthetic_max_objects: 10
+  canvas: [416, 128]
   classes: [Car]
-  # the synthetic scenes are half-size: KITTI's 25 px box-height filter becomes 12 px
-  filters: {min_box_height: 12, max_depth: 65}
+  # the images are a third of KITTI's size: its 25 px box-height training filter becomes 8 px
+  filters: {min_box_height: 8, max_depth: 65}
   num_workers: 1
 model:
   backbone: resnet18
   pretrained: false
   neck: plain
-  head_conv: 64
+  head_conv: 32
+decode:
+  # a few minutes of training leave the depth sigmas above 1 m, where the release's score
+  # heat * (1 - clamp(sigma, 0.01, 1)) is 0 for every box: rank by the heatmap instead
+  uncertainty_as_confidence: false
+  score_threshold: 0.1
 solver:
   lr: 1.0e-3
-  batch_size: 8
-  epochs: 4
-  decay_epochs: [3]
+  batch_size: 4              # more updates in the same time: what a short from-scratch run needs
+  epochs: 3
+  decay_epochs: [2]
 eval:
   interval: 0
   sampling: devkit

@@ -48,7 +48,8 @@ def ensure_data(cfg: Config, root: str | Path | None = None) -> Path:
         from monocd.data.synthetic import generate_dataset
 
         generate_dataset(root, frames=cfg.data.synthetic_frames, seed=cfg.data.synthetic_seed,
-                         size=tuple(cfg.data.synthetic_size), val_fraction=cfg.data.synthetic_val_fraction)
+                         size=tuple(cfg.data.synthetic_size), val_fraction=cfg.data.synthetic_val_fraction,
+                         classes=cfg.data.synthetic_classes, max_objects=cfg.data.synthetic_max_objects)
     if not root.is_dir():
         raise MonocdError(f"dataset root {root} does not exist (set data.root or --data-root)")
     return root
@@ -95,7 +96,8 @@ def decode_kwargs(cfg: Config) -> dict:
     return dict(dim_mean=dim_mean(cfg.data.classes), complementary=cfg.model.complementary,
                 down_ratio=cfg.data.down_ratio, max_detections=dc.max_detections,
                 score_threshold=dc.score_threshold, camera_height=dc.camera_height, horizon_fit=dc.horizon_fit,
-                mask_invalid_groups=dc.mask_invalid_groups)
+                mask_invalid_groups=dc.mask_invalid_groups,
+                uncertainty_as_confidence=dc.uncertainty_as_confidence)
 
 
 def make_writer(path: Path):

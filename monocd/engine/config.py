@@ -44,6 +44,8 @@ class DataSettings:
     synthetic_size: tuple[int, int] = (1242, 375)
     synthetic_seed: int = 0
     synthetic_val_fraction: float = 0.2
+    synthetic_classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")  # the object types rendered
+    synthetic_max_objects: int = 12
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,7 @@ class DecodeSettings:
     horizon_fit: Literal["ls", "ransac"] = "ls"
     mask_invalid_groups: bool = False
     camera_height: float = 1.65
+    uncertainty_as_confidence: bool = True  # score = heat * (1 - clamp(sigma, 0.01, 1)); false: heat
 
 
 @dataclass(frozen=True)

@@ -230,6 +230,7 @@ def decode(
     comp_form: str = "eq14",
     indices: Tensor | None = None,
     index_cls: Tensor | None = None,
+    uncertainty_as_confidence: bool = True,
 ) -> dict[str, Tensor]:
     """Detections of a batch, padded to ``K = max_detections`` (``docs/interfaces.md``, "Decoded detections").
 
@@ -245,6 +246,9 @@ def decode(
         indices, index_cls: ``[B, K]`` flat output pixels (``y * Wo + x``) and their classes: decode at
             these positions instead of the heatmap peaks (no max-pool, no top-K; the threshold still sets
             ``valid``).
+        uncertainty_as_confidence: ``score = heat * (1 - clamp(sigma, 0.01, 1))`` (the release) or, when
+            False, ``score = heat``. A model whose combined depth sigma is still >= 1 m everywhere (early in
+            training) scores every box 0 with the former.
     Returns:
         dict of ``[B, K, ...]`` tensors (see the module docstring) plus per image ``horizon_line [B, 2]``
         and ``ground_plane [B, 4]`` (NaN when no plane is available: baseline with ``y_source='horizon'``).
@@ -316,7 +320,8 @@ def decode(
     if not mask_invalid_groups:
         branch_valid = torch.ones_like(branch_valid)
     depth, sigma = depth_ensemble(depths, sigmas, branch_valid if mask_invalid_groups else None)
-    score = score_heat * (1 - sigma.clamp(0.01, 1.0))
+    # the release's uncertainty-aware confidence (TEST.UNCERTAINTY_AS_CONFIDENCE); off: the heatmap alone
+    score = score_heat * (1 - sigma.clamp(0.01, 1.0)) if uncertainty_as_confidence else score_heat
 
     # -- location, orientation, 2D box ------------------------------------------------------------------------
     center_img = (peak + at("offset_3d")) * down_ratio - pad_f[:, None, :]  # [B, K, 2]

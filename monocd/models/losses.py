@@ -202,7 +202,12 @@ def compute_losses(
 
     # -- 2D box (GIoU on FCOS distances) ---------------------------------------------------------------------
     valid_2d = mask & gt("box2d_valid", torch.bool)
-    giou = giou_loss_ltrb(F.relu(read("box2d")), gt("box2d_ltrb"))  # [B, M]
+    raw_2d = read("box2d")  # [B, M, 4]
+    giou = giou_loss_ltrb(F.relu(raw_2d), gt("box2d_ltrb"))  # [B, M]
+    # The distances are relu(raw) (as released), so a side whose raw output went negative gets no gradient
+    # from GIoU and can stay dead for good (we saw a whole "bottom" channel die in short CPU runs). A hinge
+    # on the negative part, zero for any raw >= 0, brings it back without changing a healthy model's loss.
+    giou = giou + F.relu(-raw_2d).sum(-1)
     losses["bbox_loss"] = weights.bbox * _masked_sum(giou, valid_2d) / norm(valid_2d.sum())
 
     # -- direct depth with uncertainty --------------------------------------------------------------------------

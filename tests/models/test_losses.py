@@ -291,3 +291,18 @@ def test_split_batch_with_averaged_counts_equals_the_whole_batch():
     for name in LOSS_NAMES:
         torch.testing.assert_close((per_rank[0][name] + per_rank[1][name]) / 2, whole[name], rtol=1e-5, atol=1e-6,
                                    msg=name)
+
+
+def test_negative_box_distances_still_get_a_gradient(scene):
+    # relu(raw) alone gives a side whose raw output went negative no gradient: the hinge revives it
+    out = targets_to_outputs(scene, dim_mean=MEAN)
+    box = out["box2d"].detach().clone()
+    box[:, 3] = -2.0  # every "bottom" distance dead
+    box.requires_grad_(True)
+    out = {**out, "box2d": box}
+    loss = losses(out, scene)["bbox_loss"]
+    (grad,) = torch.autograd.grad(loss, box)
+    assert grad[:, 3].abs().sum() > 0  # pushed back up
+    assert (grad[:, 3] <= 0).all()
+    healthy = targets_to_outputs(scene, dim_mean=MEAN)
+    assert float(losses(healthy, scene)["bbox_loss"]) == pytest.approx(0.0, abs=1e-5)
