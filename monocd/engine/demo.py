@@ -137,8 +137,9 @@ def run_demo(out: str | Path = "runs/demo", config: str | Path | None = None, ov
         "|---|---|---|---|---|---|---|",
         _ap_rows("untrained (random init)", before["ap"]),
         _ap_rows(f"trained ({result.iterations} iterations)", after["ap"]), "",
-        "Synthetic boxes are scored with KITTI's pixel-based difficulty rules, so on these half-size images "
-        "'moderate' and 'hard' hold only the nearer objects.", "",
+        "Synthetic boxes are scored with KITTI's pixel-based difficulty rules (minimum box heights 40 / 25 / 25 px), "
+        f"so on these {cfg.data.synthetic_size[0]}x{cfg.data.synthetic_size[1]} images 'easy' and 'moderate' hold "
+        "only the nearer objects.", "",
         "## Complementarity analysis (validation split)", "",
         analysis.format_markdown(res), "",
         "![flip experiment](flip.png)", "",
@@ -147,6 +148,7 @@ def run_demo(out: str | Path = "runs/demo", config: str | Path | None = None, ov
         "that differ only in the depth used: combined, direct, keypoint, complementary (like the paper's Fig. 5).",
         "",
         *[f"![{p}]({p})" for p in pictures], "",
+        "`horizon_heatmap.png`: the ground-truth horizon heatmap (left) and the predicted one (right).", "",
         "## Time (s)", "", "| step | seconds |", "|---|---|",
         *[f"| {k} | {v:.0f} |" for k, v in timings.items()], "",
         "Full evaluator tables: see the log; per-frame result files in `results_val/`.",
