@@ -42,6 +42,24 @@ from monocd.errors import MonocdError
 DCN_IMPLS = ("torchvision", "grid_sample", "gather", "auto")
 
 
+def _check_shapes(x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor,
+                  padding: int, dilation: int) -> tuple[int, ...]:
+    """``(b, c, h, w, o, kh, kw, k, ho, wo)`` of a stride-1 deformable conv; mismatches raise MonocdError."""
+    b, c, h, w = x.shape
+    o, c_w, kh, kw = weight.shape
+    if c_w != c:
+        raise MonocdError(f"deformable conv: input has {c} channels, weight expects {c_w}")
+    k = kh * kw
+    ho = h + 2 * padding - dilation * (kh - 1)
+    wo = w + 2 * padding - dilation * (kw - 1)
+    if offset.shape != (b, 2 * k, ho, wo) or mask.shape != (b, k, ho, wo):
+        raise MonocdError(
+            f"deformable conv: offset {tuple(offset.shape)} / mask {tuple(mask.shape)} do not match "
+            f"{(b, 2 * k, ho, wo)} / {(b, k, ho, wo)}"
+        )
+    return b, c, h, w, o, kh, kw, k, ho, wo
+
+
 def deform_conv2d_grid_sample(
     x: torch.Tensor,  # [B, C, H, W]
     offset: torch.Tensor,  # [B, 2K, Ho, Wo], (dy, dx) interleaved per tap
@@ -56,18 +74,7 @@ def deform_conv2d_grid_sample(
     Equal to ``torchvision.ops.deform_conv2d(x, offset, weight, bias, padding=padding,
     dilation=dilation, mask=mask)`` (1 offset group, 1 weight group) up to float rounding.
     """
-    b, c, h, w = x.shape
-    o, c_w, kh, kw = weight.shape
-    if c_w != c:
-        raise MonocdError(f"deformable conv: input has {c} channels, weight expects {c_w}")
-    k = kh * kw
-    ho = h + 2 * padding - dilation * (kh - 1)
-    wo = w + 2 * padding - dilation * (kw - 1)
-    if offset.shape != (b, 2 * k, ho, wo) or mask.shape != (b, k, ho, wo):
-        raise MonocdError(
-            f"deformable conv: offset {tuple(offset.shape)} / mask {tuple(mask.shape)} do not match "
-            f"{(b, 2 * k, ho, wo)} / {(b, k, ho, wo)}"
-        )
+    b, c, h, w, o, kh, kw, k, ho, wo = _check_shapes(x, offset, mask, weight, padding, dilation)
     dtype, device = x.dtype, x.device
     # Regular sampling positions of every tap, in input pixels.
     ky, kx = torch.meshgrid(
@@ -127,18 +134,7 @@ def deform_conv2d_gather(
     matches torchvision more closely (~1e-6) than the grid_sample route, whose coordinate normalisation
     rounds.
     """
-    b, c, h, w = x.shape
-    o, c_w, kh, kw = weight.shape
-    if c_w != c:
-        raise MonocdError(f"deformable conv: input has {c} channels, weight expects {c_w}")
-    k = kh * kw
-    ho = h + 2 * padding - dilation * (kh - 1)
-    wo = w + 2 * padding - dilation * (kw - 1)
-    if offset.shape != (b, 2 * k, ho, wo) or mask.shape != (b, k, ho, wo):
-        raise MonocdError(
-            f"deformable conv: offset {tuple(offset.shape)} / mask {tuple(mask.shape)} do not match "
-            f"{(b, 2 * k, ho, wo)} / {(b, k, ho, wo)}"
-        )
+    b, c, h, w, o, kh, kw, k, ho, wo = _check_shapes(x, offset, mask, weight, padding, dilation)
     dtype, device = x.dtype, x.device
     hp, wp = h + 3, w + 3  # padded table: 1 zero row/column before the image, 2 after
     narrow = o < c
