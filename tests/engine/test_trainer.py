@@ -153,3 +153,12 @@ def test_periodic_evaluation_writes_best_metrics_and_pictures(tiny_root, tmp_pat
     ea.Reload()
     assert {"val/detections", "val/horizon_heatmap"} <= set(ea.Tags()["images"])
     assert "loss/horizon_hm_loss" in ea.Tags()["scalars"] and "lr" in ea.Tags()["scalars"]
+
+
+def test_bf16_autocast_and_channels_last_train(tiny_root, tmp_path):
+    # CPU autocast runs the same code path as CUDA's: the focal losses and DCN stay float32 islands
+    cfg = tiny_cfg(tiny_root, "solver.epochs=1", "solver.amp=bf16", "solver.channels_last=true",
+                   "model.neck=dcn")
+    res = train(cfg, tmp_path / "run", progress=False, log=lambda s: None, device="cpu", stop_at=2)
+    assert res.iterations == 2 and res.skipped_steps == 0
+    assert all(math.isfinite(v) for v in res.loss_history)
