@@ -189,8 +189,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--smoke", action="store_true", help="tiny sizes and a few steps (CI)")
     p.add_argument("--stop-at", type=int, default=None, help="stop each training after N iterations")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--from-json", default=None, help="only rewrite the report from a saved results JSON")
     args = p.parse_args(argv)
-    results = run(args)
+    results = json.loads(Path(args.from_json).read_text()) if args.from_json else run(args)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     plot(results, out.with_name("complementary_flip.png"))
@@ -200,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
         text = text.replace("READING_PLACEHOLDER", reading.read_text().strip())
     out.write_text(text)
     js = Path(args.json) if args.json else out.with_suffix(".json")
-    js.write_text(json.dumps(results, indent=1, default=float))
+    if not args.from_json:
+        js.write_text(json.dumps(results, indent=1, default=float))
     summary = {"seconds": results["seconds"], "report": str(out), "machine": results["machine"],
                "combined_depth_mae": {n: mean_std([r["depth"].get("combined_mae", math.nan) for r in runs])[0]
                                       for n, runs in results["models"].items()}}
