@@ -3,9 +3,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from monocd.data.kitti import read_p2, read_plane
 from monocd.geometry import (
-    Calibration,
     alpha_from_ry,
     box_corners,
     flip_box2d,
@@ -17,15 +15,12 @@ from monocd.geometry import (
     project_boxes_2d,
     wrap_angle,
 )
-from tests.conftest import FIXTURE_IDS, KITTI_FIXTURE
+from tests.conftest import FIXTURE_IDS, fixture_camera_and_plane
 
 W = 1242
 
 
-def fixture(frame):
-    calib = Calibration(torch.from_numpy(read_p2(KITTI_FIXTURE / "training" / "calib" / f"{frame}.txt")))
-    plane = torch.from_numpy(read_plane(KITTI_FIXTURE / "training" / "planes" / f"{frame}.txt"))
-    return calib, plane
+fixture = fixture_camera_and_plane
 
 
 @pytest.mark.parametrize("frame", FIXTURE_IDS)

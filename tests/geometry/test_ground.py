@@ -6,7 +6,6 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from monocd.data.kitti import read_p2, read_plane
 from monocd.geometry import (
     Calibration,
     box_keypoints,
@@ -20,16 +19,13 @@ from monocd.geometry import (
     plane_to_horizon,
     y_glo,
 )
-from tests.conftest import FIXTURE_IDS, KITTI_FIXTURE
+from tests.conftest import FIXTURE_IDS, fixture_camera_and_plane
 
 # The horizons the fixture README states for the three planes files.
 README_HORIZONS = {"000000": (-0.0073, 165.9), "000001": (-0.0116, 179.5), "000002": (0.0032, 187.5)}
 
 
-def fixture(frame):
-    calib = Calibration(torch.from_numpy(read_p2(KITTI_FIXTURE / "training" / "calib" / f"{frame}.txt")))
-    plane = torch.from_numpy(read_plane(KITTI_FIXTURE / "training" / "planes" / f"{frame}.txt"))
-    return calib, plane
+fixture = fixture_camera_and_plane
 
 
 @pytest.mark.parametrize("frame", FIXTURE_IDS)
