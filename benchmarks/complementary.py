@@ -8,6 +8,10 @@ same schedule, data and seeds, evaluates the last-epoch models, runs the paper's
     python benchmarks/complementary.py                      # CPU, the sizes of configs/bench (~90 min here)
     python benchmarks/complementary.py --device cuda --set data.synthetic_size=[1242,375] ...  # a GPU
     python benchmarks/complementary.py --smoke              # tiny sizes, a few steps (CI)
+    python benchmarks/complementary.py --diagnose           # only (re)do the targeted checks of a finished run
+
+Besides the paper's tables, each trained model gets the targeted checks of :func:`diagnose`: where its depth
+errors come from, and the same val scenes with KITTI-like road tilt.
 """
 
 from __future__ import annotations
@@ -29,9 +33,12 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from machine import machine_info  # noqa: E402  (benchmarks/machine.py)
 
 from monocd.engine import analysis, build  # noqa: E402
-from monocd.engine.config import load_config  # noqa: E402
+from monocd.engine.config import load_config, replace  # noqa: E402
 from monocd.engine.trainer import train  # noqa: E402
 
+#: The targeted check of the reading: the same val scenes with KITTI-like road tilt (the fixtures' real planes
+#: have |pitch| <= 1.5 deg, |roll| <= 0.7 deg; the benchmark's default is +-3, +-2 deg).
+KITTI_LIKE_TILT = (1.0, 0.5)
 MODELS = {"MonoFlex baseline": "configs/bench/monoflex.yaml", "MonoCD (paper)": "configs/bench/monocd.yaml"}
 SMOKE = ["data.synthetic_frames=12", "data.synthetic_size=[256,96]", "data.canvas=[256,96]", "solver.epochs=1",
          "solver.batch_size=2", "model.head_conv=16", "decode.score_threshold=0.05", "eval.sampling=recall",
@@ -74,6 +81,7 @@ def run(args: argparse.Namespace) -> dict:
                              "by_distance": an.by_distance, "robustness": an.robustness,
                              "flip_fraction": an.flip_fraction, "flip_count": an.flip_count,
                              "ablations": an.ablations})
+            per_seed[-1]["diagnostics"] = diagnose(cfg, res.model, device, work)
             print(json.dumps({"model": name, "seed": seed, "train_s": round(train_s), "depth": an.depth}),
                   flush=True)
         results["models"][name] = per_seed
@@ -81,6 +89,46 @@ def run(args: argparse.Namespace) -> dict:
     results["dataset"] = {"frames": cfg.data.synthetic_frames, "size": list(cfg.data.synthetic_size),
                           "val_frames": len(build.build_dataset(cfg, split=cfg.data.val_split, train=False)),
                           "train_frames": len(build.build_dataset(cfg, split=cfg.data.train_split, train=True))}
+    return results
+
+
+def diagnose(cfg, model: torch.nn.Module, device: torch.device, work: Path) -> dict:
+    """The targeted checks of the reading: the depth-error attribution on the val split
+    (:func:`monocd.engine.analysis.depth_error_sources`), and AP / depth metrics on the same val scenes
+    re-rendered with KITTI-like road tilt (:data:`KITTI_LIKE_TILT`, generated once under ``work``)."""
+    from monocd.data.kitti import objects_to_arrays
+    from monocd.engine import inference
+    from monocd.eval.kitti import evaluate
+
+    val = build.build_dataset(cfg, split=cfg.data.val_split, train=False)
+    out = {"error_sources": analysis.depth_error_sources(cfg, model, device, val)}
+    tilt_cfg = replace(cfg, data={"root": str(work / "data_kitti_tilt"), "synthetic_tilt_deg": KITTI_LIKE_TILT})
+    tilt_val = build.build_dataset(tilt_cfg, split=cfg.data.val_split, train=False)
+    preds = inference.predict_split(tilt_cfg, model, device, tilt_val)
+    gt = inference.read_ground_truth(tilt_val)
+    ap = evaluate(gt, {f: objects_to_arrays(o) for f, o in preds.detections.items()}, ["Car"],
+                  sampling=cfg.eval.sampling).to_json_dict()
+    out["kitti_tilt"] = {"tilt_deg": list(KITTI_LIKE_TILT), "ap": ap, "depth": inference.depth_metrics(preds.records)}
+    return out
+
+
+def diagnose_saved(args: argparse.Namespace) -> dict:
+    """``--diagnose``: add :func:`diagnose` to a finished run's JSON, from its saved last-epoch checkpoints."""
+    from monocd.engine.checkpoint import load_checkpoint, model_state_from
+
+    js = Path(args.json) if args.json else Path(args.out).with_suffix(".json")
+    results = json.loads(js.read_text())
+    work = Path(args.work)
+    overrides = [f"data.root={work / 'data'}", *(SMOKE if args.smoke else []), *args.overrides]
+    for name, path in MODELS.items():
+        for k, run_ in enumerate(results["models"][name]):
+            cfg = load_config(ROOT / path, [*overrides, f"seed={run_['seed']}"])
+            ckpt = work / f"{Path(path).stem}_seed{k}" / "last.pth"
+            model = build.build_model(cfg)
+            model.load_state_dict(model_state_from(load_checkpoint(ckpt), ckpt))
+            run_["diagnostics"] = diagnose(cfg, model.to(args.device), torch.device(args.device), work)
+            print(json.dumps({"diagnosed": str(ckpt)}), flush=True)
+    js.write_text(json.dumps(results, indent=1, default=float))
     return results
 
 
@@ -148,8 +196,90 @@ def report(results: dict) -> str:
               "|---" * (len(ks) + 1) + "|",
               "| BEV AP@0.5 mod. | " + " | ".join(fmt(mean_std([r["flip_count"][k] for r in base]), 1) for k in ks) + " |",
               "", "![flip experiment](complementary_flip.png)"]
+    L += diagnostics_report(models)
     L += ["", "## Reading", "", "READING_PLACEHOLDER", ""]
     return "\n".join(L)
+
+
+def diagnostics_report(models: dict) -> list[str]:
+    """The sections of :func:`diagnose` (empty when the run has none)."""
+    if not all(r.get("diagnostics") for runs in models.values() for r in runs):
+        return []
+    es = {name: [r["diagnostics"]["error_sources"] for r in runs] for name, runs in models.items()}
+    first = next(iter(es.values()))[0]
+    L = ["", "## Where the keypoint and complementary depth errors come from", "",
+         "At the ground-truth centres of the val objects, the centre keypoint depth (Eq. 13) and the centre "
+         "complementary depth (Eq. 14) are recomputed with some of their inputs (keypoint rows, 3D height H, "
+         "ground height y) replaced by the ground truth (`monocd.engine.analysis.depth_error_sources`). MAE in m; "
+         "the baseline has no y of its own, so its Eq. 14 column exists only with the true y. \"all true\" is "
+         "a check of the geometry path (must be ~0).", "",
+         "| inputs | " + " | ".join(f"{n}: {b}" for n in models for b in ("Eq. 13", "Eq. 14")) + " |",
+         "|---" * (2 * len(models) + 1) + "|"]
+    for source in first["depth"]:
+        cells = [fmt(mean_std([e["depth"][source][b]["mae"] for e in runs]), 2)
+                 for runs in es.values() for b in ("key_center", "comp_center")]
+        L.append(f"| {source} | " + " | ".join(cells) + " |")
+    L += ["", "Centre keypoints (keypoints 8 and 9), pixel errors and the two denominators (px, median over objects); "
+          "3D height and ground height errors (m):", "",
+          "| quantity | " + " | ".join(models) + " |", "|---" * (len(models) + 1) + "|"]
+    rows = [("row error, both ends together (Eq. 14): MAE", lambda e: e["rows_px"]["common"]["mae"]),
+            ("row error, segment length (Eq. 13): MAE", lambda e: e["rows_px"]["diff"]["mae"]),
+            ("Eq. 13 denominator v_b - v_t (median)", lambda e: e["rows_px"]["den_key_median"]),
+            ("Eq. 14 denominator v_mid - c_v (median)", lambda e: e["rows_px"]["den_comp_median"]),
+            ("H: MAE", lambda e: e["height"]["mae"]), ("y_glo: MAE", lambda e: e["y"]["mae"])]
+    for label, get in rows:
+        L.append(f"| {label} | " + " | ".join(fmt(mean_std([get(e) for e in runs]), 2) for runs in es.values()) + " |")
+    mono = next((runs for name, runs in es.items() if "MonoCD" in name), None)
+    if mono:
+        bins = list(mono[0]["by_drop"])
+        L += ["", "MonoCD's depth error in % of the true depth, by the true box centre's drop below the camera "
+              "`y - H/2` (m), Eq. 14's numerator:", "",
+              "| | " + " | ".join(bins) + " |", "|---" * (len(bins) + 1) + "|"]
+        for label, key in (("share of objects (%)", "share"), ("Eq. 13 (key_center)", "key_center"),
+                           ("Eq. 14 (comp_center)", "comp_center")):
+            L.append(f"| {label} | " + " | ".join(fmt(mean_std([e["by_drop"][b][key] for e in mono]), 1) for b in bins)
+                     + " |")
+    subsets = list(dict.fromkeys(k for runs in es.values() for k in runs[0]["ensemble"]))
+    L += ["", "Combined depth MAE (m) with the predicted sigmas, over subsets of the branches:", "",
+          "| model | " + " | ".join(subsets) + " |", "|---" * (len(subsets) + 1) + "|"]
+    for name, runs in es.items():
+        L.append(f"| {name} | " + " | ".join(
+            fmt(mean_std([e["ensemble"][k]["mae"] if k in e["ensemble"] else math.nan for e in runs]), 2)
+            for k in subsets) + " |")
+    branches = list(dict.fromkeys(b for runs in es.values() for b in runs[0]["branches"]))
+    L += ["", "Per branch: MAE (m) / mean predicted sigma (m) / mean weight in the combination:", "",
+          "| model | " + " | ".join(branches) + " |", "|---" * (len(branches) + 1) + "|"]
+    for name, runs in es.items():
+        cells = []
+        for b in branches:
+            if b not in runs[0]["branches"]:
+                cells.append("-")
+                continue
+            v = [mean_std([e["branches"][b][k] for e in runs])[0] for k in ("mae", "sigma_mean", "weight_mean")]
+            cells.append(f"{v[0]:.2f} / {v[1]:.1f} / {v[2]:.2f}")
+        L.append(f"| {name} | " + " | ".join(cells) + " |")
+    tilt = next(iter(models.values()))[0]["diagnostics"]["kitti_tilt"]["tilt_deg"]
+    L += ["", f"## The same val scenes with KITTI-like road tilt (pitch ±{tilt[0]:g}°, roll ±{tilt[1]:g}°)", "",
+          "The trained models, unchanged, on the val scenes re-rendered with only the road tilt reduced (the "
+          "benchmark's is ±3°, ±2°; the three real KITTI fixture planes have |pitch| ≤ 1.5°, |roll| ≤ 0.7°). "
+          "Flatter roads are inside the training distribution. Default val → KITTI-like val:", "",
+          "| model | combined MAE | key_center MAE | comp_center MAE | ESOP comp_center (%) | BEV AP@0.5 mod. "
+          "| 3D AP@0.5 mod. |", "|---|---|---|---|---|---|---|"]
+    def pair(runs: list, get, digits: int = 2) -> str:
+        a = fmt(mean_std([get(r["depth"], r["ap"]) for r in runs]), digits)
+        b = fmt(mean_std([get(r["diagnostics"]["kitti_tilt"]["depth"], r["diagnostics"]["kitti_tilt"]["ap"])
+                          for r in runs]), digits)
+        return f"{a} → {b}"
+
+    for name, runs in models.items():
+        L.append(f"| {name} | " + " | ".join([
+            pair(runs, lambda d, a: d.get("combined_mae", math.nan)),
+            pair(runs, lambda d, a: d.get("key_center_mae", math.nan)),
+            pair(runs, lambda d, a: d.get("comp_center_mae", math.nan)),
+            pair(runs, lambda d, a: d.get("esop_comp_center", math.nan), 1),
+            pair(runs, lambda d, a: a["Car"]["loose"]["bev"]["R40"]["moderate"], 1),
+            pair(runs, lambda d, a: a["Car"]["loose"]["3d"]["R40"]["moderate"], 1)]) + " |")
+    return L
 
 
 def plot(results: dict, path: Path) -> None:
@@ -190,8 +320,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stop-at", type=int, default=None, help="stop each training after N iterations")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--from-json", default=None, help="only rewrite the report from a saved results JSON")
+    p.add_argument("--diagnose", action="store_true",
+                   help="only add the targeted checks to a finished run's JSON (its --work checkpoints), rewrite")
     args = p.parse_args(argv)
-    results = json.loads(Path(args.from_json).read_text()) if args.from_json else run(args)
+    if args.diagnose:
+        results = diagnose_saved(args)
+        args.from_json = str(Path(args.json) if args.json else Path(args.out).with_suffix(".json"))
+    else:
+        results = json.loads(Path(args.from_json).read_text()) if args.from_json else run(args)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     plot(results, out.with_name("complementary_flip.png"))

@@ -34,6 +34,7 @@ def register(subparsers) -> None:
     p.add_argument("--val-fraction", type=float, default=0.2, help="share of frames in ImageSets/val.txt")
     p.add_argument("--max-objects", type=int, default=12, help="most objects per frame (default 12)")
     p.add_argument("--classes", default="Car,Pedestrian,Cyclist", help="comma-separated classes to place")
+    p.add_argument("--tilt", default="3,2", help="largest road pitch,roll in degrees (default 3,2; KITTI ~1,1)")
     p.add_argument("--workers", type=int, default=1, help="processes (output does not depend on it)")
     p.set_defaults(func=run)
 
@@ -43,8 +44,20 @@ def run(args: argparse.Namespace) -> int:
 
     size = parse_size(args.size)
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
+    tilt = parse_tilt(args.tilt)
     summary = generate_dataset(args.out, args.frames, args.seed, size, args.val_fraction, workers=args.workers,
-                               max_objects=args.max_objects, classes=classes)
+                               max_objects=args.max_objects, classes=classes, tilt_deg=tilt)
     summary["size"] = f"{size[0]}x{size[1]}"
     print(json.dumps(summary))
     return 0
+
+
+def parse_tilt(text: str) -> tuple[float, float]:
+    """``"PITCH,ROLL"`` in degrees, both >= 0."""
+    try:
+        pitch, roll = (float(t) for t in text.split(","))
+    except ValueError:
+        raise MonocdError(f"--tilt: expected PITCH,ROLL in degrees (e.g. 3,2), got {text!r}") from None
+    if pitch < 0 or roll < 0:
+        raise MonocdError(f"--tilt: pitch and roll must be >= 0 degrees, got {text!r}")
+    return pitch, roll

@@ -5,7 +5,7 @@ bytes for the same seed whatever the number of workers. A frame has
 
 - a camera: KITTI-like ``P2`` (focal length, principal point and translation column varied a little around
   the KITTI values), scaled to the requested image size with :meth:`Calibration.scaled`;
-- a ground plane tilted by pitch +-3 deg and roll +-2 deg at a camera height of 1.55-1.75 m; the sky/ground
+- a ground plane tilted by pitch +-3 deg and roll +-2 deg (``tilt_deg``) at a camera height of 1.55-1.75 m; the sky/ground
   split follows its horizon (:func:`plane_to_horizon`), and a straight road with lane markings lies on it,
   so that the markings converge to a vanishing point on that horizon;
 - Cars, Pedestrians and Cyclists with KITTI's size statistics at depths 3-70 m, each standing with its
@@ -140,10 +140,17 @@ def sample_camera(rng: np.random.Generator, size: tuple[int, int] = KITTI_IMAGE_
     return Calibration(_t(p2)).scaled(sx, sy).P.numpy()
 
 
-def sample_plane(rng: np.random.Generator) -> np.ndarray:
-    """A road plane (a, b, c, d): pitch +-3 deg, roll +-2 deg, camera height 1.55-1.75 m."""
-    pitch = math.radians(rng.uniform(-3.0, 3.0))
-    roll = math.radians(rng.uniform(-2.0, 2.0))
+#: Default largest road pitch and roll (deg) relative to the camera: tilted more than KITTI's roads on purpose,
+#: so that the ground plane varies from frame to frame and the horizon has to be predicted.
+DEFAULT_TILT_DEG = (3.0, 2.0)
+
+
+def sample_plane(rng: np.random.Generator, tilt_deg: tuple[float, float] = DEFAULT_TILT_DEG) -> np.ndarray:
+    """A road plane (a, b, c, d): pitch and roll uniform in +-``tilt_deg`` (default +-3, +-2 deg), camera
+    height 1.55-1.75 m. The random draws do not depend on ``tilt_deg`` (a flatter set has the same scenes)."""
+    max_pitch, max_roll = (float(t) for t in tilt_deg)
+    pitch = math.radians(rng.uniform(-max_pitch, max_pitch))
+    roll = math.radians(rng.uniform(-max_roll, max_roll))
     height = rng.uniform(1.55, 1.75)
     return np.array([math.sin(roll), -math.cos(roll) * math.cos(pitch), math.cos(roll) * math.sin(pitch), height])
 
@@ -256,6 +263,7 @@ def render_frame(
     dontcare_min_height: float | None = None,
     dontcare_depth: float = 65.0,
     max_truncation: float = 0.75,
+    tilt_deg: tuple[float, float] = DEFAULT_TILT_DEG,
 ) -> SyntheticFrame:
     """Draw one frame from ``rng``.
 
@@ -269,6 +277,7 @@ def render_frame(
             375-row image, scaled with H (so labels do not depend on the rendering size).
         dontcare_depth: objects farther than this become DontCare.
         max_truncation: objects more truncated than this are not placed.
+        tilt_deg: largest road pitch and roll in degrees (:func:`sample_plane`).
     """
     W, H = int(size[0]), int(size[1])
     if W < 16 or H < 16:
@@ -281,7 +290,7 @@ def render_frame(
     probs = probs / probs.sum()
 
     p2 = sample_camera(rng, (W, H))
-    plane = sample_plane(rng)
+    plane = sample_plane(rng, tilt_deg)
     calib = Calibration(_t(p2))
     k, b_h = (float(v) for v in plane_to_horizon(_t(plane), calib))
     lanes = int(rng.integers(2, 5))
@@ -653,6 +662,7 @@ def generate_dataset(
     workers: int = 1,
     max_objects: int = 12,
     classes: Sequence[str] = ("Car", "Pedestrian", "Cyclist"),
+    tilt_deg: tuple[float, float] = DEFAULT_TILT_DEG,
 ) -> dict:
     """Write ``frames`` frames as a KITTI-format root at ``out`` and return a summary.
 
@@ -666,7 +676,7 @@ def generate_dataset(
         (root / "training" / sub).mkdir(parents=True, exist_ok=True)
     (root / "ImageSets").mkdir(parents=True, exist_ok=True)
     train, val = split_ids(frames, seed, val_fraction)
-    options = {"max_objects": max_objects, "classes": tuple(classes)}
+    options = {"max_objects": max_objects, "classes": tuple(classes), "tilt_deg": tuple(tilt_deg)}
     start = time.perf_counter()
     workers = max(1, min(int(workers), frames, os.cpu_count() or 1))
     chunks = [(root, list(range(w, frames, workers)), seed, tuple(size), options) for w in range(workers)]

@@ -8,7 +8,9 @@
   ``z' = z* - (z - z*)``, for a fraction of the objects, re-combine the branches with their predicted
   sigmas, rebuild the boxes and re-evaluate AP (Fig. 2, supplementary Tables 2-3);
 - decode-time ablations: the source of y (predicted horizon, fixed camera-height plane, ground-truth
-  plane; Table 3) and the form of the complementary depth (Eq. z_glo, Eq. 15, Eq. 14; Table 4).
+  plane; Table 3) and the form of the complementary depth (Eq. z_glo, Eq. 15, Eq. 14; Table 4);
+- the error attribution of the keypoint and complementary depths (:func:`depth_error_sources`): which of
+  their inputs (keypoint rows, 3D height, ground height) the errors come from.
 """
 
 from __future__ import annotations
@@ -234,3 +236,122 @@ def plot_flip(res: AnalysisResult, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# where the keypoint and complementary depths' errors come from
+# ---------------------------------------------------------------------------------------------------------
+#: Which inputs of Eq. 13 / Eq. 14 are replaced by their ground truth: (keypoint rows, 3D height, y).
+ERROR_SOURCES: dict[str, tuple[bool, bool, bool]] = {
+    "predicted": (False, False, False),
+    "true rows": (True, False, False),
+    "true H": (False, True, False),
+    "true y": (False, False, True),
+    "true H and y (rows predicted)": (False, True, True),
+    "all true": (True, True, True),
+}
+#: Bins (m) of the true box centre's drop below the camera, ``y - H/2`` (Eq. 14's numerator).
+DROP_BINS = (-math.inf, 0.3, 0.6, 0.9, 1.2, math.inf)
+_DEPTH_BRANCHES = ("key_center", "key_02", "key_13", "comp_center", "comp_02", "comp_13")
+
+
+@torch.no_grad()
+def depth_error_sources(cfg: Config, model: torch.nn.Module, device: torch.device, dataset, *,
+                        batch_size: int = 4) -> dict:
+    """Attribute the keypoint (Eq. 13) and complementary (Eq. 14) depth errors to their inputs.
+
+    At every filtered ground-truth object's target centre the decoder's keypoint rows, 3D height and
+    ``y_glo`` are read; the 6 depths are then recomputed with each input in turn replaced by its ground truth
+    (:data:`ERROR_SOURCES`; "all true" must be ~0, a check of the geometry path). Also returns the centre
+    keypoints' row errors split into the part that moves both ends together (``common``, which shifts the
+    midpoint row of Eq. 14's denominator) and the part that changes the segment's length (``diff``, Eq. 13's
+    denominator), next to the denominators themselves. ``y_glo`` of the baseline is NaN, so its
+    complementary columns are too, except where the true y is used.
+    """
+    from monocd.models.decode import branch_depths, decode
+
+    was_training = model.training
+    model.eval()
+    kwargs = build.decode_kwargs(cfg)
+    kwargs["dim_mean"] = kwargs["dim_mean"].to(device)
+    r = int(kwargs["down_ratio"])
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False,
+                                         num_workers=min(cfg.data.num_workers, 2), collate_fn=build.collate)
+    z_all: dict[str, list] = {k: [] for k in ERROR_SOURCES}
+    cols: dict[str, list] = {k: [] for k in ("z_true", "e_b", "e_t", "den_key", "den_comp", "e_h", "e_y", "drop")}
+    branch_z, branch_sigma = [], []
+    for batch in loader:
+        batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        m = batch["mask"]
+        if not m.any():
+            continue
+        outputs = model(batch["image"], batch["edge_indices"], batch["edge_len"])
+        Wo = outputs["heatmap"].shape[-1]
+        idx = batch["center"][..., 1] * Wo + batch["center"][..., 0]  # [B, M]
+        at = decode(outputs, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], **kwargs,
+                    indices=idx, index_cls=batch["cls"])
+        pad = batch["pad"].float()[:, None, None, :]  # [B, 1, 1, 2]
+        kp_true = (batch["center"].float()[:, :, None, :] + batch["keypoints"].float()) * r - pad  # [B, M, 10, 2]
+        truth = (kp_true[..., 1], batch["dims"][..., 0].float(), batch["location"][..., 1].float())
+        pred = (at["keypoints"][..., 1], at["dims"][..., 0], at["y_glo"])  # rows [B, M, 10], H, y [B, M]
+        calib = Calibration(batch["P2"].float()[:, None])  # [B, 1]
+        for name, use_true in ERROR_SOURCES.items():
+            kp_v, h, y = (t if u else p for t, p, u in zip(truth, pred, use_true))
+            z = branch_depths(kp_v, h, calib, y_ground=y)  # [B, M, 6]
+            z_all[name].append(z[m].cpu())  # [N, 6]
+        branch_z.append(at["depths"][m].cpu())  # [N, n] the decoder's own branches (direct first)
+        branch_sigma.append(at["sigmas"][m].cpu())
+        cy = calib.cy.expand_as(m)  # [B, M]
+        vb, vt = truth[0][..., 8], truth[0][..., 9]
+        for key, val in (("z_true", batch["depth"]), ("e_b", pred[0][..., 8] - vb), ("e_t", pred[0][..., 9] - vt),
+                         ("den_key", vb - vt), ("den_comp", (vb + vt) / 2 - cy), ("e_h", pred[1] - truth[1]),
+                         ("e_y", pred[2] - truth[2]), ("drop", truth[2] - truth[1] / 2)):
+            cols[key].append(val[m].float().cpu())
+    model.train(was_training)
+    if not cols["z_true"]:
+        return {"objects": 0}
+    c = {k: torch.cat(v).double() for k, v in cols.items()}
+    z_true = c["z_true"]
+
+    def stats(err: torch.Tensor) -> dict:
+        err = err[torch.isfinite(err)]
+        return {"mae": float(err.abs().mean()) if len(err) else math.nan,
+                "bias": float(err.mean()) if len(err) else math.nan}
+
+    depth = {}
+    for name, parts in z_all.items():
+        z = torch.cat(parts).double()  # [N, 6]
+        depth[name] = {b: {**stats(z[:, j] - z_true),
+                           "by_distance": {k: v["mae"] for k, v in comp.mae_by_distance(z[:, j], z_true).items()}}
+                       for j, b in enumerate(_DEPTH_BRANCHES)}
+    common, diff = (c["e_b"] + c["e_t"]) / 2, c["e_b"] - c["e_t"]
+    rows = {
+        "bottom": stats(c["e_b"]), "top": stats(c["e_t"]), "common": stats(common), "diff": stats(diff),
+        "den_key_median": float(c["den_key"].median()), "den_comp_median": float(c["den_comp"].median()),
+        # first-order relative depth error from the rows alone: |dz / z| = |d den| / den
+        "rel_key_median": float((diff.abs() / c["den_key"].abs()).median()),
+        "rel_comp_median": float((common.abs() / c["den_comp"].abs()).median()),
+    }
+    # the uncertainty-weighted combination over subsets of the branches, and how the sigmas track the errors
+    zb, sb = torch.cat(branch_z).double(), torch.cat(branch_sigma).double()  # [N, n]
+    subsets = {"all branches": list(range(zb.shape[1])), "direct + keypoint (4)": [0, 1, 2, 3]}
+    if zb.shape[1] == 7:
+        subsets["complementary (3)"] = [4, 5, 6]
+        subsets["direct + complementary (4)"] = [0, 4, 5, 6]
+    ensemble = {k: stats(depth_ensemble(zb[:, j], sb[:, j])[0] - z_true) for k, j in subsets.items()}
+    names = ("direct", *_DEPTH_BRANCHES)[: zb.shape[1]]
+    sigma = {b: {"mae": float((zb[:, j] - z_true).abs().mean()), "sigma_mean": float(sb[:, j].mean()),
+                 "weight_mean": float(((1 / sb[:, j]) / (1 / sb).sum(-1)).mean())} for j, b in enumerate(names)}
+    # Eq. 14's numerator y - H/2 is the box centre's drop below the camera: where it nears 0 (a road rising
+    # to the camera's height), numerator and denominator both vanish and z_comp is ill-conditioned.
+    # Relative errors (% of the true depth), so that the bins do not just sort the objects by distance.
+    z_pred = torch.cat(z_all["predicted"]).double()
+    by_drop = {}
+    for lo, hi in zip(DROP_BINS[:-1], DROP_BINS[1:]):
+        sel = (c["drop"] >= lo) & (c["drop"] < hi)
+        label = f"<{hi:g}" if math.isinf(lo) else (f"{lo:g}+" if math.isinf(hi) else f"{lo:g}-{hi:g}")
+        by_drop[label] = {"share": float(sel.double().mean() * 100), **{
+            b: float(((z_pred[sel, j] - z_true[sel]).abs() / z_true[sel]).mean() * 100) if sel.any() else math.nan
+            for b, j in (("key_center", 0), ("comp_center", 3))}}
+    return {"objects": int(len(z_true)), "depth": depth, "rows_px": rows, "height": stats(c["e_h"]),
+            "y": stats(c["e_y"]), "ensemble": ensemble, "branches": sigma, "by_drop": by_drop}

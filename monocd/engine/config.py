@@ -46,6 +46,7 @@ class DataSettings:
     synthetic_val_fraction: float = 0.2
     synthetic_classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")  # the object types rendered
     synthetic_max_objects: int = 12
+    synthetic_tilt_deg: tuple[float, float] = (3.0, 2.0)  # largest road pitch, roll (deg); KITTI's are ~1
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,9 @@ def test_smoke_run_produces_every_section(tmp_path):
     assert bench.main(["--smoke", "--seeds", "2", "--work", str(tmp_path / "work"), "--out", str(out)]) == 0
     text = out.read_text()
     for section in ("## AP|R40, Car", "## Depth at the ground-truth centres", "## Combined-depth MAE by distance",
-                    "## Robustness", "## Decode-time ablations", "## Flip experiment", "## Reading"):
+                    "## Robustness", "## Decode-time ablations", "## Flip experiment",
+                    "## Where the keypoint and complementary depth errors come from", "KITTI-like road tilt",
+                    "## Reading"):
         assert section in text, section
     data = json.loads(out.with_suffix(".json").read_text())
     assert set(data["models"]) == {"MonoFlex baseline", "MonoCD (paper)"}
@@ -30,6 +32,12 @@ def test_smoke_run_produces_every_section(tmp_path):
         for r in runs:
             assert math.isfinite(r["depth"]["combined_mae"]) and math.isfinite(r["depth"]["cs"])
             assert all(math.isfinite(v) for v in r["flip_count"].values())
+            diag = r["diagnostics"]
+            # with every input of Eq. 13 / Eq. 14 replaced by its ground truth, both depths are exact
+            exact = diag["error_sources"]["depth"]["all true"]
+            assert exact["key_center"]["mae"] < 1e-3 and exact["comp_center"]["mae"] < 1e-3
+            assert math.isfinite(diag["error_sources"]["depth"]["predicted"]["key_center"]["mae"])
+            assert math.isfinite(diag["kitti_tilt"]["depth"]["combined_mae"])
     mono = data["models"]["MonoCD (paper)"][0]
     assert math.isfinite(mono["depth"]["y_glo_mae"]) and len(mono["ablations"]) == 6
     assert (tmp_path / "complementary_flip.png").is_file()

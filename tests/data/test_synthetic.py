@@ -13,7 +13,14 @@ import torch
 from shapely.geometry import Polygon
 
 from monocd.data.kitti import read_calib, read_label, read_plane, read_split
-from monocd.data.synthetic import KITTI_IMAGE_SIZE, frame_rng, generate_dataset, render_frame, split_ids
+from monocd.data.synthetic import (
+    KITTI_IMAGE_SIZE,
+    frame_rng,
+    generate_dataset,
+    render_frame,
+    sample_plane,
+    split_ids,
+)
 from monocd.errors import MonocdError
 from monocd.geometry import Calibration, alpha_from_ry, bev_corners, box_corners, plane_to_horizon, plane_y
 
@@ -202,6 +209,21 @@ def test_same_seed_gives_the_same_bytes(tmp_path: Path):
     assert a["training/image_2/000000.png"] != c["training/image_2/000000.png"]
 
 
+def test_tilt_bounds_the_road_plane_without_changing_the_draws():
+    for i in range(20):
+        default = sample_plane(frame_rng(7, i))
+        flat = sample_plane(frame_rng(7, i), (0.0, 0.0))
+        mild = sample_plane(frame_rng(7, i), (1.0, 0.5))
+        assert flat[:3] == pytest.approx([0.0, -1.0, 0.0]) and flat[3] == default[3] == mild[3]
+        a, b, c, _ = mild
+        assert abs(math.degrees(math.asin(a))) <= 0.5 + 1e-9 and abs(math.degrees(math.atan2(c, -b))) <= 1.0 + 1e-9
+        # the same uniform draws, scaled: the pitch of the mild plane is a third of the default's
+        assert math.atan2(mild[2], -mild[1]) == pytest.approx(math.atan2(default[2], -default[1]) / 3, abs=1e-9)
+    frame = render_frame(frame_rng(0, 1), SIZE, tilt_deg=(0.0, 0.0))
+    assert frame.plane[:3] == pytest.approx([0.0, -1.0, 0.0])
+    assert frame.horizon[0] == pytest.approx(0.0, abs=1e-9)  # a level road: a level horizon
+
+
 def test_split_and_argument_errors():
     train, val = split_ids(10, 0, 0.2)
     assert len(val) == 2 and len(train) == 8
@@ -221,6 +243,10 @@ def test_synth_command_writes_the_dataset(tmp_path: Path, capsys):
     assert (tmp_path / "training" / "planes" / "000001.txt").is_file()
     assert '"frames": 2' in capsys.readouterr().out
     assert main(["synth", "--out", str(tmp_path), "--frames", "2", "--size", "256by80"]) == 2
+    assert main(["synth", "--out", str(tmp_path / "flat"), "--frames", "1", "--size", "256x80", "--tilt", "0,0"]) == 0
+    assert read_plane(tmp_path / "flat" / "training" / "planes" / "000000.txt")[:3] == pytest.approx([0, -1, 0])
+    assert main(["synth", "--out", str(tmp_path), "--frames", "2", "--tilt", "3"]) == 2
+    assert "--tilt" in capsys.readouterr().err
 
 
 def test_painter_order_uses_the_separating_line_not_the_centre_distance():
