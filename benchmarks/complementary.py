@@ -112,10 +112,22 @@ def diagnose(cfg, model: torch.nn.Module, device: torch.device, work: Path) -> d
     return out
 
 
-def diagnose_saved(args: argparse.Namespace) -> dict:
-    """``--diagnose``: add :func:`diagnose` to a finished run's JSON, from its saved last-epoch checkpoints."""
+def diagnose_checkpoint(cfg, ckpt: Path, work: Path, device: str = "cpu") -> dict:
+    """:func:`diagnose` of a saved checkpoint, cached next to it (``diagnostics.json``, redone when older)."""
     from monocd.engine.checkpoint import load_checkpoint, model_state_from
 
+    cache = ckpt.parent / "diagnostics.json"
+    if cache.is_file() and cache.stat().st_mtime >= ckpt.stat().st_mtime:
+        return json.loads(cache.read_text())
+    model = build.build_model(cfg)
+    model.load_state_dict(model_state_from(load_checkpoint(ckpt), ckpt))
+    out = diagnose(cfg, model.to(device), torch.device(device), work)
+    cache.write_text(json.dumps(out, default=float))
+    return out
+
+
+def diagnose_saved(args: argparse.Namespace) -> dict:
+    """``--diagnose``: add :func:`diagnose` to a finished run's JSON, from its saved last-epoch checkpoints."""
     js = Path(args.json) if args.json else Path(args.out).with_suffix(".json")
     results = json.loads(js.read_text())
     work = Path(args.work)
@@ -124,9 +136,7 @@ def diagnose_saved(args: argparse.Namespace) -> dict:
         for k, run_ in enumerate(results["models"][name]):
             cfg = load_config(ROOT / path, [*overrides, f"seed={run_['seed']}"])
             ckpt = work / f"{Path(path).stem}_seed{k}" / "last.pth"
-            model = build.build_model(cfg)
-            model.load_state_dict(model_state_from(load_checkpoint(ckpt), ckpt))
-            run_["diagnostics"] = diagnose(cfg, model.to(args.device), torch.device(args.device), work)
+            run_["diagnostics"] = diagnose_checkpoint(cfg, ckpt, work, args.device)
             print(json.dumps({"diagnosed": str(ckpt)}), flush=True)
     js.write_text(json.dumps(results, indent=1, default=float))
     return results
