@@ -85,6 +85,7 @@ def run(args: argparse.Namespace) -> dict:
             print(json.dumps({"model": name, "seed": seed, "train_s": round(train_s), "depth": an.depth}),
                   flush=True)
         results["models"][name] = per_seed
+    results["centre_drops"] = centre_drops(cfg, work)
     results["seconds"] = time.time() - t0
     results["dataset"] = {"frames": cfg.data.synthetic_frames, "size": list(cfg.data.synthetic_size),
                           "val_frames": len(build.build_dataset(cfg, split=cfg.data.val_split, train=False)),
@@ -109,6 +110,23 @@ def diagnose(cfg, model: torch.nn.Module, device: torch.device, work: Path) -> d
     ap = evaluate(gt, {f: objects_to_arrays(o) for f, o in preds.detections.items()}, ["Car"],
                   sampling=cfg.eval.sampling).to_json_dict()
     out["kitti_tilt"] = {"tilt_deg": list(KITTI_LIKE_TILT), "ap": ap, "depth": inference.depth_metrics(preds.records)}
+    return out
+
+
+def centre_drops(cfg, work: Path) -> dict:
+    """How many val cars have their box centre less than 0.3 m below the camera (``y - H/2``, Eq. 14's
+    numerator), from the labels of the default val set and of its KITTI-like-tilt rendering."""
+    from monocd.engine import inference
+
+    out = {}
+    for name, root in (("default", cfg.data.root), ("kitti_tilt", str(work / "data_kitti_tilt"))):
+        c = replace(cfg, data={"root": root, "synthetic_tilt_deg": KITTI_LIKE_TILT if name == "kitti_tilt"
+                               else cfg.data.synthetic_tilt_deg})
+        gt = inference.read_ground_truth(build.build_dataset(c, split=cfg.data.val_split, train=False))
+        drop = np.concatenate([(a.location[:, 1] - a.dims[:, 0] / 2)[np.array([t == "Car" for t in a.types], bool)]
+                               for a in gt.values()])  # [cars]
+        out[name] = {"cars": int(len(drop)), "share_below_0.3_m": float((drop < 0.3).mean() * 100),
+                     "median_m": float(np.median(drop))}
     return out
 
 
@@ -138,6 +156,7 @@ def diagnose_saved(args: argparse.Namespace) -> dict:
             ckpt = work / f"{Path(path).stem}_seed{k}" / "last.pth"
             run_["diagnostics"] = diagnose_checkpoint(cfg, ckpt, work, args.device)
             print(json.dumps({"diagnosed": str(ckpt)}), flush=True)
+    results["centre_drops"] = centre_drops(cfg, work)
     js.write_text(json.dumps(results, indent=1, default=float))
     return results
 
@@ -206,12 +225,12 @@ def report(results: dict) -> str:
               "|---" * (len(ks) + 1) + "|",
               "| BEV AP@0.5 mod. | " + " | ".join(fmt(mean_std([r["flip_count"][k] for r in base]), 1) for k in ks) + " |",
               "", "![flip experiment](complementary_flip.png)"]
-    L += diagnostics_report(models)
+    L += diagnostics_report(models, results.get("centre_drops"))
     L += ["", "## Reading", "", "READING_PLACEHOLDER", ""]
     return "\n".join(L)
 
 
-def diagnostics_report(models: dict) -> list[str]:
+def diagnostics_report(models: dict, drops: dict | None = None) -> list[str]:
     """The sections of :func:`diagnose` (empty when the run has none)."""
     if not all(r.get("diagnostics") for runs in models.values() for r in runs):
         return []
@@ -273,6 +292,10 @@ def diagnostics_report(models: dict) -> list[str]:
           "The trained models, unchanged, on the val scenes re-rendered with only the road tilt reduced (the "
           "benchmark's is ±3°, ±2°; the three real KITTI fixture planes have |pitch| ≤ 1.5°, |roll| ≤ 0.7°). "
           "Flatter roads are inside the training distribution. Default val → KITTI-like val:", "",
+          *([f"Val cars whose box centre is less than 0.3 m below the camera (labels): "
+             f"{drops['default']['share_below_0.3_m']:.1f} % → {drops['kitti_tilt']['share_below_0.3_m']:.1f} % "
+             f"(median drop {drops['default']['median_m']:.2f} → {drops['kitti_tilt']['median_m']:.2f} m, "
+             f"{drops['default']['cars']} / {drops['kitti_tilt']['cars']} cars).", ""] if drops else []),
           "| model | combined MAE | key_center MAE | comp_center MAE | ESOP comp_center (%) | BEV AP@0.5 mod. "
           "| 3D AP@0.5 mod. |", "|---|---|---|---|---|---|---|"]
     def pair(runs: list, get, digits: int = 2) -> str:
