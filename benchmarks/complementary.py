@@ -5,7 +5,7 @@ From nothing: generates the synthetic KITTI-format benchmark (fixed seed), train
 same schedule, data and seeds, evaluates the last-epoch models, runs the paper's analyses and writes
 ``docs/complementary.md`` (tables + the command) and a JSON file with every number. Prints one JSON object.
 
-    python benchmarks/complementary.py                      # CPU, the sizes of configs/bench (~90 min here)
+    python benchmarks/complementary.py                      # CPU, the sizes of configs/bench (~100 min here)
     python benchmarks/complementary.py --device cuda --set data.synthetic_size=[1242,375] ...  # a GPU
     python benchmarks/complementary.py --smoke              # tiny sizes, a few steps (CI)
     python benchmarks/complementary.py --diagnose           # only (re)do the targeted checks of a finished run
