@@ -265,8 +265,10 @@ def depth_error_sources(cfg: Config, model: torch.nn.Module, device: torch.devic
     (:data:`ERROR_SOURCES`; "all true" must be ~0, a check of the geometry path). Also returns the centre
     keypoints' row errors split into the part that moves both ends together (``common``, which shifts the
     midpoint row of Eq. 14's denominator) and the part that changes the segment's length (``diff``, Eq. 13's
-    denominator), next to the denominators themselves. ``y_glo`` of the baseline is NaN, so its
-    complementary columns are too, except where the true y is used.
+    denominator), next to the denominators themselves; the uncertainty-weighted combination over subsets
+    of the branches (``ensemble``), each branch's MAE, mean sigma and mean weight (``branches``), and the
+    relative errors binned by the box centre's drop below the camera (``by_drop``, Eq. 14's numerator).
+    ``y_glo`` of the baseline is NaN, so its complementary columns are too, except where the true y is used.
     """
     from monocd.models.decode import branch_depths, decode
 
