@@ -39,7 +39,12 @@ from monocd.engine.trainer import train  # noqa: E402
 #: The targeted check of the reading: the same val scenes with KITTI-like road tilt (the fixtures' real planes
 #: have |pitch| <= 1.5 deg, |roll| <= 0.7 deg; the benchmark's default is +-3, +-2 deg).
 KITTI_LIKE_TILT = (1.0, 0.5)
-MODELS = {"MonoFlex baseline": "configs/bench/monoflex.yaml", "MonoCD (paper)": "configs/bench/monocd.yaml"}
+#: name -> (config, extra overrides, run folder stem)
+MODELS = {"MonoFlex baseline": ("configs/bench/monoflex.yaml", [], "monoflex"),
+          "MonoCD (paper)": ("configs/bench/monocd.yaml", [], "monocd")}
+#: ``--ablation``: MonoCD whose complementary depths train only their sigmas (no gradient to keypoints / H)
+ABLATION = {"MonoCD, z_comp loss to sigmas only": ("configs/bench/monocd.yaml", ["model.comp_gradient=false"],
+                                                    "monocd_nograd")}
 SMOKE = ["data.synthetic_frames=12", "data.synthetic_size=[256,96]", "data.canvas=[256,96]", "solver.epochs=1",
          "solver.batch_size=2", "model.head_conv=16", "decode.score_threshold=0.05", "eval.sampling=recall",
          "data.num_workers=0"]
@@ -64,13 +69,18 @@ def run(args: argparse.Namespace) -> dict:
     overrides = [f"data.root={work / 'data'}", *(SMOKE if args.smoke else []), *args.overrides]
     device = torch.device(args.device)
     t0 = time.time()
-    results: dict = {"models": {}, "machine": machine_info(args.device), "command": " ".join(["python", *sys.argv])}
-    for name, path in MODELS.items():
+    command = " ".join(["python", *sys.argv])
+    if args.ablation:  # added to a finished run's results
+        results = json.loads(results_json(args).read_text())
+        results["ablation_command"] = command
+    else:
+        results = {"models": {}, "machine": machine_info(args.device), "command": command}
+    for name, (path, extra, stem) in (ABLATION if args.ablation else MODELS).items():
         per_seed = []
         for seed in range(args.seeds):
-            cfg = load_config(ROOT / path, [*overrides, f"seed={1000 + seed}"])
+            cfg = load_config(ROOT / path, [*overrides, *extra, f"seed={1000 + seed}"])
             t = time.time()
-            res = train(cfg, work / f"{Path(path).stem}_seed{seed}", device=args.device, progress=not args.smoke,
+            res = train(cfg, work / f"{stem}_seed{seed}", device=args.device, progress=not args.smoke,
                         log=print if not args.smoke else (lambda s: None), stop_at=args.stop_at)
             train_s = time.time() - t
             t = time.time()
@@ -85,6 +95,9 @@ def run(args: argparse.Namespace) -> dict:
             print(json.dumps({"model": name, "seed": seed, "train_s": round(train_s), "depth": an.depth}),
                   flush=True)
         results["models"][name] = per_seed
+    if args.ablation:
+        results["ablation_seconds"] = time.time() - t0
+        return results
     results["centre_drops"] = centre_drops(cfg, work)
     results["seconds"] = time.time() - t0
     results["dataset"] = {"frames": cfg.data.synthetic_frames, "size": list(cfg.data.synthetic_size),
@@ -144,16 +157,20 @@ def diagnose_checkpoint(cfg, ckpt: Path, work: Path, device: str = "cpu") -> dic
     return out
 
 
+def results_json(args: argparse.Namespace) -> Path:
+    return Path(args.json) if args.json else Path(args.out).with_suffix(".json")
+
+
 def diagnose_saved(args: argparse.Namespace) -> dict:
     """``--diagnose``: add :func:`diagnose` to a finished run's JSON, from its saved last-epoch checkpoints."""
-    js = Path(args.json) if args.json else Path(args.out).with_suffix(".json")
+    js = results_json(args)
     results = json.loads(js.read_text())
     work = Path(args.work)
     overrides = [f"data.root={work / 'data'}", *(SMOKE if args.smoke else []), *args.overrides]
-    for name, path in MODELS.items():
-        for k, run_ in enumerate(results["models"][name]):
-            cfg = load_config(ROOT / path, [*overrides, f"seed={run_['seed']}"])
-            ckpt = work / f"{Path(path).stem}_seed{k}" / "last.pth"
+    for name, (path, extra, stem) in {**MODELS, **ABLATION}.items():
+        for k, run_ in enumerate(results["models"].get(name, [])):
+            cfg = load_config(ROOT / path, [*overrides, *extra, f"seed={run_['seed']}"])
+            ckpt = work / f"{stem}_seed{k}" / "last.pth"
             run_["diagnostics"] = diagnose_checkpoint(cfg, ckpt, work, args.device)
             print(json.dumps({"diagnosed": str(ckpt)}), flush=True)
     results["centre_drops"] = centre_drops(cfg, work)
@@ -162,13 +179,23 @@ def diagnose_saved(args: argparse.Namespace) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------------------
+def seeds_text(models: dict) -> str:
+    counts = {name: len(runs) for name, runs in models.items()}
+    if len(set(counts.values())) == 1:
+        return f"{next(iter(counts.values()))} seeds"
+    return "the seeds (" + ", ".join(f"{name}: {n}" for name, n in counts.items()) + "; one seed shows ± 0.0)"
+
+
 def report(results: dict) -> str:
     models = results["models"]
     L = ["# The complementary-depth effect on the synthetic benchmark", "",
-         f"Command: `{results['command']}`  ", f"Machine: {results['machine']}  ",
+         f"Command: `{results['command']}`  ",
+         *([f"Ablation added with: `{results['ablation_command']}` "
+            f"({results['ablation_seconds'] / 60:.1f} min)  "] if "ablation_command" in results else []),
+         f"Machine: {results['machine']}  ",
          f"Wall time: {results['seconds'] / 60:.1f} min. Dataset: {results['dataset']}.", "",
          "All numbers are of the **last-epoch** models (no checkpoint selection), mean ± standard deviation over "
-         f"{len(next(iter(models.values())))} seeds; AP is KITTI AP|R40 for Car in %, scored by `monocd.eval`.", "",
+         f"{seeds_text(models)}; AP is KITTI AP|R40 for Car in %, scored by `monocd.eval`.", "",
          "## AP|R40, Car (easy / moderate / hard)", "",
          "| model | " + " | ".join(f"{m} @{s}" for m, s in AP_KEYS) + " |", "|---" * (len(AP_KEYS) + 1) + "|"]
     for name, runs in models.items():
@@ -353,14 +380,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stop-at", type=int, default=None, help="stop each training after N iterations")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--from-json", default=None, help="only rewrite the report from a saved results JSON")
+    p.add_argument("--ablation", action="store_true",
+                   help="only train and add the comp-gradient ablation (MonoCD, model.comp_gradient=false) to a "
+                        "finished run's JSON, for --seeds seeds")
     p.add_argument("--diagnose", action="store_true",
                    help="only add the targeted checks to a finished run's JSON (its --work checkpoints), rewrite")
     args = p.parse_args(argv)
     if args.diagnose:
         results = diagnose_saved(args)
-        args.from_json = str(Path(args.json) if args.json else Path(args.out).with_suffix(".json"))
+        args.from_json = str(results_json(args))
     else:
         results = json.loads(Path(args.from_json).read_text()) if args.from_json else run(args)
+        if args.ablation:
+            results_json(args).write_text(json.dumps(results, indent=1, default=float))
+            args.from_json = str(results_json(args))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     plot(results, out.with_name("complementary_flip.png"))

@@ -85,7 +85,7 @@ def build_loss(cfg: Config, reducer: Callable | None = None, num_replicas: int =
         return compute_losses(outputs, batch, weights=cfg.loss, dim_mean=means.to(batch["image"].device),
                               complementary=cfg.model.complementary, camera_height=cfg.data.camera_height,
                               down_ratio=cfg.data.down_ratio, num_positive_reducer=reducer,
-                              num_replicas=num_replicas,
+                              num_replicas=num_replicas, comp_gradient=cfg.model.comp_gradient,
                               horizon_fit=cfg.decode.horizon_fit)
 
     return loss_fn

@@ -52,6 +52,9 @@ class DataSettings:
 @dataclass(frozen=True)
 class ModelSettings:
     complementary: bool = True  # False: the MonoFlex baseline
+    # False (an ablation): the complementary depths' losses reach only their sigmas and y's sources, not the
+    # keypoints or the 3D height (which they train in the release)
+    comp_gradient: bool = True
     horizon_profile: Literal["paper", "released"] = "paper"
     backbone: str = "dla34"
     pretrained: bool = True

@@ -146,6 +146,7 @@ def compute_losses(
     y_range: tuple[float, float] = (-2.14, 4.09),
     uncertainty_range: tuple[float, float] = (-10.0, 10.0),
     comp_form: str = "eq14",
+    comp_gradient: bool = True,
     y_source: str = "horizon",
     horizon_fit: str = "ls",
     num_positive_reducer: Callable[[Tensor], Tensor] | None = None,
@@ -158,6 +159,9 @@ def compute_losses(
         outputs: network output (``docs/interfaces.md``, "Network output"); batch: the collated "Batch".
         weights: per-term weights; dim_mean: ``[C, 3]`` class mean (h, w, l).
         complementary: MonoCD (7 depths, horizon loss) or the MonoFlex baseline (4 depths).
+        comp_gradient: whether the complementary depths' losses (their own, the soft depth's and the corner
+            loss) reach the keypoints and the 3D height they are computed from (the release), or only the
+            sigmas (an ablation that separates the ensemble's gain from the extra training signal).
         y_source: plane for the training-time ``y_glo``: ``horizon`` (fitted to the current prediction),
             ``fixed`` (flat road at ``camera_height``) or ``plane`` (``batch['ground_plane']``).
         num_positive_reducer: maps a local count (float tensor) to its sum over the ``num_replicas``
@@ -257,6 +261,10 @@ def compute_losses(
                                   y_range=y_range, y_source=y_source, horizon_fit=horizon_fit)
     z_branch = branch_depths(kp_v, height, calib_m, y_ground=y_ground, comp_form=comp_form,
                              depth_range=depth_range)  # [B, M, 3 or 6]
+    if complementary and not comp_gradient:
+        z_comp = branch_depths(kp_v.detach(), height.detach(), calib_m, y_ground=y_ground, comp_form=comp_form,
+                               depth_range=depth_range)[..., 3:]
+        z_branch = torch.cat((z_branch[..., :3], z_comp), dim=-1)
     depth_valid = gt("depth_valid", torch.bool)  # [B, M, 3]
     group_ok, group_bad = mask[..., None] & depth_valid, mask[..., None] & ~depth_valid
     n_ok, n_bad = norm(group_ok.sum()), norm(group_bad.sum())

@@ -41,3 +41,19 @@ def test_smoke_run_produces_every_section(tmp_path):
     mono = data["models"]["MonoCD (paper)"][0]
     assert math.isfinite(mono["depth"]["y_glo_mae"]) and len(mono["ablations"]) == 6
     assert (tmp_path / "complementary_flip.png").is_file()
+
+
+def test_ablation_and_diagnose_extend_a_finished_run(tmp_path):
+    bench = load_benchmark()
+    out, work = tmp_path / "complementary.md", str(tmp_path / "work")
+    common = ["--smoke", "--work", work, "--out", str(out)]
+    assert bench.main([*common, "--seeds", "1"]) == 0
+    assert bench.main([*common, "--seeds", "1", "--ablation"]) == 0
+    data = json.loads(out.with_suffix(".json").read_text())
+    name = next(iter(bench.ABLATION))
+    assert list(data["models"]) == ["MonoFlex baseline", "MonoCD (paper)", name]
+    assert "ablation_command" in data and name in out.read_text()
+    assert bench.main([*common, "--diagnose"]) == 0
+    cached = json.loads((tmp_path / "work" / "monocd_nograd_seed0" / "diagnostics.json").read_text())
+    assert cached["error_sources"]["depth"]["all true"]["comp_center"]["mae"] < 1e-3
+    assert "Val cars whose box centre" in out.read_text()

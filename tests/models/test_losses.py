@@ -306,3 +306,21 @@ def test_negative_box_distances_still_get_a_gradient(scene):
     assert (grad[:, 3] <= 0).all()
     healthy = targets_to_outputs(scene, dim_mean=MEAN)
     assert float(losses(healthy, scene)["bbox_loss"]) == pytest.approx(0.0, abs=1e-5)
+
+
+def test_comp_gradient_off_stops_the_complementary_depths_at_keypoints_and_height(scene):
+    base = noisy(targets_to_outputs(scene, dim_mean=MEAN))
+
+    def grads(**kw):
+        out = {k: v.clone().requires_grad_(True) for k, v in base.items()}
+        terms = losses(out, scene, **kw)
+        terms["compensated_depth_loss"].backward()
+        return terms, {k: v.grad for k, v in out.items()}
+
+    on_terms, on = grads()
+    off_terms, off = grads(comp_gradient=False)
+    assert on["keypoints"].abs().sum() > 0 and on["dims"].abs().sum() > 0
+    assert off["keypoints"].abs().sum() == 0 and off["dims"].abs().sum() == 0  # only the sigma is trained
+    torch.testing.assert_close(off["comp_log_sigma"], on["comp_log_sigma"])
+    for name in on_terms:  # the forward values are unchanged
+        torch.testing.assert_close(off_terms[name], on_terms[name])
