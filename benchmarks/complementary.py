@@ -116,7 +116,7 @@ def diagnose(cfg, model: torch.nn.Module, device: torch.device, work: Path) -> d
 
     val = build.build_dataset(cfg, split=cfg.data.val_split, train=False)
     out = {"error_sources": analysis.depth_error_sources(cfg, model, device, val)}
-    tilt_cfg = replace(cfg, data={"root": str(work / "data_kitti_tilt"), "synthetic_tilt_deg": KITTI_LIKE_TILT})
+    tilt_cfg = kitti_tilt_config(cfg, work)
     tilt_val = build.build_dataset(tilt_cfg, split=cfg.data.val_split, train=False)
     preds = inference.predict_split(tilt_cfg, model, device, tilt_val)
     gt = inference.read_ground_truth(tilt_val)
@@ -126,18 +126,22 @@ def diagnose(cfg, model: torch.nn.Module, device: torch.device, work: Path) -> d
     return out
 
 
+def kitti_tilt_config(cfg, work: Path):
+    """``cfg`` with its synthetic data re-rendered under ``work`` with :data:`KITTI_LIKE_TILT`."""
+    return replace(cfg, data={"root": str(work / "data_kitti_tilt"), "synthetic_tilt_deg": KITTI_LIKE_TILT})
+
+
 def centre_drops(cfg, work: Path) -> dict:
     """How many val cars have their box centre less than 0.3 m below the camera (``y - H/2``, Eq. 14's
     numerator), from the labels of the default val set and of its KITTI-like-tilt rendering."""
     from monocd.engine import inference
+    from monocd.geometry import box_center
 
     out = {}
-    for name, root in (("default", cfg.data.root), ("kitti_tilt", str(work / "data_kitti_tilt"))):
-        c = replace(cfg, data={"root": root, "synthetic_tilt_deg": KITTI_LIKE_TILT if name == "kitti_tilt"
-                               else cfg.data.synthetic_tilt_deg})
+    for name, c in (("default", cfg), ("kitti_tilt", kitti_tilt_config(cfg, work))):
         gt = inference.read_ground_truth(build.build_dataset(c, split=cfg.data.val_split, train=False))
-        drop = np.concatenate([(a.location[:, 1] - a.dims[:, 0] / 2)[np.array([t == "Car" for t in a.types], bool)]
-                               for a in gt.values()])  # [cars]
+        drop = np.concatenate([box_center(torch.as_tensor(a.location), torch.as_tensor(a.dims))[:, 1].numpy()
+                               [np.array([t == "Car" for t in a.types], bool)] for a in gt.values()])  # [cars]
         out[name] = {"cars": int(len(drop)), "share_below_0.3_m": float((drop < 0.3).mean() * 100),
                      "median_m": float(np.median(drop))}
     return out
@@ -163,8 +167,7 @@ def results_json(args: argparse.Namespace) -> Path:
 
 def diagnose_saved(args: argparse.Namespace) -> dict:
     """``--diagnose``: add :func:`diagnose` to a finished run's JSON, from its saved last-epoch checkpoints."""
-    js = results_json(args)
-    results = json.loads(js.read_text())
+    results = json.loads(results_json(args).read_text())
     work = Path(args.work)
     overrides = [f"data.root={work / 'data'}", *(SMOKE if args.smoke else []), *args.overrides]
     for name, (path, extra, stem) in {**MODELS, **ABLATION}.items():
@@ -174,7 +177,6 @@ def diagnose_saved(args: argparse.Namespace) -> dict:
             run_["diagnostics"] = diagnose_checkpoint(cfg, ckpt, work, args.device)
             print(json.dumps({"diagnosed": str(ckpt)}), flush=True)
     results["centre_drops"] = centre_drops(cfg, work)
-    js.write_text(json.dumps(results, indent=1, default=float))
     return results
 
 
@@ -388,12 +390,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.diagnose:
         results = diagnose_saved(args)
-        args.from_json = str(results_json(args))
     else:
         results = json.loads(Path(args.from_json).read_text()) if args.from_json else run(args)
-        if args.ablation:
-            results_json(args).write_text(json.dumps(results, indent=1, default=float))
-            args.from_json = str(results_json(args))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     plot(results, out.with_name("complementary_flip.png"))
@@ -402,9 +400,8 @@ def main(argv: list[str] | None = None) -> int:
     if reading.is_file():  # the human-written interpretation, kept across reruns
         text = text.replace("READING_PLACEHOLDER", reading.read_text().strip())
     out.write_text(text)
-    js = Path(args.json) if args.json else out.with_suffix(".json")
-    if not args.from_json:
-        js.write_text(json.dumps(results, indent=1, default=float))
+    if not args.from_json:  # new numbers (a run, --ablation or --diagnose): the JSON keeps every one
+        results_json(args).write_text(json.dumps(results, indent=1, default=float))
     summary = {"seconds": results["seconds"], "report": str(out), "machine": results["machine"],
                "combined_depth_mae": {n: mean_std([r["depth"].get("combined_mae", math.nan) for r in runs])[0]
                                       for n, runs in results["models"].items()}}

@@ -1,6 +1,7 @@
 # The synthetic complementary-depth benchmark (benchmarks/complementary.py): MonoCD, `paper` profile.
 # CPU-sized (the whole benchmark, 2 models x 2 seeds: 97.6 min measured on a 2-core CPU, docs/complementary.md):
-# 416x128 synthetic car scenes, resnet18 features, plain neck, narrow heads. The baseline config differs only in model.complementary.
+# 416x128 synthetic car scenes, resnet18 features, plain neck, narrow heads. The baseline config differs only
+# in model.complementary.
 base: ../monocd_kitti.yaml
 data:
   root: runs/bench/data

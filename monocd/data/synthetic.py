@@ -5,8 +5,8 @@ bytes for the same seed whatever the number of workers. A frame has
 
 - a camera: KITTI-like ``P2`` (focal length, principal point and translation column varied a little around
   the KITTI values), scaled to the requested image size with :meth:`Calibration.scaled`;
-- a ground plane tilted by pitch +-3 deg and roll +-2 deg (``tilt_deg``) at a camera height of 1.55-1.75 m; the sky/ground
-  split follows its horizon (:func:`plane_to_horizon`), and a straight road with lane markings lies on it,
+- a ground plane tilted by pitch +-3 deg and roll +-2 deg (by default; ``tilt_deg``) at a camera height of
+  1.55-1.75 m; the sky/ground split follows its horizon (:func:`plane_to_horizon`), and a straight road with lane markings lies on it,
   so that the markings converge to a vanishing point on that horizon;
 - Cars, Pedestrians and Cyclists with KITTI's size statistics at depths 3-70 m, each standing with its
   bottom-face centre on the plane (:func:`plane_y`), none overlapping another in the bird's-eye view;

@@ -27,7 +27,7 @@ from monocd.engine import build, inference
 from monocd.engine.config import Config
 from monocd.eval import complementarity as comp
 from monocd.eval.kitti import evaluate
-from monocd.geometry import Calibration, depth_ensemble, ry_from_alpha
+from monocd.geometry import Calibration, box_center, depth_ensemble, ry_from_alpha
 
 FLIP_FRACTIONS = (0.0, 0.25, 0.5, 0.75, 1.0)
 
@@ -307,7 +307,8 @@ def depth_error_sources(cfg: Config, model: torch.nn.Module, device: torch.devic
         vb, vt = truth[0][..., 8], truth[0][..., 9]
         for key, val in (("z_true", batch["depth"]), ("e_b", pred[0][..., 8] - vb), ("e_t", pred[0][..., 9] - vt),
                          ("den_key", vb - vt), ("den_comp", (vb + vt) / 2 - cy), ("e_h", pred[1] - truth[1]),
-                         ("e_y", pred[2] - truth[2]), ("drop", truth[2] - truth[1] / 2)):
+                         ("e_y", pred[2] - truth[2]),
+                         ("drop", box_center(batch["location"].float(), batch["dims"].float())[..., 1])):
             cols[key].append(val[m].float().cpu())
     model.train(was_training)
     if not cols["z_true"]:
