@@ -318,7 +318,8 @@ def diagnostics_report(models: dict, drops: dict | None = None) -> list[str]:
         L.append(f"| {name} | " + " | ".join(cells) + " |")
     tilt = next(iter(models.values()))[0]["diagnostics"]["kitti_tilt"]["tilt_deg"]
     L += ["", f"## The same val scenes with KITTI-like road tilt (pitch ±{tilt[0]:g}°, roll ±{tilt[1]:g}°)", "",
-          "The trained models, unchanged, on the val scenes re-rendered with only the road tilt reduced (the "
+          "The trained models, unchanged, on the val frames re-rendered from the same seeds with only the road "
+          "tilt reduced (object layouts change only where a placement's visibility does; the "
           "benchmark's is ±3°, ±2°; the three real KITTI fixture planes have |pitch| ≤ 1.5°, |roll| ≤ 0.7°). "
           "Flatter roads are inside the training distribution. Default val → KITTI-like val:", "",
           *([f"Val cars whose box centre is less than 0.3 m below the camera (labels): "

@@ -147,7 +147,8 @@ DEFAULT_TILT_DEG = (3.0, 2.0)
 
 def sample_plane(rng: np.random.Generator, tilt_deg: tuple[float, float] = DEFAULT_TILT_DEG) -> np.ndarray:
     """A road plane (a, b, c, d): pitch and roll uniform in +-``tilt_deg`` (default +-3, +-2 deg), camera
-    height 1.55-1.75 m. The random draws do not depend on ``tilt_deg`` (a flatter set has the same scenes)."""
+    height 1.55-1.75 m. The draws do not depend on ``tilt_deg``: a flatter set from the same seed places the same objects,
+    except where the tilt changes whether a candidate placement is visible."""
     max_pitch, max_roll = (float(t) for t in tilt_deg)
     pitch = math.radians(rng.uniform(-max_pitch, max_pitch))
     roll = math.radians(rng.uniform(-max_roll, max_roll))
