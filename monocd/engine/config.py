@@ -230,6 +230,12 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
     """Load a config file (or the defaults when ``path`` is None) and apply dotted overrides."""
     data = _read_yaml(Path(path).resolve()) if path is not None else {}
     source = str(path) if path is not None else "<defaults>"
+    return config_from_dict(*apply_overrides(data, overrides, source))
+
+
+def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...], source: str = "<dict>") -> tuple[dict, str]:
+    """``data`` (a config as a plain dict, changed in place) with dotted ``key=value`` overrides applied, and
+    the source name that says so (for error messages)."""
     for text in overrides:
         keys, value = parse_override(text)
         node = data
@@ -240,7 +246,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         node[keys[-1]] = value
     if overrides:
         source += " with overrides " + " ".join(overrides)
-    return config_from_dict(data, source)
+    return data, source
 
 
 def config_to_dict(cfg: Any) -> dict:

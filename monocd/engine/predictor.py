@@ -7,6 +7,8 @@ result says which was done. Boxes always come back in the pixels and camera fram
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +20,7 @@ from monocd.data.dataset import normalize_and_pad
 from monocd.data.targets import canvas_layout, edge_indices
 from monocd.engine import build
 from monocd.engine.checkpoint import load_checkpoint, model_state_from
-from monocd.engine.config import Config, config_from_dict
+from monocd.engine.config import Config, apply_overrides, config_from_dict, load_config
 from monocd.errors import MonocdError
 from monocd.geometry import Calibration, plane_to_horizon
 from monocd.models.decode import decode, to_kitti_objects
@@ -58,13 +60,25 @@ class Predictor:
             self.kwargs["camera_height"] = float(camera_height)
 
     @staticmethod
-    def from_checkpoint(path: str | Path, device: str = "cpu", camera_height: float | None = None) -> Predictor:
+    def from_checkpoint(path: str | Path, device: str = "cpu", camera_height: float | None = None, *,
+                        config: str | Path | None = None, overrides: Sequence[str] = ()) -> Predictor:
+        """The checkpoint's network with its stored config, or with ``config`` (a YAML file) when given;
+        ``overrides`` (dotted ``key=value``) change either (e.g. ``decode.score_threshold=0.3``)."""
         ckpt = load_checkpoint(path)
-        if "config" not in ckpt:
-            raise MonocdError(f"{path}: the checkpoint has no config (was it written by `monocd train`?)")
-        cfg = config_from_dict(ckpt["config"], str(path))
+        if config is not None:
+            cfg = load_config(config, list(overrides))
+        elif "config" in ckpt:
+            cfg = config_from_dict(*apply_overrides(copy.deepcopy(ckpt["config"]), tuple(overrides), str(path)))
+        else:
+            raise MonocdError(f"{path}: the checkpoint has no config (was it written by `monocd train`?); "
+                              "pass --config YAML (configs/monocd_released.yaml for released weights converted "
+                              "by an older `monocd convert-official`)")
         model = build.build_model(build_without_pretrained(cfg))
-        model.load_state_dict(model_state_from(ckpt, path))
+        try:
+            model.load_state_dict(model_state_from(ckpt, path))
+        except RuntimeError as err:
+            raise MonocdError(f"{path}: the weights do not fit the network of the config "
+                              f"({str(err).splitlines()[0]})") from None
         return Predictor(cfg, model, device, camera_height)
 
     @torch.no_grad()

@@ -3,8 +3,9 @@
 Everything stays on the network's device and is batched over images and detections: peaks by 3x3
 max-pool, top-K with floor division, the horizon fit of :mod:`monocd.models.horizon_fit`, the ground plane,
 ``y_glo`` at the predicted bottom-centre keypoint, the 1 + 3 (+ 3) branch depths and their uncertainty-
-weighted combination, then location, yaw, dimensions and 2D box. Detections below the score threshold
-are kept in the padded ``[B, K]`` tensors with ``valid = False`` (no data-dependent shapes, no CPU sync).
+weighted combination, then location, yaw, dimensions and 2D box. Detections below the score threshold,
+and peaks outside the real image's region of the output map (in the padding), are kept in the padded
+``[B, K]`` tensors with ``valid = False`` (no data-dependent shapes, no CPU sync).
 
 The small activation helpers (:func:`decode_dims`, :func:`decode_direct_depth`, :func:`decode_alpha`,
 :func:`branch_depths`) are shared with :mod:`monocd.models.losses`, so training and inference read the
@@ -205,6 +206,18 @@ def ground_planes(
     return torch.stack((k, b_h), dim=-1), gp
 
 
+def in_valid_region(cells: Tensor, *, pad: Tensor, image_size: Tensor, down_ratio: int) -> Tensor:
+    """Which output cells ``cells [B, K, 2]`` (x, y) lie in the real image's region of the output map ``[B, K]``.
+
+    The region is :func:`monocd.data.targets.valid_region` (spec §1.4), batched: x from ``ceil(pad_x / r)`` to
+    ``floor((pad_x + W - 1) / r)``, y likewise, for ``pad [B, 2]`` and ``image_size [B, 2]`` (W, H).
+    """
+    pad_i = pad.to(device=cells.device).round().long()  # [B, 2]
+    lo = -torch.div(-pad_i, down_ratio, rounding_mode="floor")  # [B, 2] ceil
+    hi = torch.div(pad_i + image_size.to(device=cells.device).long() - 1, down_ratio, rounding_mode="floor")
+    return ((cells >= lo[:, None, :]) & (cells <= hi[:, None, :])).all(dim=-1)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # decode
 # ---------------------------------------------------------------------------------------------------------
@@ -283,6 +296,9 @@ def decode(
     xs = pix - ys * Wo
     peak = torch.stack((xs, ys), dim=-1).to(dtype)  # [B, K, 2] out px
     valid = score_heat >= score_threshold
+    if indices is None:  # a peak in the padding is no detection: keep the output cells of the real image
+        valid = valid & in_valid_region(torch.stack((xs, ys), dim=-1), pad=pad, image_size=size,
+                                        down_ratio=down_ratio)
 
     def at(key: str) -> Tensor:
         return gather_at(outputs[key].float(), pix)
