@@ -1,4 +1,5 @@
-"""``monocd predict --ckpt CKPT --images PATH|GLOB (--calib FILE | --intrinsics fx,fy,cx,cy) --out DIR``."""
+"""``monocd predict --ckpt CKPT (--images PATH|GLOB | --video FILE | --frames DIR) (--calib FILE | --intrinsics
+fx,fy,cx,cy) --out DIR``."""
 
 from __future__ import annotations
 
@@ -15,9 +16,19 @@ def register(sub) -> None:
                        description="Run a trained checkpoint on images of any size. An image that fits the "
                                    "network canvas is padded; a larger one is resized with its intrinsics "
                                    "(each result says which). Writes <name>.txt (KITTI result lines, in the "
-                                   "original image's pixels and camera frame) and <name>.json per image.")
-    p.add_argument("--ckpt", required=True, help="checkpoint written by monocd train (holds its config)")
-    p.add_argument("--images", required=True, nargs="+", help="image files, folders or glob patterns")
+                                   "original image's pixels and camera frame) and <name>.json per image; "
+                                   "for a clip (--video, --frames) predictions.jsonl and annotated.mp4.")
+    p.add_argument("--ckpt", required=True, help="checkpoint written by monocd train or monocd convert-official "
+                   "(holds its config)")
+    p.add_argument("--config", default=None, help="YAML config to use instead of the checkpoint's (needed for a "
+                   "checkpoint without one)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="dotted override of the config, e.g. --set decode.score_threshold=0.3 (repeatable)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--images", nargs="+", help="image files, folders or glob patterns (one result per image)")
+    src.add_argument("--video", help="a video file (what OpenCV reads: mp4, avi, ...): writes predictions.jsonl "
+                     "(one line per frame) and annotated.mp4 (front view + bird's-eye view)")
+    src.add_argument("--frames", help="a folder of one clip's frames, taken in name order: like --video")
     cam = p.add_mutually_exclusive_group(required=True)
     cam.add_argument("--calib", help="KITTI calib file (its P2 is used for every image)")
     cam.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels of the given images")
@@ -25,6 +36,9 @@ def register(sub) -> None:
                    help="camera height above the road in metres (default: the checkpoint's, 1.65 for KITTI)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--viz", action="store_true", help="also write <name>.png: front view + BEV + per-branch BEVs")
+    p.add_argument("--fps", type=float, default=None,
+                   help="frame rate of annotated.mp4 (default: the video's; 10 for --frames)")
+    p.add_argument("--no-video", action="store_true", help="with --video / --frames: only predictions.jsonl")
     p.add_argument("--device", default="cpu")
     p.set_defaults(func=run)
 
@@ -50,41 +64,47 @@ def _image_paths(specs: list[str]) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
+
     import cv2
 
     from monocd.data.dataset import read_image
     from monocd.data.kitti import read_p2, write_label
     from monocd.engine.predictor import Predictor, intrinsics_p2
+    from monocd.engine.video import picture_of, prediction_record, principal_point_warning
 
     P2 = read_p2(args.calib) if args.calib else intrinsics_p2(args.intrinsics)
+    if args.video or args.frames:
+        return _run_clip(args, P2)
     images = _image_paths(args.images)
-    predictor = Predictor.from_checkpoint(args.ckpt, device=args.device, camera_height=args.camera_height)
+    predictor = Predictor.from_checkpoint(args.ckpt, device=args.device, camera_height=args.camera_height,
+                                          config=args.config, overrides=args.overrides)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for path in images:
         image = read_image(path)
+        warning = principal_point_warning(P2, (image.shape[1], image.shape[0]), str(path))
+        if warning:
+            print(warning, file=sys.stderr)
         pred = predictor(image, P2)
         write_label(out / f"{path.stem}.txt", pred.objects, with_score=True)
-        record = {
-            "image": str(path), "image_size": [image.shape[1], image.shape[0]], "fit": pred.fit,
-            "horizon": {"k": pred.horizon_line[0], "b": pred.horizon_line[1]},
-            "ground_plane": list(pred.ground_plane),
-            "objects": [{"class": o.type, "score": o.score, "box2d": list(o.box2d), "dims_hwl": list(o.dims),
-                         "location": list(o.location), "ry": o.ry, "alpha": o.alpha,
-                         "branch_depths": [float(v) for v in pred.branch_depths[i]]}
-                        for i, o in enumerate(pred.objects)],
-        }
+        record = prediction_record(pred, image=str(path), image_size=(image.shape[1], image.shape[0]))
         (out / f"{path.stem}.json").write_text(json.dumps(record, indent=1))
         if args.viz:
-            from monocd.engine.inference import BRANCHES_BASELINE, BRANCHES_MONOCD
-            from monocd.engine.pictures import branch_panels, prediction_view
-            from monocd.viz import side_by_side
-
-            bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-            plane = pred.ground_plane if all(v == v for v in pred.ground_plane) else None
-            view = prediction_view(bgr, P2, pred.objects, plane=plane, title=f"{path.name} ({pred.fit})")
-            names = BRANCHES_MONOCD if predictor.cfg.model.complementary else BRANCHES_BASELINE
-            panels = branch_panels(pred.objects, pred.branch_depths, names, P2, image.shape[1])
-            cv2.imwrite(str(out / f"{path.stem}.png"), side_by_side(view, panels))
+            pic = picture_of(predictor, image, P2, pred, title=f"{path.name} ({pred.fit})", branches=True)
+            cv2.imwrite(str(out / f"{path.stem}.png"), pic)
         print(f"{path}: {len(pred.objects)} objects ({pred.fit}) -> {out / (path.stem + '.txt')}")
+    return 0
+
+
+def _run_clip(args: argparse.Namespace, P2) -> int:
+    from monocd.engine.predictor import Predictor
+    from monocd.engine.video import FolderFrames, VideoFrames, predict_clip
+
+    frames = VideoFrames(args.video) if args.video else FolderFrames(args.frames)
+    predictor = Predictor.from_checkpoint(args.ckpt, device=args.device, camera_height=args.camera_height,
+                                          config=args.config, overrides=args.overrides)
+    res = predict_clip(predictor, frames, P2, args.out, fps=args.fps, video=not args.no_video)
+    print(f"{frames.path}: {res.frames} frames, {res.objects} objects in {res.seconds:.1f} s -> {res.jsonl}"
+          + (f", {res.video}" if res.video else ""))
     return 0

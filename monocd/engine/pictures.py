@@ -11,7 +11,9 @@ import cv2
 import numpy as np
 
 from monocd.data.kitti import KittiObject
-from monocd.viz import draw_bev, frame_view, side_by_side
+from monocd.viz import class_colour, draw_bev, frame_view, side_by_side
+from monocd.viz.common import HORIZON_COLOUR
+from monocd.viz.legend import draw_legend
 
 
 def with_depth(objects: Sequence[KittiObject], depths: np.ndarray, P2: np.ndarray) -> list[KittiObject]:
@@ -36,23 +38,68 @@ def prediction_view(image_bgr: np.ndarray, P2: np.ndarray, detections: Sequence[
                     gt=None, plane=None, title: str | None = None) -> np.ndarray:
     """Front view (ground truth if given, detections in red, the predicted horizon) beside the BEV."""
     scale = 2.0 if image_bgr.shape[0] < 300 else 1.0
-    return frame_view(image_bgr, gt if gt is not None else [], P2, plane=plane, dt=list(detections),
+    return frame_view(image_bgr, gt, P2, plane=plane, dt=list(detections),
                       keypoints=gt is not None, title=title, scale=scale)
 
 
 def branch_panels(detections: Sequence[KittiObject], branch_depths: np.ndarray, branch_names: Sequence[str],
-                  P2: np.ndarray, image_width: int, *, gt=None, side: int = 260) -> np.ndarray:
-    """Bird's-eye views that differ only in the depth used: combined, then each branch (paper Fig. 5)."""
-    panels = [_titled(draw_bev(gt, list(detections), size=(side, side), p2=P2, image_width=image_width), "z_soft")]
+                  P2: np.ndarray, image_width: int, *, gt=None, side: int = 260,
+                  dt_colour: tuple[int, int, int] | None = (60, 60, 255)) -> np.ndarray:
+    """Bird's-eye views that differ only in the depth used: combined, then each branch (paper Fig. 5).
+    ``dt_colour``: the detections' colour (``None``: their class colours)."""
+    bev_args = dict(size=(side, side), p2=P2, image_width=image_width, dt_colour=dt_colour)
+    panels = [_titled(draw_bev(gt, list(detections), **bev_args), "z_soft")]
     groups = {"z_dir": [0], "z_key (mean of 3)": [1, 2, 3], "z_comp (mean of 3)": [4, 5, 6]}
     for name, cols in groups.items():
         cols = [c for c in cols if c < len(branch_names)]
         if not cols or not len(detections):
             continue
         z = branch_depths[:, cols].mean(axis=1)
-        bev = draw_bev(gt, with_depth(detections, z, P2), size=(side, side), p2=P2, image_width=image_width)
+        bev = draw_bev(gt, with_depth(detections, z, P2), **bev_args)
         panels.append(_titled(bev, name))
     return side_by_side(*panels)
+
+
+#: Height of a ``monocd predict`` picture: the image's, brought into this range (``picture_scale``).
+PICTURE_HEIGHT_RANGE = (400, 720)
+#: The front view's widest size, unless that would make it lower than the range allows (panoramas).
+MAX_FRONT_WIDTH = 1920
+
+
+def picture_scale(width: int, height: int) -> float:
+    """Display scale of a ``width x height`` image in a predict picture: its height clamped to
+    :data:`PICTURE_HEIGHT_RANGE`, then smaller if the front view would exceed :data:`MAX_FRONT_WIDTH` (never
+    below the range's low end, so every panel keeps one height)."""
+    lo, hi = PICTURE_HEIGHT_RANGE
+    scale = min(max(height, lo), hi) / height
+    if width * scale > MAX_FRONT_WIDTH:
+        scale = max(MAX_FRONT_WIDTH / width, lo / height)
+    return scale
+
+
+def prediction_picture(image_bgr: np.ndarray, P2: np.ndarray, detections: Sequence[KittiObject], *,
+                       classes: Sequence[str], plane=None, title: str | None = None,
+                       branch_depths: np.ndarray | None = None, branch_names: Sequence[str] = ()) -> np.ndarray:
+    """The picture of ``monocd predict`` (no ground truth): the front view with the detections in their class
+    colours and the predicted horizon, the bird's-eye view, a legend of ``classes``, and with
+    ``branch_names`` the per-branch bird's-eye views; every panel as tall as the (scaled) front view.
+
+    The size depends only on the image size (and whether there are branch panels), so the pictures of a
+    clip can make a video: a panel's height is the image height clamped to :data:`PICTURE_HEIGHT_RANGE`.
+    """
+    H, W = image_bgr.shape[:2]
+    scale = picture_scale(W, H)
+    view = frame_view(image_bgr, None, P2, plane=plane, dt=list(detections), keypoints=False, title=title,
+                      scale=scale, dt_colour=None)
+    entries = [(name, class_colour(name)) for name in classes]
+    if plane is not None:
+        entries.append(("horizon (predicted)", HORIZON_COLOUR))
+    draw_legend(view, entries)
+    if branch_names:
+        depths = branch_depths if branch_depths is not None else np.zeros((len(detections), len(branch_names)))
+        panels = branch_panels(detections, depths, branch_names, P2, W, side=view.shape[0], dt_colour=None)
+        view = side_by_side(view, panels)
+    return view
 
 
 def _titled(image: np.ndarray, text: str) -> np.ndarray:

@@ -61,11 +61,13 @@ def frame_view(
     z_range: tuple[float, float] = (0.0, 80.0),
     gap: int = 4,
     scale: float = 1.0,
+    dt_colour: tuple[int, int, int] | None = (60, 60, 255),
 ) -> np.ndarray:
     """Front view (gt boxes, keypoints, the horizon of ``plane`` when given, detections thinner in red)
     beside a square bird's-eye view of side :func:`bev_side`.
 
     ``scale`` enlarges the front view (image resized, ``P2`` and 2D boxes scaled to match), for small images.
+    ``dt_colour``: one colour for the detections (default red), or ``None`` for their class colours.
     The result is ``max(H', S)`` rows by ``W' + gap + S`` columns for the (scaled) ``H' x W'`` image and BEV
     side ``S = bev_side(H')``.
     """
@@ -74,12 +76,13 @@ def frame_view(
     horizon = horizon_from_plane(plane, p2) if plane is not None else None
     front = draw_front(image, gt, p2, horizon=horizon, keypoints=keypoints)
     if dt is not None:
-        front = draw_front(front, dt, p2, keypoints=False, colour=(60, 60, 255), thickness=1, scores=True,
+        front = draw_front(front, dt, p2, keypoints=False, colour=dt_colour, thickness=1, scores=True,
                            dontcare=False, copy=False)
     if title:
         (tw, th), _ = cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
         cv2.rectangle(front, (0, 0), (tw + 8, th + 8), (0, 0, 0), -1)
         cv2.putText(front, title, (4, th + 3), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     side = bev_side(image.shape[0])
-    bev = draw_bev(gt, dt, size=(side, side), x_range=x_range, z_range=z_range, p2=p2, image_width=image.shape[1])
+    bev = draw_bev(gt, dt, size=(side, side), x_range=x_range, z_range=z_range, p2=p2, image_width=image.shape[1],
+                   dt_colour=dt_colour)
     return side_by_side(front, bev, gap=gap)
