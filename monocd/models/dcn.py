@@ -151,8 +151,10 @@ def deform_conv2d_gather(
     base_x = (torch.arange(wo, device=device, dtype=dtype) - padding).view(1, wo, 1) + kx.reshape(k)  # [1,Wo,K]
     py = (base_y + off[..., 0]).clamp_(-1.0, float(h))  # [B, Ho, Wo, K]
     px = (base_x + off[..., 1]).clamp_(-1.0, float(w))  # [B, Ho, Wo, K]
-    y0 = py.floor()
-    x0 = px.floor()
+    # a NaN position (non-finite features upstream) reads a valid row; its NaN weights make that output NaN,
+    # as torchvision's does, instead of an out-of-range index
+    y0 = py.floor().nan_to_num_(nan=-1.0)
+    x0 = px.floor().nan_to_num_(nan=-1.0)
     fx = px - x0
     wy1 = (py - y0) * m  # mask folded into the row weights
     wy = torch.stack((m - wy1, wy1), dim=-1)  # [B, Ho, Wo, K, 2]

@@ -3,9 +3,10 @@
 Everything stays on the network's device and is batched over images and detections: peaks by 3x3
 max-pool, top-K with floor division, the horizon fit of :mod:`monocd.models.horizon_fit`, the ground plane,
 ``y_glo`` at the predicted bottom-centre keypoint, the 1 + 3 (+ 3) branch depths and their uncertainty-
-weighted combination, then location, yaw, dimensions and 2D box. Detections below the score threshold,
-and peaks outside the real image's region of the output map (in the padding), are kept in the padded
-``[B, K]`` tensors with ``valid = False`` (no data-dependent shapes, no CPU sync).
+weighted combination, then location, yaw, dimensions and 2D box. Peaks are searched only in the real
+image's region of the output map (the padding's heat is zeroed first). Detections below the score
+threshold, and padding cells picked to fill K, are kept in the padded ``[B, K]`` tensors with
+``valid = False`` (no data-dependent shapes, no CPU sync).
 
 The small activation helpers (:func:`decode_dims`, :func:`decode_direct_depth`, :func:`decode_alpha`,
 :func:`branch_depths`) are shared with :mod:`monocd.models.losses`, so training and inference read the
@@ -206,16 +207,17 @@ def ground_planes(
     return torch.stack((k, b_h), dim=-1), gp
 
 
-def in_valid_region(cells: Tensor, *, pad: Tensor, image_size: Tensor, down_ratio: int) -> Tensor:
-    """Which output cells ``cells [B, K, 2]`` (x, y) lie in the real image's region of the output map ``[B, K]``.
-
-    The region is :func:`monocd.data.targets.valid_region` (spec §1.4), batched: x from ``ceil(pad_x / r)`` to
-    ``floor((pad_x + W - 1) / r)``, y likewise, for ``pad [B, 2]`` and ``image_size [B, 2]`` (W, H).
-    """
-    pad_i = pad.to(device=cells.device).round().long()  # [B, 2]
+def valid_region_mask(*, pad: Tensor, image_size: Tensor, down_ratio: int, out_size: tuple[int, int]) -> Tensor:
+    """``[B, Ho, Wo]`` bool: the output cells of the real image, for ``pad [B, 2]``, ``image_size [B, 2]`` (W, H)
+    and ``out_size = (Wo, Ho)``; batched :func:`monocd.data.targets.valid_region` (spec §1.4): x from
+    ``ceil(pad_x / r)`` to ``floor((pad_x + W - 1) / r)``, y likewise."""
+    pad_i = pad.round().long()  # [B, 2]
     lo = -torch.div(-pad_i, down_ratio, rounding_mode="floor")  # [B, 2] ceil
-    hi = torch.div(pad_i + image_size.to(device=cells.device).long() - 1, down_ratio, rounding_mode="floor")
-    return ((cells >= lo[:, None, :]) & (cells <= hi[:, None, :])).all(dim=-1)
+    hi = torch.div(pad_i + image_size.to(pad_i.device).long() - 1, down_ratio, rounding_mode="floor")  # [B, 2]
+    x = torch.arange(out_size[0], device=pad.device)[None, None, :]  # [1, 1, Wo]
+    y = torch.arange(out_size[1], device=pad.device)[None, :, None]  # [1, Ho, 1]
+    lo, hi = lo[:, :, None, None], hi[:, :, None, None]  # [B, 2, 1, 1]
+    return (x >= lo[:, 0]) & (x <= hi[:, 0]) & (y >= lo[:, 1]) & (y <= hi[:, 1])
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -280,6 +282,10 @@ def decode(
     # -- peaks ---------------------------------------------------------------------------------------------
     heat = sigmoid_clamped(heat_logits.float())
     if indices is None:
+        # peaks only on the real image: the padding's heat is zeroed before the peak search (so it neither
+        # suppresses nor crowds out the image's peaks), and a padding cell picked to fill K is not valid
+        region = valid_region_mask(pad=pad_f, image_size=size, down_ratio=down_ratio, out_size=(Wo, Ho))
+        heat = heat * region[:, None]  # [B, C, Ho, Wo]
         pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
         heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
         K = min(max_detections, C * Ho * Wo)
@@ -296,9 +302,8 @@ def decode(
     xs = pix - ys * Wo
     peak = torch.stack((xs, ys), dim=-1).to(dtype)  # [B, K, 2] out px
     valid = score_heat >= score_threshold
-    if indices is None:  # a peak in the padding is no detection: keep the output cells of the real image
-        valid = valid & in_valid_region(torch.stack((xs, ys), dim=-1), pad=pad, image_size=size,
-                                        down_ratio=down_ratio)
+    if indices is None:
+        valid = valid & region.reshape(B, -1).gather(1, pix)  # [B, K]
 
     def at(key: str) -> Tensor:
         return gather_at(outputs[key].float(), pix)

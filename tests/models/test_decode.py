@@ -47,14 +47,14 @@ def test_peaks_classes_and_threshold():
     heat = out["heatmap"]
     heat[0, 2, 20, 37] = 5.0  # class 2, bottom right
     heat[0, 0, 3, 7] = 3.0
-    heat[0, 1, 23, 0] = -1.5  # sigmoid 0.18 < 0.2: decoded but not valid
+    heat[0, 1, 23, 1] = -1.5  # sigmoid 0.18 < 0.2: decoded but not valid (x = 0 would be the padding)
     heat[1, 1, 10, 10] = 4.0
     heat[1, 1, 10, 11] = 3.9  # a neighbour of a stronger peak is suppressed by the 3x3 max-pool
     cam = small_camera()
     dec = decode(out, **cam, dim_mean=DIM_MEAN, complementary=True, max_detections=5)
     assert dec["cls"].shape == (2, 5)
     assert dec["cls"][0, :3].tolist() == [2, 0, 1]
-    assert dec["peak"][0, :3].tolist() == [[37.0, 20.0], [7.0, 3.0], [0.0, 23.0]]
+    assert dec["peak"][0, :3].tolist() == [[37.0, 20.0], [7.0, 3.0], [1.0, 23.0]]
     assert dec["valid"][0].tolist() == [True, True, False, False, False]
     assert dec["valid"][1].tolist() == [True, False, False, False, False]
     assert dec["peak"][1, 0].tolist() == [10.0, 10.0]

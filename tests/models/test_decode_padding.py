@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from monocd.data.targets import valid_region
-from monocd.models.decode import decode, in_valid_region
+from monocd.models.decode import decode, valid_region_mask
 from tests.models.helpers import DIM_MEAN
 
 
@@ -26,26 +26,40 @@ def test_peaks_in_the_padding_are_invalid_batched():
     # image column 7*4 - 30 = -2, cell 33 at 102 > 99; row 5 at -3, row 19 at 53 > 49).
     # Image 1 is 156 x 92: pad (2, 2), cells x 1..39, y 1..23.
     peaks = [[(7, 10), (8, 13), (32, 18), (33, 10), (20, 5), (20, 19)], [(0, 5), (39, 23), (1, 1)]]
-    expect = [[False, True, True, False, False, False], [False, True, True]]
+    inside = [{(8, 13), (32, 18)}, {(39, 23), (1, 1)}]
     out = outputs_with_peaks(peaks)
     pad = torch.tensor([[30, 23], [2, 2]])
     size = torch.tensor([[100, 50], [156, 92]])
     P2 = torch.tensor([[150.0, 0, 50.0, 0], [0, 150.0, 25.0, 0], [0, 0, 1, 0]]).expand(2, 3, 4)
-    dec = decode(out, P2=P2, pad=pad, image_size=size, dim_mean=DIM_MEAN[:1], complementary=True,
-                 max_detections=6, score_threshold=0.5)
-    for b, cells in enumerate(peaks):
-        got = {tuple(int(v) for v in p): bool(ok) for p, ok in zip(dec["peak"][b], dec["valid"][b])}
-        for cell, ok in zip(cells, expect[b]):
-            assert got[cell] == ok, (b, cell)
-    assert int(dec["valid"].sum()) == 4  # the filler entries below the threshold stay invalid
+    kw = dict(P2=P2, pad=pad, image_size=size, dim_mean=DIM_MEAN[:1], complementary=True, max_detections=6)
+    dec = decode(out, **kw, score_threshold=0.5)
+    for b in range(2):
+        got = {tuple(int(v) for v in p) for p, ok in zip(dec["peak"][b], dec["valid"][b]) if ok}
+        assert got == inside[b], b
+    # with no threshold every detection is valid (the heat is >= 1e-4), but none in the padding
+    dec = decode(out, **kw, score_threshold=0.0)
+    for b in range(2):
+        x0, y0, x1, y1 = valid_region(tuple(size[b].tolist()), tuple(pad[b].tolist()), 4)
+        for (x, y), ok in zip(dec["peak"][b].long().tolist(), dec["valid"][b]):
+            assert bool(ok) == (x0 <= x <= x1 and y0 <= y <= y1), (b, x, y)
+        assert inside[b] <= {tuple(p) for p in dec["peak"][b].long().tolist()}
     # the same region as the targets' (spec §1.4), cell by cell
+    mask = valid_region_mask(pad=pad, image_size=size, down_ratio=4, out_size=(40, 24))
     for b in range(2):
         x0, y0, x1, y1 = valid_region(tuple(size[b].tolist()), tuple(pad[b].tolist()), 4)
         ys, xs = torch.meshgrid(torch.arange(24), torch.arange(40), indexing="ij")
-        cells = torch.stack((xs, ys), -1).reshape(1, -1, 2)
-        inside = in_valid_region(cells, pad=pad[b:b + 1], image_size=size[b:b + 1], down_ratio=4)[0]
-        ref = ((xs >= x0) & (xs <= x1) & (ys >= y0) & (ys <= y1)).reshape(-1)
-        assert torch.equal(inside, ref)
+        assert torch.equal(mask[b], (xs >= x0) & (xs <= x1) & (ys >= y0) & (ys <= y1))
+
+
+def test_padding_peaks_neither_crowd_out_nor_suppress_image_peaks():
+    # image 0 of the test above; the strongest peaks lie in the padding. With K = 2 both detections must be
+    # the image's, including (8, 10), the neighbour of a stronger padding peak at (7, 10).
+    out = outputs_with_peaks([[(7, 10), (2, 2), (5, 20), (8, 10), (20, 12)]])
+    dec = decode(out, P2=torch.tensor([[[150.0, 0, 50.0, 0], [0, 150.0, 25.0, 0], [0, 0, 1, 0]]]),
+                 pad=torch.tensor([[30, 23]]), image_size=torch.tensor([[100, 50]]), dim_mean=DIM_MEAN[:1],
+                 complementary=True, max_detections=2, score_threshold=0.5)
+    assert dec["peak"][0].tolist() == [[8.0, 10.0], [20.0, 12.0]] and dec["valid"][0].all()
+    torch.testing.assert_close(dec["heat"][0], torch.sigmoid(torch.tensor([5.0 - 0.3, 5.0 - 0.4])))
 
 
 def test_reading_at_given_indices_is_unchanged():
