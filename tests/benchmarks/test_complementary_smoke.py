@@ -1,22 +1,13 @@
 """The synthetic complementary-depth benchmark at tiny sizes: every section, finite numbers."""
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def load_benchmark():
-    spec = importlib.util.spec_from_file_location("complementary", ROOT / "benchmarks" / "complementary.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from tests.benchmarks.helpers import load_benchmark
 
 
 def test_smoke_run_produces_every_section(tmp_path):
-    bench = load_benchmark()
+    bench = load_benchmark("complementary")
     out = tmp_path / "complementary.md"
     assert bench.main(["--smoke", "--seeds", "2", "--work", str(tmp_path / "work"), "--out", str(out)]) == 0
     text = out.read_text()
@@ -44,7 +35,7 @@ def test_smoke_run_produces_every_section(tmp_path):
 
 
 def test_ablation_and_diagnose_extend_a_finished_run(tmp_path):
-    bench = load_benchmark()
+    bench = load_benchmark("complementary")
     out, work = tmp_path / "complementary.md", str(tmp_path / "work")
     common = ["--smoke", "--work", work, "--out", str(out)]
     assert bench.main([*common, "--seeds", "1"]) == 0

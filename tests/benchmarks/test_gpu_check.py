@@ -1,18 +1,13 @@
 """benchmarks/gpu_check.py in its tiny CPU mode: every section runs, errors and the budget are recorded."""
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.benchmarks.helpers import ROOT, load_benchmark
 
 
 def load():
-    spec = importlib.util.spec_from_file_location("gpu_check", ROOT / "benchmarks" / "gpu_check.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("gpu_check")
 
 
 def test_tiny_run_has_every_section(tmp_path, capsys):
