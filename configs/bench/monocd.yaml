@@ -12,6 +12,9 @@ data:
   synthetic_seed: 2024
   synthetic_classes: [Car]
   synthetic_max_objects: 10
+  # pinned: docs/complementary.md was measured on the former default scenes (pitch / roll uniform +-3 / +-2 deg,
+  # visible horizon); issue #12's new run will use the kitti profile
+  synthetic_profile: stress
   canvas: [416, 128]
   classes: [Car]
   filters: {min_box_height: 8, max_depth: 65}   # KITTI's 25 px filter, scaled to the 1/3-size images

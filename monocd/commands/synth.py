@@ -34,7 +34,11 @@ def register(subparsers) -> None:
     p.add_argument("--val-fraction", type=float, default=0.2, help="share of frames in ImageSets/val.txt")
     p.add_argument("--max-objects", type=int, default=12, help="most objects per frame (default 12)")
     p.add_argument("--classes", default="Car,Pedestrian,Cyclist", help="comma-separated classes to place")
-    p.add_argument("--tilt", default="3,2", help="largest road pitch,roll in degrees (default 3,2; KITTI ~1,1)")
+    p.add_argument("--profile", default="kitti", choices=("kitti", "stress"),
+                   help="scene profile: kitti (default: KITTI-like road tilt, depths, label offsets, hidden horizon) "
+                        "or stress (pitch/roll uniform in +-3/+-2 deg, uniform depths, visible horizon)")
+    p.add_argument("--tilt", default=None,
+                   help="largest road pitch,roll in degrees, overriding the profile's (kitti 2,1; stress 3,2)")
     p.add_argument("--workers", type=int, default=1, help="processes (output does not depend on it)")
     p.set_defaults(func=run)
 
@@ -44,10 +48,11 @@ def run(args: argparse.Namespace) -> int:
 
     size = parse_size(args.size)
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
-    tilt = parse_tilt(args.tilt)
+    tilt = None if args.tilt is None else parse_tilt(args.tilt)
     summary = generate_dataset(args.out, args.frames, args.seed, size, args.val_fraction, workers=args.workers,
-                               max_objects=args.max_objects, classes=classes, tilt_deg=tilt)
+                               max_objects=args.max_objects, classes=classes, profile=args.profile, tilt_deg=tilt)
     summary["size"] = f"{size[0]}x{size[1]}"
+    summary["profile"] = args.profile
     print(json.dumps(summary))
     return 0
 

@@ -5,13 +5,21 @@ bytes for the same seed whatever the number of workers. A frame has
 
 - a camera: KITTI-like ``P2`` (focal length, principal point and translation column varied a little around
   the KITTI values), scaled to the requested image size with :meth:`Calibration.scaled`;
-- a ground plane tilted by pitch +-3 deg and roll +-2 deg (by default; ``tilt_deg``) at a camera height of
-  1.55-1.75 m; the sky/ground split follows its horizon (:func:`plane_to_horizon`), and a straight road with lane markings lies on it,
-  so that the markings converge to a vanishing point on that horizon;
-- Cars, Pedestrians and Cyclists with KITTI's size statistics at depths 3-70 m, each standing with its
-  bottom-face centre on the plane (:func:`plane_y`), none overlapping another in the bird's-eye view;
+- a scene profile (:data:`PROFILES`, default ``kitti``) that sets the road tilt, the depth histogram, how far
+  objects sit off the road plane and whether the horizon is visible;
+- a ground plane at a camera height of 1.55-1.75 m, tilted by the profile's pitch and roll (``kitti``:
+  N(0, 0.7 deg) clipped to +-2 deg and N(0, 0.3 deg) clipped to +-1 deg; ``stress``: uniform +-3 / +-2 deg;
+  ``tilt_deg`` overrides the bounds), and a straight road with lane markings and edge lines lying on it, so
+  that they converge to a vanishing point on its horizon (:func:`plane_to_horizon`);
+- the horizon hidden (``kitti``) by a skyline band of buildings, tree rows and far vehicles standing on the
+  ground beyond every object, with a few gaps: it has to be inferred from the road's perspective; or drawn
+  (``stress``) as the sky/ground colour edge, with bushes, trees and buildings on it;
+- Cars, Pedestrians and Cyclists with KITTI's size statistics at depths 3-70 m (``kitti``: a KITTI-like
+  histogram, :data:`KITTI_DEPTH_GAMMA`; ``stress``: uniform), each with its bottom-face centre on the plane
+  (:func:`plane_y`) or, in ``kitti``, a few cm above or below it (labels keep the true location), none
+  overlapping another in the bird's-eye view;
 - texture and clutter: flat patches lying on the ground (they shrink towards the horizon), poles (3D, they
-  occlude), bushes, trees and buildings near the horizon (background);
+  occlude);
 - every solid drawn as its camera-facing box faces, far to near (painter's order from lines separating the
   solids' bird's-eye-view footprints), flat shaded with a random sun direction; front and back differ (car headlights and windshield at the front, red tail lights and
   rear window at the back; faces and hair for people), so the heading is visible.
@@ -42,7 +50,15 @@ import torch
 
 from monocd.data.kitti import KittiObject, write_calib, write_label, write_plane, write_split
 from monocd.errors import MonocdError
-from monocd.geometry import Calibration, alpha_from_ry, bev_corners, box_corners, plane_to_horizon, plane_y
+from monocd.geometry import (
+    Calibration,
+    alpha_from_ry,
+    bev_corners,
+    box_corners,
+    plane_from_pitch_roll,
+    plane_to_horizon,
+    plane_y,
+)
 
 #: KITTI's image size; the intrinsics below are for it and are scaled to other sizes.
 KITTI_IMAGE_SIZE: tuple[int, int] = (1242, 375)
@@ -113,6 +129,7 @@ class SyntheticFrame:
     mask: np.ndarray  # [H, W] uint8: 0 background, 1..N placed objects, >= 200 clutter (poles)
     mask_ids: list[int] = field(default_factory=list)  # per object: its value in ``mask``
     visible_fraction: list[float] = field(default_factory=list)  # per object: visible / in-image pixels
+    sky: np.ndarray | None = None  # [H, W] bool: pixels that show the sky
 
 
 def _t(x) -> torch.Tensor:
@@ -140,20 +157,115 @@ def sample_camera(rng: np.random.Generator, size: tuple[int, int] = KITTI_IMAGE_
     return Calibration(_t(p2)).scaled(sx, sy).P.numpy()
 
 
-#: Default largest road pitch and roll (deg) relative to the camera: tilted more than KITTI's roads on purpose,
-#: so that the ground plane varies from frame to frame and the horizon has to be predicted.
-DEFAULT_TILT_DEG = (3.0, 2.0)
+@dataclass(frozen=True)
+class SceneProfile:
+    """How the scenes of a synthetic dataset vary (:data:`PROFILES`).
+
+    ``tilt``: ``"normal"`` draws pitch ~ N(0, ``pitch_sd_deg``) and roll ~ N(0, ``roll_sd_deg``), each clipped to
+    +-``max_tilt_deg``; ``"uniform"`` draws them uniform in +-``max_tilt_deg``. ``depth``: ``"kitti"`` draws
+    object depths from :data:`KITTI_DEPTH_GAMMA` truncated to the depth range, ``"uniform"`` uniformly in it.
+    ``ground_jitter_m``: standard deviation of the objects' vertical offset from the road plane, clipped to
+    +-``max_ground_jitter_m`` (the labels keep the true, offset location). ``hidden_horizon``: a skyline band
+    (buildings, tree rows, far vehicles beyond the objects) hides the horizon except in gaps, and the sky's
+    brightness gradient does not follow the horizon; otherwise the sky/ground colour edge is the horizon.
+    """
+
+    name: str
+    tilt: str  # "normal" | "uniform"
+    pitch_sd_deg: float
+    roll_sd_deg: float
+    max_tilt_deg: tuple[float, float]  # largest |pitch|, |roll|
+    depth: str  # "kitti" | "uniform"
+    ground_jitter_m: float
+    max_ground_jitter_m: float
+    hidden_horizon: bool
 
 
-def sample_plane(rng: np.random.Generator, tilt_deg: tuple[float, float] = DEFAULT_TILT_DEG) -> np.ndarray:
-    """A road plane (a, b, c, d): pitch and roll uniform in +-``tilt_deg`` (default +-3, +-2 deg), camera
-    height 1.55-1.75 m. The draws do not depend on ``tilt_deg``: a flatter set from the same seed places the same objects,
-    except where the tilt changes whether a candidate placement is visible."""
-    max_pitch, max_roll = (float(t) for t in tilt_deg)
-    pitch = math.radians(rng.uniform(-max_pitch, max_pitch))
-    roll = math.radians(rng.uniform(-max_roll, max_roll))
-    height = rng.uniform(1.55, 1.75)
-    return np.array([math.sin(roll), -math.cos(roll) * math.cos(pitch), math.cos(roll) * math.sin(pitch), height])
+#: Shape and scale (m) of the gamma distribution of object depths in the ``kitti`` profile (before truncation to
+#: the depth range): mode 15 m, mean 22.5 m, sd 13 m; per 10 m bin about 15 / 35 / 26 / 14 / 6 / 4 % for 0-10,
+#: 10-20, 20-30, 30-40, 40-50 and 50+ m. An approximation of the widely reported shape of KITTI's car depths
+#: (broadly spread over 5-60 m, mode around 10-25 m, a thin tail to 70+ m), not a fit: this repository holds
+#: 3 real KITTI frames (their 5 labelled vehicles lie at 34-69 m), far too few to fit anything to.
+KITTI_DEPTH_GAMMA = (3.0, 7.5)
+
+#: The named scene profiles. ``kitti`` (the default) is our best estimate of KITTI's road geometry:
+#:
+#: - pitch ~ N(0, 0.7 deg) clipped to +-2 deg, roll ~ N(0, 0.3 deg) clipped to +-1 deg. The three real fixture
+#:   planes (``tests/fixtures/kitti/training/planes``, LiDAR fits) have pitch -1.54 / -0.04 / +1.32 deg and
+#:   roll -0.42 / -0.67 / +0.18 deg (:func:`~monocd.geometry.plane_pitch_roll`): RMS 1.17 deg and 0.47 deg, with
+#:   95 % chi-square intervals for the standard deviation of 0.66-4.4 deg and 0.27-1.75 deg from 3 values.
+#:   0.7 / 0.3 deg lie inside them (pitch at the low end); 3 planes are a tiny sample, not a measurement of
+#:   KITTI. The roll clip is +-1 deg rather than +-0.5 so that all three real planes lie inside it.
+#: - depths from :data:`KITTI_DEPTH_GAMMA`;
+#: - bottoms N(0, 5 cm) off the plane, clipped to +-15 cm: local label noise. The fixtures' cars sit +0.13,
+#:   -0.56 and +0.27 m off their frames' planes, but those planes are fitted to a whole frame's road, so the
+#:   offsets mix label noise with road curvature at 46-69 m; we model only the local part;
+#: - the horizon hidden by a skyline band (it must be inferred from the road's perspective).
+#:
+#: ``stress`` is the generator's former default, kept draw for draw (the same seed gives the same bytes):
+#: pitch and roll uniform in +-3 and +-2 deg (about twice KITTI's), depths uniform, objects exactly on the
+#: plane, the horizon drawn as the sky/ground edge.
+PROFILES: dict[str, SceneProfile] = {
+    "kitti": SceneProfile("kitti", "normal", 0.7, 0.3, (2.0, 1.0), "kitti", 0.05, 0.15, True),
+    "stress": SceneProfile("stress", "uniform", 0.0, 0.0, (3.0, 2.0), "uniform", 0.0, 0.0, False),
+}
+DEFAULT_PROFILE = "kitti"
+
+
+def get_profile(profile: str | SceneProfile) -> SceneProfile:
+    """The :class:`SceneProfile` named ``profile`` (or ``profile`` itself)."""
+    if isinstance(profile, SceneProfile):
+        return profile
+    if profile not in PROFILES:
+        raise MonocdError(f"unknown synthetic profile {profile!r}; choose from {', '.join(PROFILES)}")
+    return PROFILES[profile]
+
+
+def sample_planes(rng: np.random.Generator, n: int, profile: str | SceneProfile = DEFAULT_PROFILE,
+                  tilt_deg: tuple[float, float] | None = None) -> np.ndarray:
+    """``n`` road planes ``[n, 4]`` drawn as the profile says (camera height 1.55-1.75 m); ``tilt_deg`` overrides
+    the profile's largest pitch and roll. The draws do not depend on ``tilt_deg``: a flatter set from the same
+    seed places the same objects, except where the tilt changes whether a candidate placement is visible."""
+    prof = get_profile(profile)
+    max_pitch, max_roll = (float(t) for t in (prof.max_tilt_deg if tilt_deg is None else tilt_deg))
+    if prof.tilt == "uniform":
+        pitch = rng.uniform(-max_pitch, max_pitch, n)
+        roll = rng.uniform(-max_roll, max_roll, n)
+    else:
+        pitch = np.clip(prof.pitch_sd_deg * rng.standard_normal(n), -max_pitch, max_pitch)
+        roll = np.clip(prof.roll_sd_deg * rng.standard_normal(n), -max_roll, max_roll)
+    height = rng.uniform(1.55, 1.75, n)
+    return plane_from_pitch_roll(_t(np.radians(pitch)), _t(np.radians(roll)), _t(height)).numpy()
+
+
+def sample_plane(rng: np.random.Generator, profile: str | SceneProfile = DEFAULT_PROFILE,
+                 tilt_deg: tuple[float, float] | None = None) -> np.ndarray:
+    """One road plane ``[4]`` (a, b, c, d), as :func:`sample_planes`: what :func:`render_frame` draws."""
+    return sample_planes(rng, 1, profile, tilt_deg)[0]
+
+
+def sample_depths(rng: np.random.Generator, n: int, depth_range: tuple[float, float],
+                  profile: str | SceneProfile = DEFAULT_PROFILE) -> np.ndarray:
+    """``n`` object depths ``[n]`` in ``depth_range``: uniform, or :data:`KITTI_DEPTH_GAMMA` truncated to the range
+    (draws outside it are drawn again)."""
+    lo, hi = float(depth_range[0]), float(depth_range[1])
+    if get_profile(profile).depth == "uniform":
+        return rng.uniform(lo, hi, n)
+    k, theta = KITTI_DEPTH_GAMMA
+    z = rng.gamma(k, theta, n)
+    for _ in range(200):
+        bad = (z < lo) | (z > hi)
+        if not bad.any():
+            return z
+        z[bad] = rng.gamma(k, theta, int(bad.sum()))
+    raise MonocdError(f"depth range {depth_range} holds almost none of the KITTI-like depth distribution")
+
+
+def nominal_camera(size: tuple[int, int] = KITTI_IMAGE_SIZE) -> np.ndarray:
+    """The centre of :func:`sample_camera`'s ranges as one ``P2`` [3, 4] for an image of ``size = (W, H)``."""
+    p2 = np.array([[712.5, 0.0, 609.0, 45.5], [0.0, 712.5, 176.0, -0.30], [0.0, 0.0, 1.0, 0.0045]])
+    sx, sy = size[0] / KITTI_IMAGE_SIZE[0], size[1] / KITTI_IMAGE_SIZE[1]
+    return Calibration(_t(p2)).scaled(sx, sy).P.numpy()
 
 
 @dataclass
@@ -209,7 +321,8 @@ def _inflated_bev(x, z, w, l, ry, margin: float) -> np.ndarray:
 
 
 def _sample_objects(rng: np.random.Generator, n: int, road: _Road, classes: Sequence[str],
-                    probs: np.ndarray, depth_range: tuple[float, float]) -> dict[str, np.ndarray]:
+                    probs: np.ndarray, depth_range: tuple[float, float], profile: SceneProfile
+                    ) -> dict[str, np.ndarray]:
     """``n`` candidate objects (class, dims, ground position, yaw); placement by class on / beside the road."""
     cls = rng.choice(len(classes), size=n, p=probs)
     mean = np.array([CLASS_DIMS[classes[c]][0] for c in cls]).reshape(n, 3)
@@ -225,7 +338,7 @@ def _sample_objects(rng: np.random.Generator, n: int, road: _Road, classes: Sequ
     is_ped = np.array([classes[c] == "Pedestrian" for c in cls])
     on_road = np.where(is_car, u < 0.75, np.where(is_ped, u < 0.2, u < 0.5))
     t = np.where(on_road, np.where(is_ped, rng.uniform(-hw, hw, n), on_lane), beside)
-    z = rng.uniform(depth_range[0], depth_range[1], n)
+    z = sample_depths(rng, n, depth_range, profile)
     s = road.s_at_depth(t, z)
     x, z = road.to_xz(t, s)
     # yaw: along the road (either way) for most vehicles, anything for people and some vehicles
@@ -264,7 +377,8 @@ def render_frame(
     dontcare_min_height: float | None = None,
     dontcare_depth: float = 65.0,
     max_truncation: float = 0.75,
-    tilt_deg: tuple[float, float] = DEFAULT_TILT_DEG,
+    profile: str | SceneProfile = DEFAULT_PROFILE,
+    tilt_deg: tuple[float, float] | None = None,
 ) -> SyntheticFrame:
     """Draw one frame from ``rng``.
 
@@ -278,7 +392,9 @@ def render_frame(
             375-row image, scaled with H (so labels do not depend on the rendering size).
         dontcare_depth: objects farther than this become DontCare.
         max_truncation: objects more truncated than this are not placed.
-        tilt_deg: largest road pitch and roll in degrees (:func:`sample_plane`).
+        profile: the scene profile (:data:`PROFILES`): road tilt, depth histogram, objects' offsets from the
+            plane, hidden or visible horizon.
+        tilt_deg: largest road pitch and roll in degrees, overriding the profile's (:func:`sample_planes`).
     """
     W, H = int(size[0]), int(size[1])
     if W < 16 or H < 16:
@@ -289,24 +405,29 @@ def render_frame(
         raise MonocdError(f"synthetic classes {unknown} unknown; choose from {', '.join(CLASS_DIMS)}")
     probs = np.array([CLASS_PROBS[c] for c in classes] if class_probs is None else class_probs, dtype=np.float64)
     probs = probs / probs.sum()
+    prof = get_profile(profile)
 
     p2 = sample_camera(rng, (W, H))
-    plane = sample_plane(rng, tilt_deg)
+    plane = sample_plane(rng, prof, tilt_deg)
     calib = Calibration(_t(p2))
     k, b_h = (float(v) for v in plane_to_horizon(_t(plane), calib))
     lanes = int(rng.integers(2, 5))
     road = _Road(offset=rng.uniform(-0.6, 0.6) * lanes * _LANE_WIDTH / 2, heading=math.radians(rng.uniform(-6, 6)),
                  half_width=lanes * _LANE_WIDTH / 2, lanes=lanes)
 
-    image = _render_background(rng, W, H, calib, plane, (k, b_h), road, n_blobs)
+    far = max(float(depth_range[1]), 80.0) + 5.0  # beyond every object and pole
+    image, sky = _render_background(rng, W, H, calib, plane, (k, b_h), road, n_blobs, prof.hidden_horizon, far)
     mask = np.zeros((H, W), dtype=np.uint8)
 
     # -- objects: candidates, then greedy acceptance (in view, not too truncated, no BEV overlap) --------
     n_target = int(rng.integers(min(min_objects, max_objects), max_objects + 1)) if max_objects > 0 else 0
     n_cand = max(6 * n_target, 1)
-    cand = _sample_objects(rng, n_cand, road, classes, probs, depth_range)
+    cand = _sample_objects(rng, n_cand, road, classes, probs, depth_range, prof)
     colours = [_colour(rng, classes[c]) for c in cand["cls"]]
     loc = _on_plane(plane, cand["x"], cand["z"])  # [n, 3]
+    if prof.ground_jitter_m > 0:  # bottoms a few cm above / below the plane (the labels keep them)
+        lim = prof.max_ground_jitter_m
+        loc[:, 1] += np.clip(prof.ground_jitter_m * rng.standard_normal(n_cand), -lim, lim)
     corners = box_corners(_t(loc), _t(cand["dims"]), _t(cand["ry"])).numpy()  # [n, 8, 3]
     uv, depth = _project(calib, corners)  # [n, 8, 2], [n, 8]
     foot = _inflated_bev(cand["x"], cand["z"], cand["dims"][:, 1], cand["dims"][:, 2], cand["ry"], 0.25)
@@ -361,6 +482,7 @@ def render_frame(
     order = _depth_order(feet, np.array([s[0] for s in solids]), [s[3] for s in solids])
     solids = [solids[i] for i in order]
     faces_of = _draw_solids(image, mask, calib, solids, light)
+    sky &= mask == 0
 
     # -- labels ----------------------------------------------------------------------------------------------
     objects: list[KittiObject] = []
@@ -392,7 +514,7 @@ def render_frame(
                                        (float(x1), float(y1), float(x2), float(y2)), (float(h), float(w), float(l)),
                                        tuple(float(v) for v in loc[i]), float(cand["ry"][i])))
     return SyntheticFrame(image=image, p2=p2, plane=plane, horizon=(k, b_h), objects=objects, mask=mask,
-                          mask_ids=mask_ids, visible_fraction=vis_frac)
+                          mask_ids=mask_ids, visible_fraction=vis_frac, sky=sky)
 
 
 def _depth_order(feet: np.ndarray, dist: np.ndarray, uv: list[np.ndarray]) -> list[int]:
@@ -516,14 +638,18 @@ def _draw_solids(image: np.ndarray, mask: np.ndarray, calib: Calibration, solids
 
 
 def _render_background(rng: np.random.Generator, W: int, H: int, calib: Calibration, plane: np.ndarray,
-                       horizon: tuple[float, float], road: _Road, n_blobs: tuple[int, int]) -> np.ndarray:
-    """Sky above the plane's horizon, textured ground below it, the road with lane markings, blobs."""
+                       horizon: tuple[float, float], road: _Road, n_blobs: tuple[int, int], hidden_horizon: bool,
+                       far: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sky above the plane's horizon, textured ground below it, the road with lane markings; then either blobs
+    on the horizon (``hidden_horizon`` false) or a skyline band standing on the ground beyond ``far`` metres.
+    Returns the image and the mask [H, W] bool of the pixels that show sky."""
     k, b_h = horizon
-    # sky: vertical gradient, light at the horizon
+    # sky: vertical gradient, light at the horizon (or at a random row where the horizon is to be hidden)
     top = np.array([rng.uniform(170, 230), rng.uniform(120, 170), rng.uniform(60, 110)])
     low = np.array([rng.uniform(200, 240), rng.uniform(190, 225), rng.uniform(170, 210)])
     v = np.arange(H, dtype=np.float64)[:, None]
-    wsky = np.clip(v / max(b_h + 0.5 * k * W, 1.0), 0.0, 1.0)
+    v_light = rng.uniform(0.2, 0.8) * H if hidden_horizon else b_h + 0.5 * k * W
+    wsky = np.clip(v / max(v_light, 1.0), 0.0, 1.0)
     sky = (top * (1 - wsky) + low * wsky).astype(np.uint8)[:, None, :]  # [H, 1, 3]
     # ground with road
     grass = np.array([rng.uniform(40, 90), rng.uniform(90, 140), rng.uniform(60, 120)])
@@ -574,6 +700,10 @@ def _render_background(rng: np.random.Generator, W: int, H: int, calib: Calibrat
     cv2.fillConvexPoly(ground_mask, _fixed(poly), 1, lineType=cv2.LINE_8, shift=4)
     image = cv2.resize(sky, (W, H), interpolation=cv2.INTER_NEAREST)  # [H, W, 3], rows repeated
     cv2.copyTo(ground, ground_mask, image)
+    sky_mask = 1 - ground_mask
+    if hidden_horizon:
+        _draw_skyline(rng, image, sky_mask, calib, plane, road, W, far)
+        return image, sky_mask.astype(bool)
     # blobs: bushes, trees and buildings on the horizon, off the road's image region
     n = int(rng.integers(n_blobs[0], n_blobs[1] + 1))
     scale = H / KITTI_IMAGE_SIZE[1]
@@ -589,6 +719,7 @@ def _render_background(rng: np.random.Generator, W: int, H: int, calib: Calibrat
             bw, bh = rng.uniform(30, 120) * scale, rng.uniform(20, 70) * scale
             col = rng.uniform(80, 200, 3)
             cv2.rectangle(image, (int(u - bw / 2), int(vh - bh)), (int(u + bw / 2), int(vh + 2)), col.tolist(), -1)
+            cv2.rectangle(sky_mask, (int(u - bw / 2), int(vh - bh)), (int(u + bw / 2), int(vh + 2)), 0, -1)
             for _w in range(int(rng.integers(2, 8))):
                 wx, wy = rng.uniform(u - bw / 2, u + bw / 2), rng.uniform(vh - bh, vh - 4 * scale)
                 cv2.rectangle(image, (int(wx), int(wy)), (int(wx + 4 * scale + 1), int(wy + 4 * scale + 1)),
@@ -598,8 +729,68 @@ def _render_background(rng: np.random.Generator, W: int, H: int, calib: Calibrat
             cu, cv_ = u + rng.normal(0, r * 0.5), vh - r * 0.3 + rng.normal(0, r * 0.4)
             rr = (max(int(r * rng.uniform(0.3, 0.7)), 1), max(int(r * rng.uniform(0.2, 0.5)), 1))
             c = np.clip(colour * rng.uniform(0.6, 1.3), 0, 255)
-            cv2.ellipse(image, (int(cu), int(cv_)), rr, float(rng.uniform(0, 180)), 0, 360, c.tolist(), -1)
-    return image
+            angle = float(rng.uniform(0, 180))
+            cv2.ellipse(image, (int(cu), int(cv_)), rr, angle, 0, 360, c.tolist(), -1)
+            cv2.ellipse(sky_mask, (int(cu), int(cv_)), rr, angle, 0, 360, 0, -1)
+    return image, sky_mask.astype(bool)
+
+
+_SKYLINE_KINDS = ("building", "trees", "gap")
+_SKYLINE_PROBS = (0.5, 0.4, 0.1)
+
+
+def _draw_skyline(rng: np.random.Generator, image: np.ndarray, sky: np.ndarray, calib: Calibration,
+                  plane: np.ndarray, road: _Road, W: int, far: float) -> None:
+    """A skyline band that hides the horizon: buildings and tree rows side by side across the view, each a
+    camera-facing rectangle standing on the plane at a depth in [far, far + 80] m with a top 3-18 m above the
+    ground, and 0-2 vehicles (cars, vans, trucks) on the road at [far, far + 30] m in front of the road's
+    vanishing point. About a tenth of the view is left as gaps, where the sky meets the ground at the horizon.
+    Drawn far to near into ``image`` (and cleared in the ``sky`` mask)."""
+    fx, cx = float(calib.fx), float(calib.cx)
+    t0, t1 = (-1.0 - cx) / fx - 0.02, (W - cx) / fx + 0.02  # tan of the viewing angle at the image edges
+    n = 100  # enough blocks to cross the view: 100 x 0.02 > t1 - t0 for any KITTI-like camera
+    width = rng.uniform(0.02, 0.12, n)
+    start = t0 + np.concatenate(([0.0], np.cumsum(width)[:-1]))
+    kind = rng.choice(len(_SKYLINE_KINDS), n, p=_SKYLINE_PROBS)
+    depth = rng.uniform(far, far + 80.0, n)
+    tall = np.where(kind == 0, rng.uniform(4.0, 18.0, n), rng.uniform(3.0, 12.0, n))
+    tone = rng.uniform(0.6, 1.3, n)
+    keep = (start < t1) & (kind != 2)
+    x0, x1, z, h = depth * start, depth * (start + width), depth, tall
+    cols = np.where((kind == 0)[:, None], rng.uniform(70, 200, (n, 3)),
+                    np.array([40.0, 95.0, 55.0]) * tone[:, None])  # grey / brown walls, dark-green trees
+    # vehicles on the road: their lateral position in the road's frame, their depth, (w, h)
+    n_veh = int(rng.integers(0, 3))
+    vt = (rng.integers(0, road.lanes, n_veh) + 0.5) * _LANE_WIDTH - road.half_width
+    vz = rng.uniform(far, far + 30.0, n_veh)
+    vx, vz = road.to_xz(vt, road.s_at_depth(vt, vz))
+    vw, vh = rng.uniform(1.7, 2.6, n_veh), rng.choice((1.5, 2.3, 3.6), n_veh)
+    vcols = [_colour(rng, "Car") for _ in range(n_veh)]
+    x0 = np.concatenate((x0[keep], vx - vw / 2))
+    x1 = np.concatenate((x1[keep], vx + vw / 2))
+    z = np.concatenate((z[keep], vz))
+    h = np.concatenate((h[keep], vh))
+    trees = np.concatenate((kind[keep] == 1, np.zeros(n_veh, dtype=bool)))
+    cols = np.concatenate((cols[keep], np.array(vcols).reshape(n_veh, 3)))
+    zz = np.stack((z, z), axis=-1)
+    base = _on_plane(plane, np.stack((x0, x1), axis=-1), zz)  # [M, 2, 3] bottom left, bottom right
+    roof = base - np.array([0.0, 1.0, 0.0]) * h[:, None, None]
+    quad = np.concatenate((base, roof[:, ::-1]), axis=1)  # [M, 4, 3]
+    uv, _ = _project(calib, quad)  # [M, 4, 2]
+    polys = _fixed(uv)
+    crown = rng.uniform(0.2, 0.45, (len(z), 3))  # tree crowns: radii as a share of the block's height
+    for m in np.argsort(-z, kind="stable"):  # far to near
+        cv2.fillConvexPoly(image, polys[m], cols[m].tolist(), lineType=cv2.LINE_8, shift=4)
+        cv2.fillConvexPoly(sky, polys[m], 0, lineType=cv2.LINE_8, shift=4)
+        if trees[m]:  # a lumpy top edge
+            (ul, vl), (ur, vr) = uv[m, 3], uv[m, 2]
+            hp = max(float(uv[m, 0, 1] - uv[m, 3, 1]), 1.0)
+            for j, f in enumerate(crown[m]):
+                s_ = (j + 0.5) / 3
+                c_ = (int(ul + s_ * (ur - ul)), int(vl + s_ * (vr - vl)))
+                ax = (max(int(f * hp * 1.3), 1), max(int(f * hp), 1))
+                cv2.ellipse(image, c_, ax, 0.0, 0, 360, (cols[m] * (0.85 + 0.3 * f)).tolist(), -1)
+                cv2.ellipse(sky, c_, ax, 0.0, 0, 360, 0, -1)
 
 
 def _ground_quad(road: _Road, t0: float, t1: float, s0: float, s1: float) -> tuple[np.ndarray, np.ndarray]:
@@ -663,7 +854,8 @@ def generate_dataset(
     workers: int = 1,
     max_objects: int = 12,
     classes: Sequence[str] = ("Car", "Pedestrian", "Cyclist"),
-    tilt_deg: tuple[float, float] = DEFAULT_TILT_DEG,
+    profile: str = DEFAULT_PROFILE,
+    tilt_deg: tuple[float, float] | None = None,
 ) -> dict:
     """Write ``frames`` frames as a KITTI-format root at ``out`` and return a summary.
 
@@ -677,7 +869,9 @@ def generate_dataset(
         (root / "training" / sub).mkdir(parents=True, exist_ok=True)
     (root / "ImageSets").mkdir(parents=True, exist_ok=True)
     train, val = split_ids(frames, seed, val_fraction)
-    options = {"max_objects": max_objects, "classes": tuple(classes), "tilt_deg": tuple(tilt_deg)}
+    get_profile(profile)
+    options = {"max_objects": max_objects, "classes": tuple(classes), "profile": profile,
+               "tilt_deg": None if tilt_deg is None else tuple(tilt_deg)}
     start = time.perf_counter()
     workers = max(1, min(int(workers), frames, os.cpu_count() or 1))
     chunks = [(root, list(range(w, frames, workers)), seed, tuple(size), options) for w in range(workers)]

@@ -50,7 +50,8 @@ def ensure_data(cfg: Config, root: str | Path | None = None) -> Path:
         generate_dataset(root, frames=cfg.data.synthetic_frames, seed=cfg.data.synthetic_seed,
                          size=tuple(cfg.data.synthetic_size), val_fraction=cfg.data.synthetic_val_fraction,
                          classes=cfg.data.synthetic_classes, max_objects=cfg.data.synthetic_max_objects,
-                         tilt_deg=tuple(cfg.data.synthetic_tilt_deg))
+                         profile=cfg.data.synthetic_profile,
+                         tilt_deg=None if cfg.data.synthetic_tilt_deg is None else tuple(cfg.data.synthetic_tilt_deg))
     if not root.is_dir():
         raise MonocdError(f"dataset root {root} does not exist (set data.root or --data-root)")
     return root

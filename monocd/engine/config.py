@@ -46,7 +46,10 @@ class DataSettings:
     synthetic_val_fraction: float = 0.2
     synthetic_classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")  # the object types rendered
     synthetic_max_objects: int = 12
-    synthetic_tilt_deg: tuple[float, float] = (3.0, 2.0)  # largest road pitch, roll (deg); KITTI's are ~1
+    # scene profile (monocd.data.synthetic.PROFILES): "kitti" (KITTI-like tilt, depths, label offsets, hidden
+    # horizon) or "stress" (the former default: pitch / roll uniform in +-3 / +-2 deg, visible horizon)
+    synthetic_profile: Literal["kitti", "stress"] = "kitti"
+    synthetic_tilt_deg: tuple[float, float] | None = None  # largest road pitch, roll (deg); None: the profile's
 
 
 @dataclass(frozen=True)

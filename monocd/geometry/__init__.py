@@ -38,6 +38,8 @@ from monocd.geometry.ground import (
     horizon_to_plane,
     keypoint_depth,
     keypoint_depths,
+    plane_from_pitch_roll,
+    plane_pitch_roll,
     plane_to_horizon,
     plane_y,
     y_glo,
@@ -48,6 +50,7 @@ __all__ = [
     "alpha_from_ry", "bev_corners", "box_center", "box_corners", "box_keypoints", "complementary_depth",
     "complementary_depths", "depth_ensemble", "depth_from_height", "flat_plane", "flip_box2d",
     "flip_calibration", "flip_horizon", "flip_location", "flip_plane", "flip_yaw", "ground_point",
-    "horizon_to_plane", "keypoint_depth", "keypoint_depths", "plane_to_horizon", "plane_y", "project_boxes_2d",
+    "horizon_to_plane", "keypoint_depth", "keypoint_depths", "plane_from_pitch_roll", "plane_pitch_roll",
+    "plane_to_horizon", "plane_y", "project_boxes_2d",
     "rotation_y", "ry_from_alpha", "wrap_angle", "y_glo",
 ]

@@ -21,6 +21,21 @@ from monocd.geometry.camera import Calibration
 KITTI_CAMERA_HEIGHT = 1.65
 
 
+def plane_from_pitch_roll(pitch: Tensor, roll: Tensor, height: Tensor) -> Tensor:
+    """Road planes ``[..., 4]`` tilted by ``pitch`` (about the camera x axis) and ``roll`` (about z), radians,
+    at ``height`` metres below the camera: ``(sin r, -cos r cos p, cos r sin p, height)`` (unit normal,
+    ``b < 0``). A positive pitch makes the road drop away from the camera (``y`` grows with ``z``).
+    Inverse of :func:`plane_pitch_roll`."""
+    return torch.stack((torch.sin(roll), -torch.cos(roll) * torch.cos(pitch), torch.cos(roll) * torch.sin(pitch),
+                        height), dim=-1)
+
+
+def plane_pitch_roll(plane: Tensor) -> tuple[Tensor, Tensor]:
+    """``(pitch [...], roll [...])`` in radians of unit road planes ``[..., 4]`` (:func:`plane_from_pitch_roll`):
+    ``roll = asin(a)``, ``pitch = atan2(c, -b)``."""
+    return torch.atan2(plane[..., 2], -plane[..., 1]), torch.asin(plane[..., 0].clamp(-1.0, 1.0))
+
+
 def plane_to_horizon(plane: Tensor, calib: Calibration) -> tuple[Tensor, Tensor]:
     """Horizon ``(k [...], b_h [...])`` of ground planes ``[..., 4]`` (spec §4.1, inverse of Eq. 11).
 

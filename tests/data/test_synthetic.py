@@ -14,15 +14,27 @@ from shapely.geometry import Polygon
 
 from monocd.data.kitti import read_calib, read_label, read_plane, read_split
 from monocd.data.synthetic import (
+    KITTI_DEPTH_GAMMA,
     KITTI_IMAGE_SIZE,
+    PROFILES,
     frame_rng,
     generate_dataset,
     render_frame,
+    sample_camera,
+    sample_depths,
     sample_plane,
     split_ids,
 )
 from monocd.errors import MonocdError
-from monocd.geometry import Calibration, alpha_from_ry, bev_corners, box_corners, plane_to_horizon, plane_y
+from monocd.geometry import (
+    Calibration,
+    alpha_from_ry,
+    bev_corners,
+    box_corners,
+    plane_pitch_roll,
+    plane_to_horizon,
+    plane_y,
+)
 
 SIZE = (621, 188)  # half KITTI: objects are big enough for pixel checks, frames take a few ms
 
@@ -33,7 +45,17 @@ def _t(a) -> torch.Tensor:
 
 @pytest.fixture(scope="module")
 def frames():
-    return [render_frame(frame_rng(11, i), SIZE) for i in range(6)]
+    return [render_frame(frame_rng(11, i), SIZE) for i in range(6)]  # the default (kitti) profile
+
+
+@pytest.fixture(scope="module")
+def stress_frames():
+    return [render_frame(frame_rng(11, i), SIZE, profile="stress") for i in range(6)]
+
+
+def _pitch_roll_deg(planes) -> tuple[np.ndarray, np.ndarray]:
+    pitch, roll = plane_pitch_roll(_t(planes))
+    return np.degrees(pitch.numpy()), np.degrees(roll.numpy())
 
 
 def _projected(frame, obj) -> tuple[np.ndarray, np.ndarray]:
@@ -140,12 +162,15 @@ def test_objects_do_not_interpenetrate(frames):
             assert a.intersection(b).area < 1e-6
 
 
-def test_camera_and_plane_are_kitti_like(frames):
+@pytest.mark.parametrize("profile", ["kitti", "stress"])
+def test_camera_and_plane_are_kitti_like(frames, stress_frames, profile):
     sx, sy = SIZE[0] / KITTI_IMAGE_SIZE[0], SIZE[1] / KITTI_IMAGE_SIZE[1]
-    for f in frames:
+    max_pitch, max_roll = PROFILES[profile].max_tilt_deg
+    for f in frames if profile == "kitti" else stress_frames:
         a, b, c, d = f.plane
         assert np.linalg.norm(f.plane[:3]) == pytest.approx(1.0) and b < 0 and 1.55 <= d <= 1.75
-        assert abs(math.degrees(math.asin(a))) <= 2.0 + 1e-9 and abs(math.degrees(math.atan2(c, -b))) <= 3.0 + 1e-9
+        assert abs(math.degrees(math.asin(a))) <= max_roll + 1e-9
+        assert abs(math.degrees(math.atan2(c, -b))) <= max_pitch + 1e-9
         assert 690 * sx < f.p2[0, 0] < 735 * sx and 690 * sy < f.p2[1, 1] < 735 * sy
         assert f.p2[0, 3] > 0 and f.p2[1, 3] < 0 and f.p2[2, 3] > 0  # KITTI's translation column signs
         k, bh = (float(v) for v in plane_to_horizon(_t(f.plane), Calibration(_t(f.p2))))
@@ -153,9 +178,9 @@ def test_camera_and_plane_are_kitti_like(frames):
         assert 0 < bh < SIZE[1]
 
 
-def test_horizon_splits_sky_and_ground(frames):
-    """Far below the horizon background pixels are ground-coloured (green-ish / grey), far above sky-blue."""
-    for f in frames:
+def test_horizon_splits_sky_and_ground(stress_frames):
+    """stress: far below the horizon background pixels are ground-coloured (green-ish / grey), far above sky-blue."""
+    for f in stress_frames:
         k, b = f.horizon
         H, W = f.mask.shape
         u = np.arange(W)
@@ -169,17 +194,27 @@ def test_horizon_splits_sky_and_ground(frames):
         assert (img[..., 0][far_below] - img[..., 2][far_below] < 60).mean() > 0.95  # no sky below
 
 
-def test_bottom_centres_lie_on_the_written_plane(tmp_path: Path):
-    generate_dataset(tmp_path, frames=3, seed=5, size=(320, 96), val_fraction=0.34)
+@pytest.mark.parametrize("profile", ["kitti", "stress"])
+def test_bottom_centres_lie_on_or_near_the_written_plane(tmp_path: Path, profile: str):
+    """stress: exactly on the plane; kitti: N(0, 5 cm) above / below it, clipped to 15 cm (labels keep it)."""
+    generate_dataset(tmp_path, frames=6, seed=5, size=(320, 96), val_fraction=0.34, profile=profile)
     root = tmp_path / "training"
-    n = 0
+    off = []
     for fid in read_split(tmp_path / "ImageSets" / "trainval.txt"):
         plane = read_plane(root / "planes" / f"{fid}.txt")
         for o in read_label(root / "label_2" / f"{fid}.txt"):
             if o.type != "DontCare":
-                assert abs(plane @ np.array([*o.location, 1.0])) < 0.01  # 2-decimal labels
-                n += 1
-    assert n > 0
+                x, y, z = o.location
+                off.append(y - float(plane_y(_t(plane), _t(x), _t(z))))
+    off = np.array(off)
+    assert len(off) >= 20
+    if profile == "stress":
+        assert np.abs(off).max() < 0.01  # 2-decimal labels
+    else:
+        prof = PROFILES["kitti"]
+        assert np.abs(off).max() <= prof.max_ground_jitter_m + 0.006
+        # the sample sd against 5 cm: a chi-square interval for ~40 values is about 0.78-1.22 times it
+        assert 0.6 * prof.ground_jitter_m < off.std() < 1.4 * prof.ground_jitter_m
 
 
 def test_dataset_layout_is_readable_by_the_kitti_readers(tmp_path: Path):
@@ -211,17 +246,121 @@ def test_same_seed_gives_the_same_bytes(tmp_path: Path):
 
 def test_tilt_bounds_the_road_plane_without_changing_the_draws():
     for i in range(20):
-        default = sample_plane(frame_rng(7, i))
-        flat = sample_plane(frame_rng(7, i), (0.0, 0.0))
-        mild = sample_plane(frame_rng(7, i), (1.0, 0.5))
+        default = sample_plane(frame_rng(7, i), "stress")
+        flat = sample_plane(frame_rng(7, i), "stress", (0.0, 0.0))
+        mild = sample_plane(frame_rng(7, i), "stress", (1.0, 0.5))
         assert flat[:3] == pytest.approx([0.0, -1.0, 0.0]) and flat[3] == default[3] == mild[3]
         a, b, c, _ = mild
         assert abs(math.degrees(math.asin(a))) <= 0.5 + 1e-9 and abs(math.degrees(math.atan2(c, -b))) <= 1.0 + 1e-9
         # the same uniform draws, scaled: the pitch of the mild plane is a third of the default's
         assert math.atan2(mild[2], -mild[1]) == pytest.approx(math.atan2(default[2], -default[1]) / 3, abs=1e-9)
-    frame = render_frame(frame_rng(0, 1), SIZE, tilt_deg=(0.0, 0.0))
-    assert frame.plane[:3] == pytest.approx([0.0, -1.0, 0.0])
-    assert frame.horizon[0] == pytest.approx(0.0, abs=1e-9)  # a level road: a level horizon
+        # kitti: the same normal draws, clipped to the bounds
+        kitti = sample_plane(frame_rng(7, i))
+        kitti_mild = sample_plane(frame_rng(7, i), "kitti", (0.3, 0.1))
+        (p, r), (pm, rm) = _pitch_roll_deg(kitti), _pitch_roll_deg(kitti_mild)
+        assert pm == pytest.approx(np.clip(p, -0.3, 0.3), abs=1e-9) and rm == pytest.approx(np.clip(r, -0.1, 0.1), abs=1e-9)
+        assert kitti_mild[3] == kitti[3]
+    for profile in PROFILES:
+        frame = render_frame(frame_rng(0, 1), SIZE, profile=profile, tilt_deg=(0.0, 0.0))
+        assert frame.plane[:3] == pytest.approx([0.0, -1.0, 0.0])
+        assert frame.horizon[0] == pytest.approx(0.0, abs=1e-9)  # a level road: a level horizon
+
+
+def _frame_planes(seed: int, n: int, profile: str) -> np.ndarray:
+    """The planes of frames 0..n-1 without rendering: render_frame draws the camera, then the plane."""
+    planes = []
+    for i in range(n):
+        rng = frame_rng(seed, i)
+        sample_camera(rng, SIZE)
+        planes.append(sample_plane(rng, profile))
+    return np.stack(planes)
+
+
+@pytest.mark.parametrize("profile", ["kitti", "stress"])
+def test_frame_planes_follow_the_profile_distribution(profile: str):
+    """Pitch / roll of 2000 frames' planes: kitti N(0, 0.7) clipped to 2 deg, N(0, 0.3) clipped to 1 deg;
+    stress uniform in +-3 / +-2 deg. Mean and sd within 4 standard errors of the sample size."""
+    n = 2000
+    planes = _frame_planes(3, n, profile)
+    for i in (0, 1):  # the shortcut draws what render_frame draws
+        assert render_frame(frame_rng(3, i), SIZE, profile=profile).plane == pytest.approx(planes[i], abs=1e-12)
+    pitch, roll = _pitch_roll_deg(planes)
+    prof = PROFILES[profile]
+    assert ((planes[:, 3] >= 1.55) & (planes[:, 3] <= 1.75)).all()
+    for values, clip, sd_normal in ((pitch, prof.max_tilt_deg[0], prof.pitch_sd_deg),
+                                    (roll, prof.max_tilt_deg[1], prof.roll_sd_deg)):
+        assert np.abs(values).max() <= clip + 1e-9
+        # uniform in +-c: sd c / sqrt(3); the clipping of the normals (at >= 2.8 sd) changes their sd by < 0.5 %
+        sd = clip / math.sqrt(3) if prof.tilt == "uniform" else sd_normal
+        assert abs(values.mean()) < 4 * sd / math.sqrt(n)
+        # standard error of a sample sd: sd * sqrt((kurtosis - 1) / (4 n)); kurtosis 3 (normal), 1.8 (uniform)
+        kurt = 1.8 if prof.tilt == "uniform" else 3.0
+        assert abs(values.std() - sd) < 4 * sd * math.sqrt((kurt - 1) / (4 * n))
+        if prof.tilt == "uniform":
+            assert np.abs(values).max() > 0.99 * clip
+        else:
+            assert np.abs(values).max() > 2.5 * sd_normal  # the tails are drawn, not cut at 1-2 sd
+
+
+def _truncated_gamma(lo: float, hi: float):
+    """pdf values of KITTI_DEPTH_GAMMA truncated to [lo, hi] on a fine grid (numerical normalisation)."""
+    k, theta = KITTI_DEPTH_GAMMA
+    z = np.linspace(lo, hi, 200001)
+    pdf = z ** (k - 1) * np.exp(-z / theta)
+    pdf /= np.trapezoid(pdf, z)
+    return z, pdf
+
+
+def test_kitti_depths_follow_the_truncated_gamma():
+    n = 20000
+    z = sample_depths(np.random.default_rng(4), n, (3.0, 70.0), "kitti")
+    assert z.min() >= 3.0 and z.max() <= 70.0
+    grid, pdf = _truncated_gamma(3.0, 70.0)
+    mean = np.trapezoid(grid * pdf, grid)
+    sd = math.sqrt(np.trapezoid((grid - mean) ** 2 * pdf, grid))
+    # the untruncated gamma(3, 7.5): mean 22.5 m, sd 13 m; the cut at 70 m (0.5 % of the mass, on the long tail)
+    # moves the mean by ~0.1 m and the sd to ~12.3 m
+    assert mean == pytest.approx(22.5, abs=0.2) and 12.0 < sd < 12.6
+    assert abs(z.mean() - mean) < 4 * sd / math.sqrt(n)
+    assert abs(z.std() - sd) < 4 * sd * math.sqrt(2.0 / n)  # sd's standard error, kurtosis ~ 5 for gamma(3)
+    edges = np.array([3.0, 10.0, 20.0, 30.0, 40.0, 50.0, 70.0])
+    counts = np.histogram(z, edges)[0] / n
+    for (a, b), share in zip(zip(edges[:-1], edges[1:]), counts):
+        sel = (grid >= a) & (grid <= b)
+        p = np.trapezoid(pdf[sel], grid[sel])
+        assert abs(share - p) < 4 * math.sqrt(p * (1 - p) / n), (a, b, share, p)
+    assert counts[1] == max(counts)  # the mode is in 10-20 m
+    u = sample_depths(np.random.default_rng(4), n, (3.0, 70.0), "stress")
+    assert abs(u.mean() - 36.5) < 4 * (67 / math.sqrt(12)) / math.sqrt(n)
+    with pytest.raises(MonocdError, match="depth range"):
+        sample_depths(np.random.default_rng(0), 10, (400.0, 500.0), "kitti")
+
+
+def test_kitti_profile_hides_the_horizon(frames, stress_frames):
+    """Just above the horizon the sky shows in few columns (kitti) or in most (stress); the sky mask is true to
+    the image: every sky pixel of a row has the row's one gradient colour, and above the horizon the pixels
+    that hide the sky differ from it."""
+    def sky_share(fs):
+        shares = []
+        for f in fs:
+            H, W = f.mask.shape
+            k, b = f.horizon
+            u = np.arange(W)
+            v = np.floor(k * u + b).astype(int) - 2
+            ok = (v >= 0) & (v < H)
+            shares.append(f.sky[v[ok], u[ok]].mean())
+            for row in range(0, int(max(min(v.min(), H), 0))):
+                img, sky = f.image[row], f.sky[row]
+                colours = np.unique(img[sky], axis=0)
+                assert len(colours) <= 1
+                if len(colours) == 1:
+                    hidden = ~sky
+                    same = (img[hidden] == colours[0]).all(-1)
+                    assert same.mean() < 0.05 if hidden.any() else True
+        return float(np.mean(shares))
+
+    kitti, stress = sky_share(frames), sky_share(stress_frames)
+    assert kitti < 0.3 and stress > 0.5, (kitti, stress)
 
 
 def test_split_and_argument_errors():
@@ -247,6 +386,11 @@ def test_synth_command_writes_the_dataset(tmp_path: Path, capsys):
     assert read_plane(tmp_path / "flat" / "training" / "planes" / "000000.txt")[:3] == pytest.approx([0, -1, 0])
     assert main(["synth", "--out", str(tmp_path), "--frames", "2", "--tilt", "3"]) == 2
     assert "--tilt" in capsys.readouterr().err
+    assert main(["synth", "--out", str(tmp_path / "stress"), "--frames", "1", "--size", "256x80", "--profile",
+                 "stress"]) == 0
+    assert '"profile": "stress"' in capsys.readouterr().out
+    frame = render_frame(frame_rng(0, 0), (256, 80), profile="stress")  # --seed 0 is the default
+    assert read_plane(tmp_path / "stress" / "training" / "planes" / "000000.txt") == pytest.approx(frame.plane, abs=1e-6)
 
 
 def test_painter_order_uses_the_separating_line_not_the_centre_distance():
