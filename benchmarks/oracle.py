@@ -52,7 +52,7 @@ def measured_errors(path: Path) -> tuple[InputErrors, dict]:
 
 
 def settings(measured: InputErrors) -> dict[str, InputErrors]:
-    grid = {"measured": measured}
+    grid = {"measured": measured, "none (kitti: label offsets only)": InputErrors()}
     for name in ("height_m", "y_glo_m", "row_common_px", "row_diff_px"):
         grid[f"{name} only"] = measured.only(name)
     grid["measured, y exact"] = InputErrors(measured.row_common_px, measured.row_diff_px, measured.height_m, 0.0)
@@ -133,8 +133,8 @@ See the module docstring of `monocd/eval/oracle.py` for the first-order algebra 
   label offsets (a y error Eq. 14 cannot avoid) lower it to 76-88 % ESOP and ~68 % gain. The "best" merge
   may weight a branch negatively, so it also cancels same-sign errors (N < 0); Eq. 2 cannot.
 - **y_glo and common-mode row errors** move only Eq. 14; the differential row error moves Eq. 13 and, through
-  y_glo read off the tilted plane at the moved bottom row, also Eq. 14 (a few m at 416x128 on `stress`
-  roads; its sign there depends on the pitch, hence on N). Independent errors pull ESOP towards 50 % and the
+  y_glo read off the tilted plane at the moved bottom row, also Eq. 14 (0.3-1.5 m MAE in the N > 0.3 m
+  bins of `stress` at 416x128; its sign there depends on the pitch, hence on N). Independent errors pull ESOP towards 50 % and the
   correlation towards 0, and Eq. 14's error grows as z / N: where the centre is less than 0.3 m below the camera Eq. 14 is useless (errors of tens
   of metres) and the merge must give it no weight.
 - **With the measured error sizes** the complementary depth still helps an oracle-sigma merge wherever
@@ -143,8 +143,8 @@ See the module docstring of `monocd/eval/oracle.py` for the first-order algebra 
   Eq. 14 errors of tens of metres leak into the merge. This is the yardstick for a trained model's 7-vs-4
   branch gain (docs/complementary.md measured 0.06-0.08 m, about 3 %, on `stress`). Near and above N = 0
   even the oracle merge loses: its linearised sigmas are wrong where Eq. 14 is far from linear.
-- **Label offsets** (the `kitti` profile's N(0, 5 cm) bottoms off the plane) alone already give Eq. 14 a few %
-  of relative error ("all errors 0" is not exact in `kitti`; see the y_glo-only rows).
+- **Label offsets** (the `kitti` profile's N(0, 5 cm) bottoms off the plane) alone already give Eq. 14 about
+  1.5 m MAE (the "none" rows of `kitti`; Eq. 13 stays exact): the floor of any y_glo read off a plane.
 - The oracle assumes independent, normal, constant-size errors. The trained models' errors are none of these
   (their keypoint depth MAE is 2.5-2.9 m on the `stress` val set, smaller than this oracle's with the
   measured pixel errors): read the signs, the bins and the relative gains, not the absolute MAEs."""

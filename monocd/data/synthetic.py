@@ -185,7 +185,7 @@ class SceneProfile:
 #: the depth range): mode 15 m, mean 22.5 m, sd 13 m; per 10 m bin about 15 / 35 / 26 / 14 / 6 / 4 % for 0-10,
 #: 10-20, 20-30, 30-40, 40-50 and 50+ m. An approximation of the widely reported shape of KITTI's car depths
 #: (broadly spread over 5-60 m, mode around 10-25 m, a thin tail to 70+ m), not a fit: this repository holds
-#: 3 real KITTI frames (their 5 labelled vehicles lie at 34-69 m), far too few to fit anything to.
+#: 3 real KITTI frames (their 2 labelled cars lie at 34 and 58 m), far too few to fit anything to.
 KITTI_DEPTH_GAMMA = (3.0, 7.5)
 
 #: The named scene profiles. ``kitti`` (the default) is our best estimate of KITTI's road geometry:
@@ -193,7 +193,7 @@ KITTI_DEPTH_GAMMA = (3.0, 7.5)
 #: - pitch ~ N(0, 0.7 deg) clipped to +-2 deg, roll ~ N(0, 0.3 deg) clipped to +-1 deg. The three real fixture
 #:   planes (``tests/fixtures/kitti/training/planes``, LiDAR fits) have pitch -1.54 / -0.04 / +1.32 deg and
 #:   roll -0.42 / -0.67 / +0.18 deg (:func:`~monocd.geometry.plane_pitch_roll`): RMS 1.17 deg and 0.47 deg, with
-#:   95 % chi-square intervals for the standard deviation of 0.66-4.4 deg and 0.27-1.75 deg from 3 values.
+#:   95 % chi-square intervals for the standard deviation of 0.66-4.36 deg and 0.26-1.74 deg from 3 values.
 #:   0.7 / 0.3 deg lie inside them (pitch at the low end); 3 planes are a tiny sample, not a measurement of
 #:   KITTI. The roll clip is +-1 deg rather than +-0.5 so that all three real planes lie inside it.
 #: - depths from :data:`KITTI_DEPTH_GAMMA`;

@@ -205,7 +205,7 @@ def _stats(r: OracleResult, sel: Tensor, total: int) -> dict:
     mae_key = float(ek.abs().mean())
 
     def corr(a: Tensor, b: Tensor) -> float | None:
-        if n < 3 or float(a.std()) == 0.0 or float(b.std()) == 0.0:
+        if n < 3 or float(a.abs().max()) <= _EXACT or float(b.abs().max()) <= _EXACT:  # an exact depth
             return None
         return float(torch.corrcoef(torch.stack((a, b)))[0, 1])
 
