@@ -15,7 +15,7 @@ resized) and normalise it with the ImageNet mean / std. :func:`collate` stacks s
 from __future__ import annotations
 
 import random
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import cv2
@@ -114,6 +114,7 @@ class KittiDataset(Dataset):
         ids: Sequence[str] | None = None,
         known_types: Sequence[str] | None = KITTI_TYPES,
         seed: int | None = None,
+        target_encoder: Callable[..., dict] | None = None,
     ) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
@@ -142,6 +143,8 @@ class KittiDataset(Dataset):
         self.known_types = known_types
         self.seed = seed
         self.epoch = 0
+        # the host's per-image target encoder (``Host.encode_targets``; MonoFlex's ``encode_targets``)
+        self.encode = target_encoder or encode_targets
 
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch whose seeded flips :meth:`__getitem__` draws (only matters with ``seed``)."""
@@ -182,7 +185,7 @@ class KittiDataset(Dataset):
             pad, _ = canvas_layout((W, H), self.canvas, self.down_ratio)
         except MonocdError as err:
             raise MonocdError(f"{self.path(self.image_dir, frame_id, 'png')}: {err}") from None
-        targets = encode_targets(labels, P2, plane, (W, H), **self.target_kwargs)
+        targets = self.encode(labels, P2, plane, (W, H), **self.target_kwargs)
         sample = {k: torch.from_numpy(np.asarray(v)) for k, v in targets.items()}
         sample["image"] = torch.from_numpy(normalize_and_pad(image, self.canvas, pad))
         sample["frame_id"] = frame_id

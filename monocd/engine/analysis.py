@@ -270,12 +270,13 @@ def depth_error_sources(cfg: Config, model: torch.nn.Module, device: torch.devic
     relative errors binned by the box centre's drop below the camera (``by_drop``, Eq. 14's numerator).
     ``y_glo`` of the baseline is NaN, so its complementary columns are too, except where the true y is used.
     """
-    from monocd.models.decode import branch_depths, decode
+    from monocd.models.decode import branch_depths
 
     was_training = model.training
     model.eval()
     kwargs = build.decode_kwargs(cfg)
     kwargs["dim_mean"] = kwargs["dim_mean"].to(device)
+    decode = build.host_decode(cfg)
     r = int(kwargs["down_ratio"])
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False,
                                          num_workers=min(cfg.data.num_workers, 2), collate_fn=build.collate)

@@ -17,7 +17,7 @@ from monocd.data.dataset import collate as _collate
 from monocd.engine.config import Config, config_to_dict
 from monocd.errors import MonocdError
 from monocd.models.detector import MonoCD
-from monocd.models.losses import compute_losses
+from monocd.models.hosts import host_class
 
 #: KITTI class means (h, w, l) in metres; spec §2.4 gives the Car mean (the release's DIMENSION_MEAN).
 CLASS_DIM_MEAN: dict[str, tuple[float, float, float]] = {
@@ -62,7 +62,7 @@ def build_dataset(cfg: Config, *, split: str, train: bool, root: str | Path | No
         ensure_data(cfg, root), split, classes=d.classes, canvas=d.canvas, down_ratio=d.down_ratio,
         max_objects=d.max_objects, filters=d.filters, horizon_radius=d.horizon_radius,
         horizon_source=d.horizon_source, camera_height=d.camera_height, flip_prob=d.flip_prob, train=train,
-        seed=cfg.seed,
+        seed=cfg.seed, target_encoder=host_class(cfg.model.host).encode_targets,
     )
 
 
@@ -71,8 +71,13 @@ def build_model(cfg: Config) -> MonoCD:
     return MonoCD(
         num_classes=len(cfg.data.classes), head_conv=m.head_conv, neck=m.neck, dcn_impl=m.dcn_impl,
         horizon_profile=m.horizon_profile, complementary=m.complementary, edge_fusion=m.edge_fusion,
-        pretrained=m.pretrained, pretrained_path=m.pretrained_path, backbone=m.backbone,
+        pretrained=m.pretrained, pretrained_path=m.pretrained_path, backbone=m.backbone, host=m.host,
     )
+
+
+def host_decode(cfg: Config) -> Callable[..., dict]:
+    """The configured host's decoder (``decode(outputs, P2=, pad=, image_size=, **decode_kwargs(cfg))``)."""
+    return host_class(cfg.model.host).decode
 
 
 def build_loss(cfg: Config, reducer: Callable | None = None, num_replicas: int = 1
@@ -80,6 +85,7 @@ def build_loss(cfg: Config, reducer: Callable | None = None, num_replicas: int =
     """``loss_fn(outputs, batch) -> dict of named terms`` with the config's weights; under DDP ``reducer``
     sums the normalising counts over the ``num_replicas`` processes."""
     means = dim_mean(cfg.data.classes)
+    compute_losses = host_class(cfg.model.host).losses
 
     def loss_fn(outputs: dict, batch: dict) -> dict:
         return compute_losses(outputs, batch, weights=cfg.loss, dim_mean=means.to(batch["image"].device),
@@ -150,7 +156,7 @@ def log_images(writer, cfg: Config, model: torch.nn.Module, device: torch.device
     import cv2
 
     from monocd.engine.pictures import prediction_view
-    from monocd.models.decode import decode, to_kitti_objects
+    from monocd.models.decode import to_kitti_objects
     from monocd.viz import overlay_heatmap
 
     dataset = build_dataset(cfg, split=cfg.data.val_split, train=False)
@@ -163,7 +169,7 @@ def log_images(writer, cfg: Config, model: torch.nn.Module, device: torch.device
         out = model(sample["image"].to(device), sample["edge_indices"].to(device), sample["edge_len"].to(device))
         kw = decode_kwargs(cfg)
         kw["dim_mean"] = kw["dim_mean"].to(device)
-        det = decode(out, P2=sample["P2"].to(device), pad=sample["pad"].to(device),
+        det = host_decode(cfg)(out, P2=sample["P2"].to(device), pad=sample["pad"].to(device),
                      image_size=sample["image_size"].to(device), **kw)
     model.train(was)
     fid = sample["frame_id"][0]

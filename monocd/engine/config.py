@@ -51,7 +51,9 @@ class DataSettings:
 
 @dataclass(frozen=True)
 class ModelSettings:
-    complementary: bool = True  # False: the MonoFlex baseline
+    # the detector carrying the complementary branch (monocd.models.hosts; docs/hosts.md)
+    host: Literal["monoflex", "monodle", "monocon"] = "monoflex"
+    complementary: bool = True  # False: the plain host (for monoflex the MonoFlex baseline)
     # False (an ablation): the complementary depths' losses reach only their sigmas and y's sources, not the
     # keypoints or the 3D height (which they train in the release)
     comp_gradient: bool = True

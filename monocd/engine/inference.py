@@ -25,7 +25,7 @@ from monocd.engine import build, distributed
 from monocd.engine.config import Config
 from monocd.eval import complementarity as comp
 from monocd.eval.kitti import evaluate
-from monocd.models.decode import decode, to_kitti_objects
+from monocd.models.decode import to_kitti_objects
 
 BRANCHES_MONOCD = ("direct", "key_center", "key_02", "key_13", "comp_center", "comp_02", "comp_13")
 BRANCHES_BASELINE = BRANCHES_MONOCD[:4]
@@ -96,6 +96,7 @@ def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dat
     kwargs = build.decode_kwargs(cfg)
     kwargs.update(decode_overrides or {})
     kwargs["dim_mean"] = kwargs["dim_mean"].to(device)
+    decode = build.host_decode(cfg)
     subset = torch.utils.data.Subset(dataset, _shard(len(dataset)))
     loader = DataLoader(subset, batch_size=batch_size, shuffle=False, num_workers=min(cfg.data.num_workers, 2),
                         collate_fn=build.collate)

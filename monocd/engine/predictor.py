@@ -21,7 +21,7 @@ from monocd.engine.checkpoint import load_checkpoint, model_state_from
 from monocd.engine.config import Config, config_from_dict
 from monocd.errors import MonocdError
 from monocd.geometry import Calibration, plane_to_horizon
-from monocd.models.decode import decode, to_kitti_objects
+from monocd.models.decode import to_kitti_objects
 
 
 @dataclass
@@ -87,7 +87,7 @@ class Predictor:
         x = torch.from_numpy(normalize_and_pad(image, (Wc, Hc), pad))[None].to(self.device)
         outputs = self.model(x, torch.from_numpy(edges)[None].to(self.device),
                              torch.tensor([edge_len], device=self.device))
-        det = decode(outputs, P2=calib.P.float()[None].to(self.device),
+        det = build.host_decode(self.cfg)(outputs, P2=calib.P.float()[None].to(self.device),
                      pad=torch.tensor([pad], device=self.device), image_size=torch.tensor([[w, h]], device=self.device),
                      **self.kwargs)
         if scale != 1.0:

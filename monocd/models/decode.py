@@ -24,36 +24,45 @@ from monocd.data.kitti import KittiObject
 from monocd.geometry import (
     DEPTH_GROUPS,
     Calibration,
-    complementary_depths,
-    depth_ensemble,
-    depth_from_height,
-    flat_plane,
-    horizon_to_plane,
     keypoint_depths,
-    plane_to_horizon,
     ry_from_alpha,
     wrap_angle,
-    y_glo,
 )
-from monocd.models.horizon_fit import fit_horizon
+from monocd.models.complementary import (
+    COMP_FORMS,
+    Y_SOURCES,
+    HostObjects,
+    clamp_depth,
+    complementary_depths_for,
+    ground_height,
+    ground_planes,
+    merge_depths,
+    out_to_img,
+)
+from monocd.models.terms import HEAT_CLAMP, sigmoid_clamped
+
+__all__ = [
+    "COMP_FORMS", "HEAT_CLAMP", "MONOFLEX_GROUPS", "ORI_BIN_CENTERS", "Y_SOURCES", "branch_depths",
+    "clamp_depth", "compensated_depths", "decode", "decode_alpha", "decode_dims", "decode_direct_depth",
+    "gather_at", "ground_planes", "keypoint_group_visible", "keypoint_segments", "result_lines",
+    "sigmoid_clamped", "to_kitti_objects",
+]
 
 #: Centres of the 4 orientation bins (spec §2.4), in the order of the ``ori_cls`` / ``ori_offset`` channels.
 ORI_BIN_CENTERS: tuple[float, ...] = (0.0, math.pi / 2, math.pi, -math.pi / 2)
-#: Forms of the complementary depth (paper Table 4): Eq. 14 (box-centre row, the model), Eq. "z_glo"
-#: (bottom rows), Eq. 15 (top rows).
-COMP_FORMS: tuple[str, ...] = ("eq14", "z_glo", "eq15")
-Y_SOURCES: tuple[str, ...] = ("horizon", "fixed", "plane")
-HEAT_CLAMP = 1e-4
+#: Forms of the complementary depth (paper Table 4) ``COMP_FORMS`` and plane sources ``Y_SOURCES``
+#: (defined in :mod:`monocd.models.complementary`, re-exported here)
+
+
+#: MonoFlex's vertical segments (keypoint rows (bottom, top)) in the order of ``DEPTH_GROUPS`` and the
+#: segments averaged into each of its 3 depth groups (centre, corners 0/2, corners 1/3).
+MONOFLEX_SEGMENTS: tuple[tuple[int, int], ...] = tuple(pair for pairs in DEPTH_GROUPS for pair in pairs)
+MONOFLEX_GROUPS: tuple[tuple[int, ...], ...] = ((0,), (1, 2), (3, 4))
 
 
 # ---------------------------------------------------------------------------------------------------------
 # shared activations
 # ---------------------------------------------------------------------------------------------------------
-def sigmoid_clamped(logits: Tensor) -> Tensor:
-    """``sigmoid`` clamped to ``[1e-4, 1 - 1e-4]`` (the heatmaps' activation, spec §3.2)."""
-    return torch.sigmoid(logits).clamp(HEAT_CLAMP, 1 - HEAT_CLAMP)
-
-
 def gather_at(feature: Tensor, index: Tensor) -> Tensor:
     """Values ``[B, K, C]`` of ``feature [B, C, H, W]`` at flat pixel indices ``index [B, K]`` (y W + x)."""
     B, C = feature.shape[:2]
@@ -88,34 +97,6 @@ def decode_alpha(ori_cls: Tensor, ori_offset: Tensor) -> Tensor:
     return wrap_angle(torch.atan2(pair[..., 0], pair[..., 1]) + centers[bin_idx])
 
 
-def compensated_depths(kp_v: Tensor, height: Tensor, y_ground: Tensor, calib: Calibration,
-                       form: str = "eq14") -> Tensor:
-    """The 3 complementary depths ``[..., 3]`` grouped as the keypoint depths (spec §6.4).
-
-    ``form``: ``eq14`` uses each vertical segment's midpoint row at height ``y_glo - H/2`` (the model);
-    ``z_glo`` its bottom row at ``y_glo``; ``eq15`` its top row at ``y_glo - H`` (paper Table 4). All three
-    invert the full ``P2`` (:func:`monocd.geometry.depth_from_height`).
-    """
-    if form == "eq14":
-        return complementary_depths(kp_v, height, y_ground, calib)
-    if form not in COMP_FORMS:
-        raise ValueError(f"comp_form must be one of {COMP_FORMS}, got {form!r}")
-    groups = []
-    for pairs in DEPTH_GROUPS:
-        if form == "z_glo":
-            zs = [depth_from_height(y_ground, kp_v[..., b], calib) for b, _ in pairs]
-        else:
-            zs = [depth_from_height(y_ground - height, kp_v[..., t], calib) for _, t in pairs]
-        groups.append(torch.stack(zs, dim=-1).mean(-1))
-    return torch.stack(groups, dim=-1)
-
-
-def clamp_depth(z: Tensor, depth_range: tuple[float, float]) -> Tensor:
-    """Clamp to ``depth_range``; NaN / inf (degenerate rows) go to the far end / the matching end."""
-    lo, hi = depth_range
-    return torch.nan_to_num(z, nan=hi, posinf=hi, neginf=lo).clamp(lo, hi)
-
-
 def _min_segment_height(kp_v: Tensor, min_px: float = 1e-3) -> Tensor:
     """Raise each depth segment's bottom row to at least ``min_px`` below its top row.
 
@@ -128,6 +109,34 @@ def _min_segment_height(kp_v: Tensor, min_px: float = 1e-3) -> Tensor:
         for b, t in pairs:
             cols[b] = torch.maximum(cols[b], cols[t] + min_px)
     return torch.stack(cols, dim=-1)
+
+
+def keypoint_segments(kp_v: Tensor) -> Tensor:
+    """MonoFlex's 5 vertical segments ``[..., 5, 2]`` (bottom, top rows, img px) from the 10 keypoint rows
+    ``kp_v [..., 10]``, in the order :data:`MONOFLEX_SEGMENTS` (grouped by :data:`MONOFLEX_GROUPS`)."""
+    return torch.stack([torch.stack((kp_v[..., b], kp_v[..., t]), dim=-1) for b, t in MONOFLEX_SEGMENTS], dim=-2)
+
+
+def monoflex_objects(
+    kp_img: Tensor,  # [..., 10, 2] img px
+    height: Tensor,  # [...]
+    depths: Tensor,  # [..., 4] direct + 3 keypoint depths
+    log_sigmas: Tensor,  # [..., 4]
+    seg_valid: Tensor | None = None,  # [..., 3]
+) -> HostObjects:
+    """The MonoFlex host's :class:`~monocd.models.complementary.HostObjects`: D = 4 depths (direct, 3
+    keypoint), S = 5 segments in 3 groups, ``y_glo`` at the bottom-centre keypoint 8."""
+    return HostObjects(depths=depths, log_sigmas=log_sigmas, height=height, seg_v=keypoint_segments(kp_img[..., 1]),
+                       groups=MONOFLEX_GROUPS, ground_uv=kp_img[..., 8, :], seg_valid=seg_valid)
+
+
+def compensated_depths(kp_v: Tensor, height: Tensor, y_ground: Tensor, calib: Calibration,
+                       form: str = "eq14") -> Tensor:
+    """MonoFlex's 3 complementary depths ``[..., 3]`` (unclamped) from its 10 keypoint rows ``kp_v [..., 10]``;
+    see :func:`monocd.models.complementary.complementary_depths_for` for the forms."""
+    segs = HostObjects(depths=height[..., None], log_sigmas=height[..., None], height=height,
+                       seg_v=keypoint_segments(kp_v), groups=MONOFLEX_GROUPS, ground_uv=kp_v[..., :2])
+    return complementary_depths_for(segs, y_ground, calib, form, depth_range=None)
 
 
 def branch_depths(
@@ -147,6 +156,7 @@ def branch_depths(
     z = [clamp_depth(keypoint_depths(_min_segment_height(kp_v), height, calib), depth_range)]
     if y_ground is not None:
         z.append(clamp_depth(compensated_depths(kp_v, height, y_ground, calib, comp_form), depth_range))
+    # (kept as a two-step clamp of the unclamped depths: bit-identical to complementary_depths_for's clamp)
     return torch.cat(z, dim=-1)
 
 
@@ -165,44 +175,6 @@ def keypoint_group_visible(kp_uv: Tensor, image_size: Tensor) -> Tensor:
         seg = [inside[..., b] | inside[..., t] for b, t in pairs]
         groups.append(torch.stack(seg, dim=-1).all(dim=-1))
     return torch.stack(groups, dim=-1)
-
-
-def ground_planes(
-    outputs: dict[str, Tensor],
-    calib: Calibration,
-    *,
-    pad: Tensor,
-    image_size: Tensor,
-    down_ratio: int,
-    camera_height: float,
-    y_source: str,
-    plane: Tensor | None,
-    horizon_fit: str = "ls",
-    ransac_seed: int = 0,
-) -> tuple[Tensor | None, Tensor | None]:
-    """``(horizon_line [B, 2], ground_plane [B, 4])`` per image, or ``(None, None)`` when unavailable.
-
-    ``y_source``: ``horizon`` fits the predicted horizon heatmap (no gradient); ``fixed`` is the flat road
-    ``y = camera_height``; ``plane`` uses the given ``plane [B, 4]`` (e.g. the ground truth; paper Table 3).
-    """
-    if y_source not in Y_SOURCES:
-        raise ValueError(f"y_source must be one of {Y_SOURCES}, got {y_source!r}")
-    B = pad.shape[0]
-    if y_source == "horizon":
-        if "horizon" not in outputs:
-            return None, None
-        k, b_h = fit_horizon(outputs["horizon"], pad=pad, image_size=image_size, down_ratio=down_ratio,
-                             method=horizon_fit, seed=ransac_seed)
-        k, b_h = k.to(calib.P.dtype), b_h.to(calib.P.dtype)
-        return torch.stack((k, b_h), dim=-1), horizon_to_plane(k, b_h, calib, camera_height)
-    if y_source == "fixed":
-        gp = flat_plane(camera_height, dtype=calib.P.dtype, device=calib.P.device).expand(B, 4)
-    else:
-        if plane is None:
-            raise ValueError("y_source='plane' needs a ground plane [B, 4]")
-        gp = plane.to(device=calib.P.device, dtype=calib.P.dtype)
-    k, b_h = plane_to_horizon(gp, calib)
-    return torch.stack((k, b_h), dim=-1), gp
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -292,39 +264,38 @@ def decode(
     height = dims[..., 0]
     z_dir = decode_direct_depth(at("depth")[..., 0], depth_range)  # [B, K]
     kp_out = peak[..., None, :] + at("keypoints").reshape(B, K, 10, 2)  # [B, K, 10, 2] out px
-    kp_img = kp_out * down_ratio - pad_f[:, None, None, :]
+    kp_img = out_to_img(kp_out, pad_f[:, None, None, :], down_ratio)
+    z_kp = branch_depths(kp_img[..., 1], height, calib_k, y_ground=None, depth_range=depth_range)  # [B, K, 3]
+    groups_ok = keypoint_group_visible(kp_img, size[:, None, :])  # [B, K, 3]
+    objects = monoflex_objects(kp_img, height, torch.cat((z_dir[..., None], z_kp), dim=-1),
+                               torch.cat((at("depth_log_sigma"), at("keypoint_log_sigma")), dim=-1),
+                               seg_valid=groups_ok)
 
     horizon_line, plane_b = ground_planes(
         outputs, calib, pad=pad_f, image_size=size, down_ratio=down_ratio, camera_height=camera_height,
         y_source=y_source, plane=plane, horizon_fit=horizon_fit, ransac_seed=ransac_seed)
     if plane_b is not None:
-        yg = y_glo(plane_b[:, None, :], calib_k, kp_img[..., 8, 0], kp_img[..., 8, 1])
-        yg = torch.nan_to_num(yg, nan=y_range[1], posinf=y_range[1], neginf=y_range[0]).clamp(*y_range)
+        yg = ground_height(plane_b, calib_k, objects.ground_uv, y_range)  # [B, K]
     else:
         yg = torch.full_like(z_dir, math.nan)
         horizon_line = torch.full((B, 2), math.nan, device=P2.device, dtype=dtype)
         plane_b = torch.full((B, 4), math.nan, device=P2.device, dtype=dtype)
 
     use_comp = complementary
-    z_kp = branch_depths(kp_img[..., 1], height, calib_k, y_ground=yg if use_comp else None,
-                         comp_form=comp_form, depth_range=depth_range)
-    depths = torch.cat((z_dir[..., None], z_kp), dim=-1)  # [B, K, n]
-    log_sig = [at("depth_log_sigma"), at("keypoint_log_sigma")]
-    if use_comp:
-        log_sig.append(at("comp_log_sigma"))
-    sigmas = torch.exp(torch.cat(log_sig, dim=-1))  # [B, K, n], unclamped at inference (spec §3.3)
-
-    groups_ok = keypoint_group_visible(kp_img, size[:, None, :])  # [B, K, 3]
+    z_comp = complementary_depths_for(objects, yg, calib_k, comp_form, depth_range) if use_comp else None
     parts = [torch.ones_like(groups_ok[..., :1]), groups_ok] + ([groups_ok] if use_comp else [])
     branch_valid = torch.cat(parts, dim=-1)  # [B, K, n]
     if not mask_invalid_groups:
         branch_valid = torch.ones_like(branch_valid)
-    depth, sigma = depth_ensemble(depths, sigmas, branch_valid if mask_invalid_groups else None)
+    # sigmas unclamped at inference (spec §3.3); branches: direct, 3 keypoint, [3 complementary]
+    depth, sigma, depths, sigmas = merge_depths(
+        objects.depths, objects.log_sigmas, z_comp, at("comp_log_sigma") if use_comp else None,
+        branch_valid if mask_invalid_groups else None)
     # the release's uncertainty-aware confidence (TEST.UNCERTAINTY_AS_CONFIDENCE); off: the heatmap alone
     score = score_heat * (1 - sigma.clamp(0.01, 1.0)) if uncertainty_as_confidence else score_heat
 
     # -- location, orientation, 2D box ------------------------------------------------------------------------
-    center_img = (peak + at("offset_3d")) * down_ratio - pad_f[:, None, :]  # [B, K, 2]
+    center_img = out_to_img(peak + at("offset_3d"), pad_f[:, None, :], down_ratio)  # [B, K, 2]
     center_3d = calib_k.unproject(center_img[..., 0], center_img[..., 1], depth)  # [B, K, 3]
     location = center_3d + torch.stack((torch.zeros_like(height), height / 2, torch.zeros_like(height)), -1)
     alpha = decode_alpha(at("ori_cls"), at("ori_offset"))

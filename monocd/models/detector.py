@@ -1,7 +1,10 @@
-"""The MonoCD network: DLA-34 backbone -> DLAUp/IDAUp neck -> heads (spec §3).
+"""The MonoCD network: DLA-34 backbone -> DLAUp/IDAUp neck -> host heads (+ complementary branch) (spec §3).
 
-``complementary=False`` gives the MonoFlex baseline from the same code: no horizon head and no
-complementary-depth uncertainties (the decoder then combines 4 depths instead of 7).
+The host (``host='monoflex' | 'monodle' | 'monocon'``, :data:`monocd.models.hosts.HOSTS`) owns its heads,
+losses, targets and decode (the contract: :mod:`monocd.models.hosts.base`); it lives at ``self.heads`` (the
+state-dict prefix ``heads.``). ``complementary=True`` attaches MonoCD's
+:class:`~monocd.models.complementary.ComplementaryBranch` to it; ``complementary=False`` gives the plain host
+(for MonoFlex the MonoFlex baseline: no horizon head, the decoder combines 4 depths instead of 7).
 
 The forward returns the raw maps listed in ``docs/interfaces.md`` ("Network output"); activations,
 class means and depth transforms belong to the loss and the decoder.
@@ -15,7 +18,8 @@ import torch
 from torch import nn
 
 from monocd.models.backbone import make_backbone
-from monocd.models.heads import ComplementaryBranch, MonoFlexHead
+from monocd.models.complementary import ComplementaryBranch
+from monocd.models.hosts import host_class
 from monocd.models.neck import DLANeck
 
 DOWN_RATIO = 4
@@ -32,8 +36,10 @@ class MonoCD(nn.Module):
             :mod:`monocd.models.dcn`.
         horizon_profile: ``'paper'`` (2 dilated 3x3 convs + BN + ReLU) or ``'released'`` (one 3x3 conv
             + BN + LeakyReLU) horizon head.
-        complementary: MonoCD (True) or the MonoFlex baseline (False).
-        edge_fusion: learned corrections on the border of the valid image region (spec §3.4).
+        complementary: carry MonoCD's complementary branch (True) or not (the plain host).
+        edge_fusion: learned corrections on the border of the valid image region (spec §3.4; MonoFlex only).
+        host: the detector carrying the branch (``monoflex`` | ``monodle`` | ``monocon``).
+        host_options: further keyword arguments of the host's constructor (host-specific).
         pretrained / pretrained_path: ImageNet DLA-34 weights from timm's hub / from a local file.
         backbone: ``'dla34'`` (the paper) or another timm model with stride 4..32 features, e.g.
             ``'resnet18'`` for fast CPU training (:class:`~monocd.models.backbone.TimmBackbone`).
@@ -54,22 +60,40 @@ class MonoCD(nn.Module):
         pretrained: bool = False,
         pretrained_path: str | Path | None = None,
         backbone: str = "dla34",
+        host: str = "monoflex",
+        host_options: dict | None = None,
     ) -> None:
         super().__init__()
+        host_cls = host_class(host)
+        self.host_name = host
         self.num_classes = num_classes
         self.complementary = complementary
         self.backbone = make_backbone(backbone, pretrained=pretrained, pretrained_path=pretrained_path)
         self.neck = DLANeck(self.backbone.channels, kind=neck, dcn_impl=dcn_impl)
         branch = (
-            ComplementaryBranch(self.neck.out_channels, head_conv, horizon_profile) if complementary else None
+            ComplementaryBranch(self.neck.out_channels, head_conv, horizon_profile,
+                                own_stems=not host_cls.fuses_complementary_stems,
+                                num_depths=host_cls.num_comp_depths)
+            if complementary else None
         )
-        self.heads = MonoFlexHead(
-            self.neck.out_channels, num_classes, head_conv, edge_fusion=edge_fusion, complementary=branch
-        )
+        options = dict(host_options or {})
+        if host == "monoflex":
+            options.setdefault("edge_fusion", edge_fusion)
+        self.heads = host_cls(in_channels=self.neck.out_channels, num_classes=num_classes, head_conv=head_conv,
+                              complementary=branch, **options)
+
+    @property
+    def host(self) -> nn.Module:
+        """The host module (``self.heads``): its ``losses`` / ``decode`` / ``host_objects`` (the contract)."""
+        return self.heads
 
     def set_fused_stems(self, fused: bool) -> None:
         """Switch the head stems between one fused conv (default) and separate convs (same numbers)."""
-        self.heads.stems.fused = fused
+        from monocd.models.heads import FusedStems
+
+        for module in self.modules():
+            if isinstance(module, FusedStems):
+                module.fused = fused
 
     def set_dcn_impl(self, impl: str) -> None:
         """Switch every deformable conv of the neck to another implementation (same numbers)."""

@@ -134,7 +134,8 @@ class PaperHorizonHead(nn.Module):
 
 
 class ComplementaryBranch(nn.Module):
-    """MonoCD's complementary-depth branch: horizon heatmap logits and 3 complementary-depth log sigmas.
+    """MonoCD's complementary-depth branch: horizon heatmap logits and ``num_depths`` complementary-depth log
+    sigmas (3 for MonoFlex's keypoint groups, 1 for a host that gives only its 3D centre).
 
     ``stem_names`` are the 3x3 stems it needs (the horizon stem only in the ``released`` profile, whose
     horizon head is one 3x3 conv + BN + LeakyReLU like every other branch). A host that fuses its stems
@@ -143,9 +144,13 @@ class ComplementaryBranch(nn.Module):
     """
 
     def __init__(
-        self, in_channels: int, head_conv: int, horizon_profile: str = "paper", own_stems: bool = False
+        self, in_channels: int, head_conv: int, horizon_profile: str = "paper", own_stems: bool = False,
+        num_depths: int = 3,
     ) -> None:
         super().__init__()
+        if num_depths < 1:
+            raise MonocdError(f"ComplementaryBranch: num_depths must be >= 1, got {num_depths}")
+        self.num_depths = num_depths
         if horizon_profile not in HORIZON_PROFILES:
             raise MonocdError(f"horizon_profile must be one of {HORIZON_PROFILES}, got {horizon_profile!r}")
         self.horizon_profile = horizon_profile
@@ -156,7 +161,7 @@ class ComplementaryBranch(nn.Module):
             nn.init.constant_(self.horizon_out.bias, HEATMAP_BIAS)
         else:
             self.paper_horizon = PaperHorizonHead(in_channels, head_conv)
-        self.comp_out = _output_conv(head_conv, 3, "comp_log_sigma")
+        self.comp_out = _output_conv(head_conv, num_depths, "comp_log_sigma")
         self.stems = FusedStems(in_channels, head_conv, self.stem_names) if own_stems else None
 
     def forward(

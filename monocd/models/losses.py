@@ -26,16 +26,28 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from monocd.geometry import Calibration, box_corners, depth_ensemble, ry_from_alpha, y_glo
+from monocd.geometry import Calibration, box_corners, ry_from_alpha
+from monocd.models.complementary import (
+    compensated_depth_loss,
+    complementary_depths_for,
+    ground_height,
+    ground_planes,
+    horizon_hm_loss,
+    merge_depths,
+    out_to_img,
+)
 from monocd.models.decode import (
     branch_depths,
     decode_alpha,
     decode_dims,
     decode_direct_depth,
     gather_at,
-    ground_planes,
-    sigmoid_clamped,
+    monoflex_objects,
 )
+from monocd.models.terms import focal_loss, giou_loss_ltrb, uncertain_depth_loss
+from monocd.models.terms import masked_sum as _masked_sum
+
+__all__ = ["LOSS_NAMES", "LossWeights", "compute_losses", "focal_loss", "giou_loss_ltrb", "training_y_glo"]
 
 
 @dataclass(frozen=True)
@@ -63,40 +75,6 @@ LOSS_NAMES: tuple[str, ...] = (
     "keypoint_loss", "keypoint_depth_loss", "trunc_offset_loss", "weighted_avg_depth_loss",
     "compensated_depth_loss", "horizon_hm_loss",
 )
-
-
-def focal_loss(logits: Tensor, target: Tensor, *, alpha: float = 2.0, beta: float = 4.0) -> tuple[Tensor, Tensor]:
-    """Penalty-reduced focal loss (CenterNet; spec §5.1), summed: ``(loss_sum, num_positives)``.
-
-    Positives are the pixels where the target is 1. Computed in float32 even under autocast.
-    """
-    with torch.autocast(device_type=logits.device.type, enabled=False):
-        p = sigmoid_clamped(logits.float())
-        t = target.float()
-        pos = t >= 1.0
-        pos_term = (1 - p).pow(alpha) * torch.log(p)
-        neg_term = (1 - t).pow(beta) * p.pow(alpha) * torch.log(1 - p)
-        total = -(torch.where(pos, pos_term, torch.zeros_like(p)).sum()
-                  + torch.where(pos, torch.zeros_like(p), neg_term).sum())
-    return total, pos.sum()
-
-
-def giou_loss_ltrb(pred: Tensor, target: Tensor) -> Tensor:
-    """``1 - GIoU`` ``[...]`` of boxes given as FCOS distances (l, t, r, b) from one shared point (spec §5.2)."""
-    pl, pt, pr, pb = pred.unbind(-1)
-    tl, tt, tr, tb = target.unbind(-1)
-    area_p = (pl + pr) * (pt + pb)
-    area_t = (tl + tr) * (tt + tb)
-    inter = (torch.minimum(pl, tl) + torch.minimum(pr, tr)) * (torch.minimum(pt, tt) + torch.minimum(pb, tb))
-    union = area_p + area_t - inter
-    iou = (inter + 1) / (union + 1)
-    enclose = (torch.maximum(pl, tl) + torch.maximum(pr, tr)) * (torch.maximum(pt, tt) + torch.maximum(pb, tb))
-    enclose = enclose + 1e-7
-    return 1 - (iou - (enclose - union) / enclose)
-
-
-def _masked_sum(values: Tensor, mask: Tensor) -> Tensor:
-    return torch.where(mask, values, torch.zeros_like(values)).sum()
 
 
 def training_y_glo(
@@ -127,10 +105,8 @@ def training_y_glo(
             raise ValueError("complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')")
         center = batch["center"].to(device=device, dtype=torch.float32)
         kp8 = batch["keypoints"].to(device=device, dtype=torch.float32)[..., 8, :]
-        bottom = (center + kp8) * down_ratio - pad[:, None, :]  # [B, M, 2] GT bottom centre, img px
-        y = y_glo(plane[:, None, :], Calibration(P2[:, None]), bottom[..., 0], bottom[..., 1])
-        y = torch.nan_to_num(y, nan=y_range[1], posinf=y_range[1], neginf=y_range[0])
-    return y.clamp(*y_range)
+        bottom = out_to_img(center + kp8, pad[:, None, :], down_ratio)  # [B, M, 2] GT bottom centre, img px
+        return ground_height(plane, Calibration(P2[:, None]), bottom, y_range)
 
 
 def compute_losses(
@@ -254,45 +230,39 @@ def compute_losses(
     losses["keypoint_loss"] = weights.keypoint * _masked_sum((kp_pred - kp_gt).abs().sum(-1), vis) / norm(vis.sum())
 
     height = dims_pred[..., 0]
-    kp_v = (center_f[..., None, 1] + kp_pred[..., 1]) * down_ratio - pad_m[..., 1:2]  # [B, M, 10] img px
-    y_ground = None
-    if complementary:
-        y_ground = training_y_glo(outputs, batch, camera_height=camera_height, down_ratio=down_ratio,
-                                  y_range=y_range, y_source=y_source, horizon_fit=horizon_fit)
-    z_branch = branch_depths(kp_v, height, calib_m, y_ground=y_ground, comp_form=comp_form,
-                             depth_range=depth_range)  # [B, M, 3 or 6]
-    if complementary and not comp_gradient:
-        z_comp = branch_depths(kp_v.detach(), height.detach(), calib_m, y_ground=y_ground, comp_form=comp_form,
-                               depth_range=depth_range)[..., 3:]
-        z_branch = torch.cat((z_branch[..., :3], z_comp), dim=-1)
+    kp_img = out_to_img(center_f[..., None, :] + kp_pred, pad_m[:, :, None, :], down_ratio)  # [B, M, 10, 2]
+    z_key = branch_depths(kp_img[..., 1], height, calib_m, y_ground=None, depth_range=depth_range)  # [B, M, 3]
     depth_valid = gt("depth_valid", torch.bool)  # [B, M, 3]
     group_ok, group_bad = mask[..., None] & depth_valid, mask[..., None] & ~depth_valid
     n_ok, n_bad = norm(group_ok.sum()), norm(group_bad.sum())
 
-    def uncertain_depth_loss(z: Tensor, u: Tensor) -> Tensor:
-        # valid groups train depth and sigma; invalid ones only push their sigma up (no +u, no depth grad)
-        good = (z - z_gt[..., None]).abs() * torch.exp(-u) + u
-        bad = (z.detach() - z_gt[..., None]).abs() * torch.exp(-u)
-        return _masked_sum(good, group_ok) / n_ok + _masked_sum(bad, group_bad) / n_bad
-
+    # valid groups train depth and sigma; invalid ones only push their sigma up (no +u, no depth grad)
     u_key = read("keypoint_log_sigma").clamp(lo_u, hi_u)  # [B, M, 3]
-    losses["keypoint_depth_loss"] = weights.keypoint_depth * uncertain_depth_loss(z_branch[..., :3], u_key)
+    losses["keypoint_depth_loss"] = weights.keypoint_depth * uncertain_depth_loss(
+        z_key, u_key, z_gt, valid=group_ok, invalid=group_bad, n_valid=n_ok, n_invalid=n_bad)
     losses["trunc_offset_loss"] = weights.trunc_offset * _masked_sum(torch.log1p(err), outside) / norm(outside.sum())
 
-    depths = [z_dir[..., None], z_branch[..., :3]]
-    log_sigmas = [u_dir[..., None], u_key]
+    # -- the complementary branch on the host's objects ------------------------------------------------------------
+    objects = monoflex_objects(kp_img, height, torch.cat((z_dir[..., None], z_key), dim=-1),
+                               torch.cat((u_dir[..., None], u_key), dim=-1))
+    z_comp = u_comp = None
     if complementary:
+        y_ground = training_y_glo(outputs, batch, camera_height=camera_height, down_ratio=down_ratio,
+                                  y_range=y_range, y_source=y_source, horizon_fit=horizon_fit)
+        z_comp = complementary_depths_for(objects, y_ground, calib_m, comp_form, depth_range,
+                                          detach_inputs=not comp_gradient)  # [B, M, 3]
+        if not comp_gradient:  # stay in the keypoints' graph (zero gradient there, not None), as before
+            z_comp = torch.cat((z_key, z_comp), dim=-1)[..., z_key.shape[-1]:]
         u_comp = read("comp_log_sigma").clamp(lo_u, hi_u)
-        comp_loss = weights.compensated_depth * uncertain_depth_loss(z_branch[..., 3:], u_comp)
-        depths.append(z_branch[..., 3:])
-        log_sigmas.append(u_comp)
+        comp_loss = compensated_depth_loss(z_comp, u_comp, z_gt, group_valid=group_ok, group_invalid=group_bad,
+                                           n_valid=n_ok, n_invalid=n_bad, weight=weights.compensated_depth)
 
     # -- uncertainty-weighted depth (4 or 7 branches) --------------------------------------------------------------
-    z_soft, _ = depth_ensemble(torch.cat(depths, -1), torch.exp(torch.cat(log_sigmas, -1)))  # [B, M]
+    z_soft = merge_depths(objects.depths, objects.log_sigmas, z_comp, u_comp)[0]  # [B, M]
     losses["weighted_avg_depth_loss"] = weights.weighted_avg_depth * _masked_sum((z_soft - z_gt).abs(), mask) / n_obj
 
     # -- corners of the box built with the soft depth ----------------------------------------------------------
-    center_img = (center_f + off_pred) * down_ratio - pad_m  # [B, M, 2]
+    center_img = out_to_img(center_f + off_pred, pad_m, down_ratio)  # [B, M, 2]
     c3d = calib_m.unproject(center_img[..., 0], center_img[..., 1], z_soft)  # [B, M, 3]
     loc_pred = c3d + torch.stack((torch.zeros_like(height), height / 2, torch.zeros_like(height)), -1)
     ry_pred = ry_from_alpha(decode_alpha(ori_cls, ori_off), c3d[..., 0], c3d[..., 2])
@@ -303,8 +273,8 @@ def compute_losses(
 
     if complementary:
         losses["compensated_depth_loss"] = comp_loss
-        hz_sum, hz_pos = focal_loss(outputs["horizon"], gt("horizon_heatmap"))
-        losses["horizon_hm_loss"] = weights.horizon_hm * hz_sum / norm(hz_pos)
+        losses["horizon_hm_loss"] = horizon_hm_loss(outputs["horizon"], gt("horizon_heatmap"),
+                                                    weight=weights.horizon_hm, norm=norm)
 
     ordered = {name: losses[name] for name in LOSS_NAMES if name in losses}
     if zero_if_empty:
