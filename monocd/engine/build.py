@@ -72,6 +72,7 @@ def build_model(cfg: Config) -> MonoCD:
         num_classes=len(cfg.data.classes), head_conv=m.head_conv, neck=m.neck, dcn_impl=m.dcn_impl,
         horizon_profile=m.horizon_profile, complementary=m.complementary, edge_fusion=m.edge_fusion,
         pretrained=m.pretrained, pretrained_path=m.pretrained_path, backbone=m.backbone, host=m.host,
+        horizon_only=m.horizon_only,
     )
 
 
@@ -92,19 +93,24 @@ def build_loss(cfg: Config, reducer: Callable | None = None, num_replicas: int =
                               complementary=cfg.model.complementary, camera_height=cfg.data.camera_height,
                               down_ratio=cfg.data.down_ratio, num_positive_reducer=reducer,
                               num_replicas=num_replicas, comp_gradient=cfg.model.comp_gradient,
-                              horizon_fit=cfg.decode.horizon_fit)
+                              horizon_fit=cfg.decode.horizon_fit, y_source=cfg.model.y_source,
+                              comp_form=cfg.model.comp_form, horizon_only=cfg.model.horizon_only,
+                              y_glo_doubled_center=cfg.released_bugs.y_glo_doubled_center,
+                              comp_loss_sum=cfg.released_bugs.comp_loss_sum)
 
     return loss_fn
 
 
 def decode_kwargs(cfg: Config) -> dict:
     """Keyword arguments of :func:`monocd.models.decode.decode` for this config (all but the per-batch ones)."""
-    dc = cfg.decode
-    return dict(dim_mean=dim_mean(cfg.data.classes), complementary=cfg.model.complementary,
+    dc, m = cfg.decode, cfg.model
+    return dict(dim_mean=dim_mean(cfg.data.classes), complementary=m.complementary and not m.horizon_only,
                 down_ratio=cfg.data.down_ratio, max_detections=dc.max_detections,
                 score_threshold=dc.score_threshold, camera_height=dc.camera_height, horizon_fit=dc.horizon_fit,
                 mask_invalid_groups=dc.mask_invalid_groups,
-                uncertainty_as_confidence=dc.uncertainty_as_confidence)
+                uncertainty_as_confidence=dc.uncertainty_as_confidence,
+                y_source=dc.y_source or m.y_source, comp_form=dc.comp_form or m.comp_form,
+                released_semantics=dc.released_semantics)
 
 
 def make_writer(path: Path):
@@ -169,6 +175,8 @@ def log_images(writer, cfg: Config, model: torch.nn.Module, device: torch.device
         out = model(sample["image"].to(device), sample["edge_indices"].to(device), sample["edge_len"].to(device))
         kw = decode_kwargs(cfg)
         kw["dim_mean"] = kw["dim_mean"].to(device)
+        if kw["y_source"] == "plane":
+            kw["plane"] = sample["ground_plane"].to(device)
         det = host_decode(cfg)(out, P2=sample["P2"].to(device), pad=sample["pad"].to(device),
                      image_size=sample["image_size"].to(device), **kw)
     model.train(was)

@@ -57,6 +57,14 @@ class ModelSettings:
     # False (an ablation): the complementary depths' losses reach only their sigmas and y's sources, not the
     # keypoints or the 3D height (which they train in the release)
     comp_gradient: bool = True
+    # paper ablations (docs/hosts.md), for training and decode: where y comes from (Table 3: horizon = "gl.",
+    # fixed = "fi." 1.65 m, plane = "gt." ground-truth plane, local = "lo." the host's own bottom centre) and
+    # the complementary form (Table 4: eq14 | z_glo | eq15)
+    y_source: Literal["horizon", "fixed", "plane", "local"] = "horizon"
+    comp_form: Literal["eq14", "z_glo", "eq15"] = "eq14"
+    # control: train the horizon head (complementary must be true) without any complementary depth
+    horizon_only: bool = False
+    # paper = dilated horizon head (Table 3 "di."), released = one plain 3x3 conv
     horizon_profile: Literal["paper", "released"] = "paper"
     backbone: str = "dla34"
     pretrained: bool = True
@@ -75,6 +83,20 @@ class DecodeSettings:
     mask_invalid_groups: bool = False
     camera_height: float = 1.65
     uncertainty_as_confidence: bool = True  # score = heat * (1 - clamp(sigma, 0.01, 1)); false: heat
+    # decode as the released post-processor (spec §6): horizon argmax over clamped probabilities on its
+    # columns, y_glo / 3D centre with its partial use of P2's translation, keypoint depth fu H / (h + 1e-3)
+    released_semantics: bool = False
+    # override model.y_source / model.comp_form at decode time only (null: the model's)
+    y_source: Literal["horizon", "fixed", "plane", "local"] | None = None
+    comp_form: Literal["eq14", "z_glo", "eq15"] | None = None
+
+
+@dataclass(frozen=True)
+class ReleasedBugSettings:
+    """The released code's training behaviours (spec §9.2), on only to retrain the official model as released."""
+
+    y_glo_doubled_center: bool = False  # bug 1: training y_glo at (2 center + kp8) * 4 - pad
+    comp_loss_sum: bool = False  # bug 2: invalid compensated-depth term summed, not averaged
 
 
 @dataclass(frozen=True)
@@ -113,6 +135,7 @@ class Config:
     decode: DecodeSettings = field(default_factory=DecodeSettings)
     solver: SolverSettings = field(default_factory=SolverSettings)
     eval: EvalSettings = field(default_factory=EvalSettings)
+    released_bugs: ReleasedBugSettings = field(default_factory=ReleasedBugSettings)
     seed: int = 107801
     deterministic: bool = False
     log_interval: int = 20  # iterations between scalar logs
@@ -224,8 +247,15 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.strip().split("."), value
 
 
+def _check(cfg: Config, source: str) -> Config:
+    """Cross-field rules that one field's type cannot express."""
+    if cfg.model.horizon_only and not cfg.model.complementary:
+        raise ConfigError(f"model.horizon_only (in {source}): needs model.complementary: true (the horizon head)")
+    return cfg
+
+
 def config_from_dict(data: dict, source: str = "<dict>") -> Config:
-    return _build(Config, data, "", source)
+    return _check(_build(Config, data, "", source), source)
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:

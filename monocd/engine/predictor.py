@@ -56,6 +56,8 @@ class Predictor:
         self.kwargs["dim_mean"] = self.kwargs["dim_mean"].to(self.device)
         if camera_height is not None:
             self.kwargs["camera_height"] = float(camera_height)
+        if self.kwargs["y_source"] == "plane":  # a single image has no ground-truth plane
+            self.kwargs["y_source"] = "horizon"
 
     @staticmethod
     def from_checkpoint(path: str | Path, device: str = "cpu", camera_height: float | None = None) -> Predictor:

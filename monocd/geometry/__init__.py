@@ -42,8 +42,16 @@ from monocd.geometry.ground import (
     plane_y,
     y_glo,
 )
+from monocd.geometry.released import (
+    ground_calibration,
+    keypoint_depth_released,
+    keypoint_depths_released,
+    location_calibration,
+)
 
 __all__ = [
+    "ground_calibration", "keypoint_depth_released", "keypoint_depths_released",
+    "location_calibration",
     "DEPTH_GROUPS", "DEPTH_GROUP_NAMES", "KITTI_CAMERA_HEIGHT", "Calibration",
     "alpha_from_ry", "bev_corners", "box_center", "box_corners", "box_keypoints", "complementary_depth",
     "complementary_depths", "depth_ensemble", "depth_from_height", "flat_plane", "flip_box2d",

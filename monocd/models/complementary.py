@@ -42,17 +42,20 @@ from monocd.models.horizon_fit import fit_horizon
 from monocd.models.terms import focal_loss, uncertain_depth_loss
 
 __all__ = [
-    "COMP_FORMS", "ComplementaryBranch", "HostObjects", "PaperHorizonHead", "Y_SOURCES", "clamp_depth",
-    "complementary_depths_for", "compensated_depth_loss", "ground_height", "ground_planes", "horizon_hm_loss",
-    "merge_depths", "out_to_img",
+    "COMP_FORMS", "ComplementaryBranch", "HostObjects", "PLANE_SOURCES", "PaperHorizonHead", "Y_SOURCES",
+    "clamp_depth", "complementary_depths_for", "compensated_depth_loss", "ground_height", "ground_planes",
+    "horizon_hm_loss", "local_ground_height", "merge_depths", "out_to_img",
 ]
 
 #: Forms of the complementary depth (paper Table 4): Eq. 14 (segment midpoint row at ``y_glo - H/2``, the
 #: model), "z_glo" (bottom row at ``y_glo``), Eq. 15 (top row at ``y_glo - H``).
 COMP_FORMS: tuple[str, ...] = ("eq14", "z_glo", "eq15")
-#: Where the ground plane comes from: the predicted horizon, the flat road at the camera height, a given
-#: plane (e.g. the ground truth); paper Table 3.
-Y_SOURCES: tuple[str, ...] = ("horizon", "fixed", "plane")
+#: Where ``y`` comes from (paper Table 3): the plane of the predicted horizon ("gl."), the flat road at the
+#: camera height ("fi."), a given plane, e.g. the ground truth ("gt."), or each object's own local estimate
+#: (``local``, "lo.": the host's bottom centre unprojected at its own merged depth, no plane).
+Y_SOURCES: tuple[str, ...] = ("horizon", "fixed", "plane", "local")
+#: Plane sources among :data:`Y_SOURCES`.
+PLANE_SOURCES: tuple[str, ...] = ("horizon", "fixed", "plane")
 
 
 @dataclass(frozen=True)
@@ -109,20 +112,24 @@ def ground_planes(
     plane: Tensor | None,
     horizon_fit: str = "ls",
     ransac_seed: int = 0,
+    released: bool = False,
 ) -> tuple[Tensor | None, Tensor | None]:
     """``(horizon_line [B, 2], ground_plane [B, 4])`` per image, or ``(None, None)`` when unavailable.
 
-    ``y_source``: ``horizon`` fits the predicted horizon heatmap ``outputs['horizon']`` (no gradient);
-    ``fixed`` is the flat road ``y = camera_height``; ``plane`` uses the given ``plane [B, 4]``.
+    ``y_source``: ``horizon`` fits the predicted horizon heatmap ``outputs['horizon']`` (no gradient;
+    ``released``: the release's fit, :func:`monocd.models.horizon_fit.fit_horizon`); ``fixed`` is the flat
+    road ``y = camera_height``; ``plane`` uses the given ``plane [B, 4]``; ``local`` has no plane.
     """
     if y_source not in Y_SOURCES:
         raise ValueError(f"y_source must be one of {Y_SOURCES}, got {y_source!r}")
     B = pad.shape[0]
+    if y_source == "local":
+        return None, None
     if y_source == "horizon":
         if "horizon" not in outputs:
             return None, None
         k, b_h = fit_horizon(outputs["horizon"], pad=pad, image_size=image_size, down_ratio=down_ratio,
-                             method=horizon_fit, seed=ransac_seed)
+                             method=horizon_fit, seed=ransac_seed, released=released)
         k, b_h = k.to(calib.P.dtype), b_h.to(calib.P.dtype)
         return torch.stack((k, b_h), dim=-1), horizon_to_plane(k, b_h, calib, camera_height)
     if y_source == "fixed":
@@ -145,6 +152,20 @@ def ground_height(
     (NaN / inf from rays parallel to the plane go to the far end)."""
     y = y_glo(plane[:, None, :], calib, ground_uv[..., 0], ground_uv[..., 1])
     return torch.nan_to_num(y, nan=y_range[1], posinf=y_range[1], neginf=y_range[0]).clamp(*y_range)
+
+
+def local_ground_height(
+    objects: HostObjects,
+    calib: Calibration,  # batch shape broadcasting to [..]
+    y_range: tuple[float, float] = (-2.14, 4.09),
+) -> Tensor:  # [..]
+    """The "lo." ``y`` of paper Table 3: the camera-frame y of the host's bottom centre ``ground_uv``
+    unprojected at the host's own uncertainty-merged depth (:func:`merge_depths` of its D branches), no
+    gradient, clamped to ``y_range``."""
+    with torch.no_grad():
+        z = merge_depths(objects.depths, objects.log_sigmas, valid=objects.depth_valid)[0]
+        y = calib.unproject(objects.ground_uv[..., 0], objects.ground_uv[..., 1], z)[..., 1]
+        return torch.nan_to_num(y, nan=y_range[1], posinf=y_range[1], neginf=y_range[0]).clamp(*y_range)
 
 
 def _segment_depth(v_b: Tensor, v_t: Tensor, height: Tensor, y_ground: Tensor, calib: Calibration,

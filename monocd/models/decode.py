@@ -24,7 +24,10 @@ from monocd.data.kitti import KittiObject
 from monocd.geometry import (
     DEPTH_GROUPS,
     Calibration,
+    ground_calibration,
     keypoint_depths,
+    keypoint_depths_released,
+    location_calibration,
     ry_from_alpha,
     wrap_angle,
 )
@@ -36,6 +39,7 @@ from monocd.models.complementary import (
     complementary_depths_for,
     ground_height,
     ground_planes,
+    local_ground_height,
     merge_depths,
     out_to_img,
 )
@@ -203,6 +207,7 @@ def decode(
     indices: Tensor | None = None,
     index_cls: Tensor | None = None,
     uncertainty_as_confidence: bool = True,
+    released_semantics: bool = False,
 ) -> dict[str, Tensor]:
     """Detections of a batch, padded to ``K = max_detections`` (``docs/interfaces.md``, "Decoded detections").
 
@@ -213,7 +218,8 @@ def decode(
         complementary: MonoCD (7 depths) or the MonoFlex baseline (4 depths).
         mask_invalid_groups: leave keypoint / complementary groups whose keypoints fall off the image out
             of the combination (the release always uses all 7).
-        y_source, plane: where the ground plane comes from (``horizon`` | ``fixed`` | ``plane``).
+        y_source, plane: where ``y_glo`` comes from (``horizon`` | ``fixed`` | ``plane`` | ``local``, see
+            :data:`monocd.models.complementary.Y_SOURCES`; ``local`` has no plane).
         comp_form: ``eq14`` | ``z_glo`` | ``eq15`` (see :func:`compensated_depths`).
         indices, index_cls: ``[B, K]`` flat output pixels (``y * Wo + x``) and their classes: decode at
             these positions instead of the heatmap peaks (no max-pool, no top-K; the threshold still sets
@@ -221,6 +227,10 @@ def decode(
         uncertainty_as_confidence: ``score = heat * (1 - clamp(sigma, 0.01, 1))`` (the release) or, when
             False, ``score = heat``. A model whose combined depth sigma is still >= 1 m everywhere (early in
             training) scores every box 0 with the former.
+        released_semantics: decode as the release does (spec §6, Appendix B): the horizon fitted to the
+            clamped probabilities over the release's columns, ``y_glo`` and the 3D centre with its partial
+            use of ``P2``'s translation column, its keypoint-depth denominator ``relu(h) + 1e-3``
+            (:mod:`monocd.geometry.released`). Off: the exact geometry.
     Returns:
         dict of ``[B, K, ...]`` tensors (see the module docstring) plus per image ``horizon_line [B, 2]``
         and ``ground_plane [B, 4]`` (NaN when no plane is available: baseline with ``y_source='horizon'``).
@@ -265,7 +275,10 @@ def decode(
     z_dir = decode_direct_depth(at("depth")[..., 0], depth_range)  # [B, K]
     kp_out = peak[..., None, :] + at("keypoints").reshape(B, K, 10, 2)  # [B, K, 10, 2] out px
     kp_img = out_to_img(kp_out, pad_f[:, None, None, :], down_ratio)
-    z_kp = branch_depths(kp_img[..., 1], height, calib_k, y_ground=None, depth_range=depth_range)  # [B, K, 3]
+    if released_semantics:
+        z_kp = clamp_depth(keypoint_depths_released(kp_img[..., 1], height, calib_k), depth_range)  # [B, K, 3]
+    else:
+        z_kp = branch_depths(kp_img[..., 1], height, calib_k, y_ground=None, depth_range=depth_range)
     groups_ok = keypoint_group_visible(kp_img, size[:, None, :])  # [B, K, 3]
     objects = monoflex_objects(kp_img, height, torch.cat((z_dir[..., None], z_kp), dim=-1),
                                torch.cat((at("depth_log_sigma"), at("keypoint_log_sigma")), dim=-1),
@@ -273,11 +286,13 @@ def decode(
 
     horizon_line, plane_b = ground_planes(
         outputs, calib, pad=pad_f, image_size=size, down_ratio=down_ratio, camera_height=camera_height,
-        y_source=y_source, plane=plane, horizon_fit=horizon_fit, ransac_seed=ransac_seed)
+        y_source=y_source, plane=plane, horizon_fit=horizon_fit, ransac_seed=ransac_seed,
+        released=released_semantics)
     if plane_b is not None:
-        yg = ground_height(plane_b, calib_k, objects.ground_uv, y_range)  # [B, K]
+        calib_y = ground_calibration(calib_k) if released_semantics else calib_k
+        yg = ground_height(plane_b, calib_y, objects.ground_uv, y_range)  # [B, K]
     else:
-        yg = torch.full_like(z_dir, math.nan)
+        yg = local_ground_height(objects, calib_k, y_range) if y_source == "local" else torch.full_like(z_dir, math.nan)
         horizon_line = torch.full((B, 2), math.nan, device=P2.device, dtype=dtype)
         plane_b = torch.full((B, 4), math.nan, device=P2.device, dtype=dtype)
 
@@ -296,7 +311,8 @@ def decode(
 
     # -- location, orientation, 2D box ------------------------------------------------------------------------
     center_img = out_to_img(peak + at("offset_3d"), pad_f[:, None, :], down_ratio)  # [B, K, 2]
-    center_3d = calib_k.unproject(center_img[..., 0], center_img[..., 1], depth)  # [B, K, 3]
+    calib_loc = location_calibration(calib_k) if released_semantics else calib_k
+    center_3d = calib_loc.unproject(center_img[..., 0], center_img[..., 1], depth)  # [B, K, 3]
     location = center_3d + torch.stack((torch.zeros_like(height), height / 2, torch.zeros_like(height)), -1)
     alpha = decode_alpha(at("ori_cls"), at("ori_offset"))
     ry = ry_from_alpha(alpha, center_3d[..., 0], center_3d[..., 2])

@@ -40,6 +40,8 @@ class MonoCD(nn.Module):
         edge_fusion: learned corrections on the border of the valid image region (spec §3.4; MonoFlex only).
         host: the detector carrying the branch (``monoflex`` | ``monodle`` | ``monocon``).
         host_options: further keyword arguments of the host's constructor (host-specific).
+        horizon_only: with ``complementary``, the horizon head alone (no complementary-depth sigmas): the
+            control "does horizon supervision alone help the host's own branches?".
         pretrained / pretrained_path: ImageNet DLA-34 weights from timm's hub / from a local file.
         backbone: ``'dla34'`` (the paper) or another timm model with stride 4..32 features, e.g.
             ``'resnet18'`` for fast CPU training (:class:`~monocd.models.backbone.TimmBackbone`).
@@ -62,18 +64,20 @@ class MonoCD(nn.Module):
         backbone: str = "dla34",
         host: str = "monoflex",
         host_options: dict | None = None,
+        horizon_only: bool = False,
     ) -> None:
         super().__init__()
         host_cls = host_class(host)
         self.host_name = host
         self.num_classes = num_classes
         self.complementary = complementary
+        self.horizon_only = horizon_only and complementary
         self.backbone = make_backbone(backbone, pretrained=pretrained, pretrained_path=pretrained_path)
         self.neck = DLANeck(self.backbone.channels, kind=neck, dcn_impl=dcn_impl)
         branch = (
             ComplementaryBranch(self.neck.out_channels, head_conv, horizon_profile,
                                 own_stems=not host_cls.fuses_complementary_stems,
-                                num_depths=host_cls.num_comp_depths)
+                                num_depths=0 if horizon_only else host_cls.num_comp_depths)
             if complementary else None
         )
         options = dict(host_options or {})

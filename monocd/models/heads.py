@@ -135,7 +135,8 @@ class PaperHorizonHead(nn.Module):
 
 class ComplementaryBranch(nn.Module):
     """MonoCD's complementary-depth branch: horizon heatmap logits and ``num_depths`` complementary-depth log
-    sigmas (3 for MonoFlex's keypoint groups, 1 for a host that gives only its 3D centre).
+    sigmas (3 for MonoFlex's keypoint groups, 1 for a host that gives only its 3D centre, 0 for the
+    horizon-only control: the horizon head alone).
 
     ``stem_names`` are the 3x3 stems it needs (the horizon stem only in the ``released`` profile, whose
     horizon head is one 3x3 conv + BN + LeakyReLU like every other branch). A host that fuses its stems
@@ -148,34 +149,37 @@ class ComplementaryBranch(nn.Module):
         num_depths: int = 3,
     ) -> None:
         super().__init__()
-        if num_depths < 1:
-            raise MonocdError(f"ComplementaryBranch: num_depths must be >= 1, got {num_depths}")
+        if num_depths < 0:
+            raise MonocdError(f"ComplementaryBranch: num_depths must be >= 0, got {num_depths}")
         self.num_depths = num_depths
         if horizon_profile not in HORIZON_PROFILES:
             raise MonocdError(f"horizon_profile must be one of {HORIZON_PROFILES}, got {horizon_profile!r}")
         self.horizon_profile = horizon_profile
-        self.stem_names: tuple[str, ...] = ("comp_log_sigma",)
+        self.stem_names: tuple[str, ...] = ("comp_log_sigma",) if num_depths else ()
         if horizon_profile == "released":
             self.stem_names += ("horizon",)
             self.horizon_out = nn.Conv2d(head_conv, 1, 1, bias=True)
             nn.init.constant_(self.horizon_out.bias, HEATMAP_BIAS)
         else:
             self.paper_horizon = PaperHorizonHead(in_channels, head_conv)
-        self.comp_out = _output_conv(head_conv, num_depths, "comp_log_sigma")
-        self.stems = FusedStems(in_channels, head_conv, self.stem_names) if own_stems else None
+        self.comp_out = _output_conv(head_conv, num_depths, "comp_log_sigma") if num_depths else None
+        self.stems = FusedStems(in_channels, head_conv, self.stem_names) if own_stems and self.stem_names else None
 
     def forward(
         self, features: torch.Tensor, stems: dict[str, torch.Tensor] | None = None
     ) -> dict[str, torch.Tensor]:
         if self.stems is not None:
             stems = self.stems(features)
-        if stems is None:
+        if stems is None and self.stem_names:
             raise MonocdError("ComplementaryBranch built with own_stems=False needs the host's stems")
         if self.horizon_profile == "released":
             horizon = self.horizon_out(stems["horizon"])  # [B, 1, H, W]
         else:
             horizon = self.paper_horizon(features)  # [B, 1, H, W]
-        return {"horizon": horizon, "comp_log_sigma": self.comp_out(stems["comp_log_sigma"])}
+        out = {"horizon": horizon}
+        if self.comp_out is not None:
+            out["comp_log_sigma"] = self.comp_out(stems["comp_log_sigma"])  # [B, G, H, W]
+        return out
 
 
 def _edge_branch(channels: int, out_channels: int) -> nn.Sequential:

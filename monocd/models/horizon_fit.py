@@ -16,6 +16,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from monocd.models.terms import sigmoid_clamped
+
 HORIZON_FIT_METHODS: tuple[str, ...] = ("ls", "ransac")
 
 
@@ -30,6 +32,15 @@ def valid_columns(pad: Tensor, image_size: Tensor, width_out: int, down_ratio: i
     x_max = torch.div(pad_x + image_size[:, 0].to(torch.long) - 1, down_ratio, rounding_mode="floor")
     cols = torch.arange(width_out, device=pad.device)
     return (cols[None, :] >= x_min[:, None]) & (cols[None, :] <= x_max[:, None])  # [B, Wo]
+
+
+def released_columns(pad: Tensor, width_out: int, down_ratio: int) -> Tensor:
+    """The release's fit columns ``[B, Wo]``: ``ceil(pad_x / r) <= u < Wo - ceil(pad_x / r)`` (spec §6.2; it
+    drops the last column on the image when the padding is odd in output px)."""
+    pad_x = pad[:, 0].to(torch.long)
+    x_min = torch.div(pad_x + down_ratio - 1, down_ratio, rounding_mode="floor")  # ceil
+    cols = torch.arange(width_out, device=pad.device)
+    return (cols[None, :] >= x_min[:, None]) & (cols[None, :] < width_out - x_min[:, None])  # [B, Wo]
 
 
 def column_maxima(horizon: Tensor, column_mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -122,8 +133,13 @@ def fit_horizon(
     ransac_hypotheses: int = 256,
     ransac_threshold: float = 1.0,
     seed: int = 0,
+    released: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """Horizon ``(k [B], b_h [B])`` in image pixels from the heatmap ``horizon [B, 1, Ho, Wo]``.
+
+    ``released``: as the release (spec §6.2): the maxima of the clamped probabilities (saturated columns
+    tie and the first row wins; ``torch.argmax`` returns the first maximum) over the columns of
+    :func:`released_columns`.
 
     Only the columns on the real image are used (the padded border would add rows of arbitrary argmax);
     all rows are searched (the horizon may lie above the image). ``method`` is ``ls`` or ``ransac``.
@@ -132,8 +148,13 @@ def fit_horizon(
     if method not in HORIZON_FIT_METHODS:
         raise ValueError(f"horizon fit method must be one of {HORIZON_FIT_METHODS}, got {method!r}")
     with torch.no_grad():
-        mask = valid_columns(pad, image_size, horizon.shape[-1], down_ratio)
-        u, v, w = column_maxima(horizon.detach(), mask)
+        if released:
+            mask = released_columns(pad, horizon.shape[-1], down_ratio)
+            heat = sigmoid_clamped(horizon.detach().float())
+        else:
+            mask = valid_columns(pad, image_size, horizon.shape[-1], down_ratio)
+            heat = horizon.detach()
+        u, v, w = column_maxima(heat, mask)
         if method == "ls":
             k, b_out = fit_line_tls(u, v, w)
         else:

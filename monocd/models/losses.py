@@ -33,6 +33,7 @@ from monocd.models.complementary import (
     ground_height,
     ground_planes,
     horizon_hm_loss,
+    local_ground_height,
     merge_depths,
     out_to_img,
 )
@@ -86,12 +87,15 @@ def training_y_glo(
     y_range: tuple[float, float] = (-2.14, 4.09),
     y_source: str = "horizon",
     horizon_fit: str = "ls",
+    doubled_center: bool = False,
 ) -> Tensor:
     """The training-time ground height ``y_glo [B, M]`` (no gradient; DESIGN §3).
 
     Evaluated once at each object's ground-truth bottom-centre keypoint ``center + keypoints[8]`` (img px),
     on the plane of its own image: fitted to the current predicted horizon heatmap (``y_source='horizon'``),
     the flat road (``fixed``) or ``batch['ground_plane']`` (``plane``). Clamped to ``y_range``.
+    ``doubled_center`` reproduces the release (spec §5.8 / §9.2 bug 1): the pixel
+    ``(2 center + keypoints[8]) * down_ratio - pad``, the centre added twice.
     """
     device = outputs["heatmap"].device
     P2 = batch["P2"].to(device=device, dtype=torch.float32)
@@ -105,6 +109,8 @@ def training_y_glo(
             raise ValueError("complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')")
         center = batch["center"].to(device=device, dtype=torch.float32)
         kp8 = batch["keypoints"].to(device=device, dtype=torch.float32)[..., 8, :]
+        if doubled_center:
+            kp8 = kp8 + center  # the release passes absolute keypoints and adds the centre again
         bottom = out_to_img(center + kp8, pad[:, None, :], down_ratio)  # [B, M, 2] GT bottom centre, img px
         return ground_height(plane, Calibration(P2[:, None]), bottom, y_range)
 
@@ -125,6 +131,9 @@ def compute_losses(
     comp_gradient: bool = True,
     y_source: str = "horizon",
     horizon_fit: str = "ls",
+    horizon_only: bool = False,
+    y_glo_doubled_center: bool = False,
+    comp_loss_sum: bool = False,
     num_positive_reducer: Callable[[Tensor], Tensor] | None = None,
     num_replicas: int = 1,
     zero_if_empty: bool = True,
@@ -138,8 +147,13 @@ def compute_losses(
         comp_gradient: whether the complementary depths' losses (their own, the soft depth's and the corner
             loss) reach the keypoints and the 3D height they are computed from (the release), or only the
             sigmas (an ablation that separates the ensemble's gain from the extra training signal).
-        y_source: plane for the training-time ``y_glo``: ``horizon`` (fitted to the current prediction),
-            ``fixed`` (flat road at ``camera_height``) or ``plane`` (``batch['ground_plane']``).
+        y_source: source of the training-time ``y_glo``: ``horizon`` (plane fitted to the current
+            prediction), ``fixed`` (flat road at ``camera_height``), ``plane`` (``batch['ground_plane']``) or
+            ``local`` (the host's own bottom centre at its merged 4-branch depth, no gradient; Table 3 "lo.").
+        horizon_only: a control: with ``complementary`` the horizon head is trained (``horizon_hm_loss``) but
+            no complementary depth is computed (4 branches, no ``compensated_depth_loss``).
+        y_glo_doubled_center: the release's training ``y_glo`` pixel (spec bug 1, :func:`training_y_glo`).
+        comp_loss_sum: the release's invalid compensated-depth term summed, not averaged (spec bug 2).
         num_positive_reducer: maps a local count (float tensor) to its sum over the ``num_replicas``
             processes (an all-reduce sum under DDP), before ``max(1, .)``.
         zero_if_empty: a batch with no object returns all terms as zeros (still in the graph), like the
@@ -246,16 +260,22 @@ def compute_losses(
     objects = monoflex_objects(kp_img, height, torch.cat((z_dir[..., None], z_key), dim=-1),
                                torch.cat((u_dir[..., None], u_key), dim=-1))
     z_comp = u_comp = None
-    if complementary:
-        y_ground = training_y_glo(outputs, batch, camera_height=camera_height, down_ratio=down_ratio,
-                                  y_range=y_range, y_source=y_source, horizon_fit=horizon_fit)
+    use_comp = complementary and not horizon_only
+    if use_comp:
+        if y_source == "local":
+            y_ground = local_ground_height(objects, calib_m, y_range)
+        else:
+            y_ground = training_y_glo(outputs, batch, camera_height=camera_height, down_ratio=down_ratio,
+                                      y_range=y_range, y_source=y_source, horizon_fit=horizon_fit,
+                                      doubled_center=y_glo_doubled_center)
         z_comp = complementary_depths_for(objects, y_ground, calib_m, comp_form, depth_range,
                                           detach_inputs=not comp_gradient)  # [B, M, 3]
         if not comp_gradient:  # stay in the keypoints' graph (zero gradient there, not None), as before
             z_comp = torch.cat((z_key, z_comp), dim=-1)[..., z_key.shape[-1]:]
         u_comp = read("comp_log_sigma").clamp(lo_u, hi_u)
         comp_loss = compensated_depth_loss(z_comp, u_comp, z_gt, group_valid=group_ok, group_invalid=group_bad,
-                                           n_valid=n_ok, n_invalid=n_bad, weight=weights.compensated_depth)
+                                           n_valid=n_ok, n_invalid=n_bad, weight=weights.compensated_depth,
+                                           sum_invalid=comp_loss_sum)
 
     # -- uncertainty-weighted depth (4 or 7 branches) --------------------------------------------------------------
     z_soft = merge_depths(objects.depths, objects.log_sigmas, z_comp, u_comp)[0]  # [B, M]
@@ -271,8 +291,9 @@ def compute_losses(
     per = (corners_pred - corners_gt).abs().sum(-1).mean(-1)  # [B, M]
     losses["corner_loss"] = weights.corner * _masked_sum(per, mask) / n_obj
 
-    if complementary:
+    if use_comp:
         losses["compensated_depth_loss"] = comp_loss
+    if complementary:
         losses["horizon_hm_loss"] = horizon_hm_loss(outputs["horizon"], gt("horizon_heatmap"),
                                                     weight=weights.horizon_hm, norm=norm)
 

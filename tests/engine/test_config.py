@@ -55,3 +55,29 @@ def test_typo_in_file_names_file(tmp_path):
 def test_config_is_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         Config().seed = 1  # type: ignore[misc]
+
+
+def test_ablation_and_released_switches_reach_loss_and_decode():
+    import torch
+
+    from monocd.engine import build
+    from monocd.engine.config import load_config
+    from monocd.models.losses import LossWeights, compute_losses
+    from tests.models.helpers import DIM_MEAN, SCENE_BOXES, make_scene, targets_to_outputs
+
+    cfg = load_config("configs/monocd_released.yaml", ["model.y_source=fixed", "model.comp_form=eq15"])
+    assert cfg.released_bugs.y_glo_doubled_center and cfg.released_bugs.comp_loss_sum
+    kw = build.decode_kwargs(cfg)
+    assert kw["released_semantics"] and kw["y_source"] == "fixed" and kw["comp_form"] == "eq15"
+    assert build.decode_kwargs(load_config("configs/monocd_released.yaml", ["decode.y_source=plane"]))["y_source"] == "plane"
+    default = load_config("configs/monocd_kitti.yaml")
+    assert not build.decode_kwargs(default)["released_semantics"]
+    assert not default.released_bugs.y_glo_doubled_center and not default.released_bugs.comp_loss_sum
+    scene = make_scene([SCENE_BOXES])
+    scene["image"] = torch.zeros(1, 3, 8, 8)
+    out = targets_to_outputs(scene, dim_mean=DIM_MEAN[:1])
+    out = {k: v + 0.2 for k, v in out.items()}
+    got = build.build_loss(cfg)(out, scene)
+    want = compute_losses(out, scene, weights=LossWeights(), dim_mean=DIM_MEAN[:1], complementary=True,
+                          y_source="fixed", comp_form="eq15", y_glo_doubled_center=True, comp_loss_sum=True)
+    assert {k: float(v) for k, v in got.items()} == pytest.approx({k: float(v) for k, v in want.items()})
