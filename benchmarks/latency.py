@@ -62,9 +62,11 @@ def max_difference(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> tu
     return abs_d, rel_d
 
 
-def build(device: torch.device, head_conv: int, seed: int = 0) -> MonoCD:
+def build(device: torch.device, head_conv: int, seed: int = 0, host: str = "monoflex",
+          complementary: bool = True) -> MonoCD:
     torch.manual_seed(seed)
-    model = MonoCD(horizon_profile="released", neck="dcn", head_conv=head_conv, dcn_impl="torchvision")
+    model = MonoCD(horizon_profile="released", neck="dcn", head_conv=head_conv, dcn_impl="torchvision", host=host,
+                   complementary=complementary)
     with torch.no_grad():
         for name, p in model.named_parameters():
             if "offset_mask" in name:
@@ -137,6 +139,8 @@ def main() -> None:
     parser.add_argument("--head-conv", type=int, default=256)
     parser.add_argument("--canvas", type=int, nargs=2, default=(1280, 384), metavar=("W", "H"))
     parser.add_argument("--json", default=None, help="also write the JSON object to this file")
+    parser.add_argument("--host", default="monoflex", help="model.host: monoflex | monodle | monocon")
+    parser.add_argument("--no-complementary", action="store_true", help="the plain host (no complementary branch)")
     parser.add_argument("--train-step", type=int, default=0, metavar="N",
                         help="also time N interleaved training steps (forward + backward of a proxy loss, "
                         "batch 1, train mode) per variant")
@@ -145,14 +149,16 @@ def main() -> None:
     device = torch.device(args.device)
     canvas = (args.canvas[0], args.canvas[1])
     result: dict = {"machine": machine_info(str(device)), "input": [1, 3, canvas[1], canvas[0]], "head_conv": args.head_conv,
-                    "repeat": args.repeat}
-    model = build(device, args.head_conv)
+                    "repeat": args.repeat, "host": args.host, "complementary": not args.no_complementary}
+    model = build(device, args.head_conv, host=args.host, complementary=not args.no_complementary)
     x = inputs(device, canvas)
     image, ei, el = x["image"], x["edge_indices"], x["edge_len"]
     result["parameters"] = sum(p.numel() for p in model.parameters())
 
     try:
-        from monocd.models.decode import decode
+        from monocd.models.hosts import host_class
+
+        decode = host_class(args.host).decode
     except ImportError as err:  # the decoder is another module; the benchmark still times the network
         decode = None
         result["decode_note"] = f"decoding skipped: {err}"
@@ -195,7 +201,8 @@ def main() -> None:
 
         if decode is not None:
             kwargs = {"P2": x["P2"], "pad": x["pad"], "image_size": x["image_size"],
-                      "dim_mean": torch.tensor(CAR_MEAN_HWL, device=device), "complementary": True}
+                      "dim_mean": torch.tensor(CAR_MEAN_HWL, device=device),
+                      "complementary": not args.no_complementary}
             out = outputs["fast"]
             t_decode = median_time(lambda: decode(out, **kwargs), max(args.repeat, 5), device)
             for variant in parts:

@@ -126,16 +126,18 @@ def analyze(cfg: Config, model: torch.nn.Module, device: torch.device, *, split:
 
     branch_names = list(rec.branches if rec is not None else inference.BRANCHES_BASELINE)
     flip_fraction = {}
-    for j, name in enumerate(branch_names[:4]):  # direct and the 3 keypoint branches (suppl. Table 2)
+    n_host = len(build.host_class(cfg.model.host).branch_names)
+    for j, name in enumerate(branch_names[:n_host]):  # the host's own branches (suppl. Table 2)
         flip_fraction[name] = {f: flip_and_score(preds, gt, classes, [j], f, seed, metric, sampling)
                              for f in FLIP_FRACTIONS}
     flip_count = {k: flip_and_score(preds, gt, classes, list(range(k)), 0.5, seed, metric, sampling)
                   for k in range(0, len(branch_names) + 1)}
 
     results_ab: dict = {}
-    if ablations and cfg.model.complementary:
+    if ablations and cfg.model.complementary and not cfg.model.horizon_only:
         variants = {
             "y: predicted horizon (gl.)": {},
+            "y: the host's own bottom centre (lo.)": {"y_source": "local"},
             "y: fixed camera-height plane (fi.)": {"y_source": "fixed"},
             "y: ground-truth plane (gt.)": {"y_source": "plane"},
             "form: Eq. z_glo": {"comp_form": "z_glo"},
@@ -270,7 +272,12 @@ def depth_error_sources(cfg: Config, model: torch.nn.Module, device: torch.devic
     relative errors binned by the box centre's drop below the camera (``by_drop``, Eq. 14's numerator).
     ``y_glo`` of the baseline is NaN, so its complementary columns are too, except where the true y is used.
     """
+    from monocd.errors import MonocdError
+    from monocd.models.complementary import out_to_img
     from monocd.models.decode import branch_depths
+
+    if cfg.model.host != "monoflex":
+        raise MonocdError(f"depth_error_sources reads MonoFlex's 10 keypoints; model.host is {cfg.model.host!r}")
 
     was_training = model.training
     model.eval()
@@ -294,7 +301,7 @@ def depth_error_sources(cfg: Config, model: torch.nn.Module, device: torch.devic
         at = decode(outputs, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], **kwargs,
                     indices=idx, index_cls=batch["cls"])
         pad = batch["pad"].float()[:, None, None, :]  # [B, 1, 1, 2]
-        kp_true = (batch["center"].float()[:, :, None, :] + batch["keypoints"].float()) * r - pad  # [B, M, 10, 2]
+        kp_true = out_to_img(batch["center"].float()[:, :, None, :] + batch["keypoints"].float(), pad, r)  # [B, M, 10, 2]
         truth = (kp_true[..., 1], batch["dims"][..., 0].float(), batch["location"][..., 1].float())
         pred = (at["keypoints"][..., 1], at["dims"][..., 0], at["y_glo"])  # rows [B, M, 10], H, y [B, M]
         calib = Calibration(batch["P2"].float()[:, None])  # [B, 1]

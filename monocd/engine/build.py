@@ -1,12 +1,12 @@
 """The one place where the run configuration meets the constructors.
 
 Every function here reads :class:`~monocd.engine.config.Config` and calls a module with explicit keyword
-arguments; nothing below the engine sees the config object.
+arguments; nothing below the engine sees the config object. This module imports no other engine module
+but the config (layers: config < build < inference < analysis < pictures < reporting < trainer).
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from pathlib import Path
 
@@ -76,6 +76,13 @@ def build_model(cfg: Config) -> MonoCD:
     )
 
 
+def branch_names(cfg: Config) -> tuple[str, ...]:
+    """Names of the decoded ``depths`` columns: the host's own branches, then its complementary ones."""
+    host = host_class(cfg.model.host)
+    comp = cfg.model.complementary and not cfg.model.horizon_only
+    return tuple(host.branch_names) + (tuple(host.comp_branch_names) if comp else ())
+
+
 def host_decode(cfg: Config) -> Callable[..., dict]:
     """The configured host's decoder (``decode(outputs, P2=, pad=, image_size=, **decode_kwargs(cfg))``)."""
     return host_class(cfg.model.host).decode
@@ -122,17 +129,6 @@ def make_writer(path: Path):
     return SummaryWriter(str(path))
 
 
-@functools.cache
-def _lazy_inference():
-    from monocd.engine import inference
-
-    return inference
-
-
-def evaluate_model(cfg: Config, model: torch.nn.Module, device: torch.device, *, split: str) -> dict:
-    return _lazy_inference().evaluate_split(cfg, model, device, split=split)
-
-
 def select_score(metrics: dict, key: str) -> float:
     """The value at ``Class/setting/metric/R40|R11/difficulty`` of an evaluation's AP table."""
     node = metrics.get("ap", {})
@@ -154,46 +150,3 @@ def log_metrics(writer, metrics: dict, step: int) -> None:
     for name, v in metrics.get("depth", {}).items():
         if isinstance(v, (int, float)):
             writer.add_scalar(f"val_depth/{name}", v, step)
-
-
-def log_images(writer, cfg: Config, model: torch.nn.Module, device: torch.device, step: int) -> None:
-    """TensorBoard pictures of the first val frame: detections (front view + BEV) and the predicted horizon
-    heatmap over the image."""
-    import cv2
-
-    from monocd.engine.pictures import prediction_view
-    from monocd.models.decode import to_kitti_objects
-    from monocd.viz import overlay_heatmap
-
-    dataset = build_dataset(cfg, split=cfg.data.val_split, train=False)
-    if not len(dataset):
-        return
-    sample = collate([dataset[0]])
-    was = model.training
-    model.eval()
-    with torch.no_grad():
-        out = model(sample["image"].to(device), sample["edge_indices"].to(device), sample["edge_len"].to(device))
-        kw = decode_kwargs(cfg)
-        kw["dim_mean"] = kw["dim_mean"].to(device)
-        if kw["y_source"] == "plane":
-            kw["plane"] = sample["ground_plane"].to(device)
-        det = host_decode(cfg)(out, P2=sample["P2"].to(device), pad=sample["pad"].to(device),
-                     image_size=sample["image_size"].to(device), **kw)
-    model.train(was)
-    fid = sample["frame_id"][0]
-    from monocd.data.dataset import read_image
-
-    bgr = cv2.cvtColor(read_image(dataset.path(dataset.image_dir, fid, "png")), cv2.COLOR_RGB2BGR)
-    P2 = sample["P2"][0].double().numpy()
-    plane = det["ground_plane"][0].double().cpu().numpy()
-    view = prediction_view(bgr, P2, to_kitti_objects(det, 0, cfg.data.classes),
-                           gt=dataset.load_labels(fid), plane=plane if (plane == plane).all() else None)
-    writer.add_image("val/detections", cv2.cvtColor(view, cv2.COLOR_BGR2RGB), step, dataformats="HWC")
-    if "horizon" in out:
-        heat = torch.sigmoid(out["horizon"][0, 0]).cpu().numpy()
-        over = overlay_heatmap(bgr, heat, pad=tuple(int(v) for v in sample["pad"][0]), down_ratio=cfg.data.down_ratio)
-        writer.add_image("val/horizon_heatmap", cv2.cvtColor(over, cv2.COLOR_BGR2RGB), step, dataformats="HWC")
-
-
-def format_metrics(metrics: dict, title: str = "") -> str:
-    return _lazy_inference().format_metrics(metrics, title)

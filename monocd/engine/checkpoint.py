@@ -3,36 +3,21 @@
 A checkpoint holds the model, optimizer, scheduler and grad-scaler states, the epoch / iteration counters,
 the RNG states (python, numpy, torch CPU and CUDA) and the resolved config. It is written to a temporary file
 in the same folder, flushed and fsync'ed, then moved over the old one with ``os.replace`` (atomic on POSIX):
-a kill mid-write leaves the previous checkpoint intact.
+a kill mid-write leaves the previous checkpoint intact (:func:`monocd.io.atomic_save`).
 """
 
 from __future__ import annotations
 
-import os
 import random
-import tempfile
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
 from monocd.errors import MonocdError
+from monocd.io import atomic_save
 
-
-def atomic_save(obj: Any, path: str | Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+__all__ = ["atomic_save", "load_checkpoint", "model_state_from", "rng_state", "set_rng_state"]
 
 
 def rng_state() -> dict:

@@ -108,7 +108,7 @@ def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dat
     horizons: dict[str, tuple[float, float]] = {}
     frames: dict[str, DetectionRecords] = {}
     parts: list[BranchRecords] = []
-    branches = BRANCHES_MONOCD if cfg.model.complementary else BRANCHES_BASELINE
+    branches = build.branch_names(cfg)  # the host's own branches, then its complementary ones
     for batch in loader:
         batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         outputs = model(batch["image"], batch["edge_indices"], batch["edge_len"])

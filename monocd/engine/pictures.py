@@ -11,14 +11,13 @@ import cv2
 import numpy as np
 
 from monocd.data.kitti import KittiObject
+from monocd.engine.analysis import rebuild_objects
+from monocd.engine.inference import DetectionRecords
 from monocd.viz import draw_bev, frame_view, side_by_side
 
 
 def with_depth(objects: Sequence[KittiObject], depths: np.ndarray, P2: np.ndarray) -> list[KittiObject]:
     """The detections with their 3D centres moved along the camera ray to ``depths`` (one branch)."""
-    from monocd.engine.analysis import rebuild_objects
-    from monocd.engine.inference import DetectionRecords
-
     if not objects:
         return []
     arr = DetectionRecords(

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from monocd.engine import build, distributed
+from monocd.engine import build, distributed, reporting
 from monocd.engine.checkpoint import atomic_save, load_checkpoint, rng_state, set_rng_state
 from monocd.engine.config import Config, save_config
 from monocd.engine.sampler import EpochSampler
@@ -242,7 +242,7 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
             ep = iteration // iters_per_epoch
             is_last = iteration >= total_iters
             if cfg.eval.interval and (ep % cfg.eval.interval == 0 or is_last):
-                metrics = build.evaluate_model(cfg, model, dev, split=cfg.data.val_split)
+                metrics = reporting.evaluate_model(cfg, model, dev, split=cfg.data.val_split)
                 if main:
                     metrics["epoch"], metrics["iteration"] = ep, iteration
                     history.append(metrics)
@@ -251,8 +251,8 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
                         f.write(json.dumps(metrics) + "\n")
                     if writer is not None:
                         build.log_metrics(writer, metrics, iteration)
-                        build.log_images(writer, cfg, model, dev, iteration)
-                    log(build.format_metrics(metrics, title=f"epoch {ep}: last model on val"))
+                        reporting.log_images(writer, cfg, model, dev, iteration)
+                    log(reporting.format_metrics(metrics, title=f"epoch {ep}: last model on val"))
                     if score > best_score:
                         best_score = score
                         save("best.pth", rngs)

@@ -193,7 +193,7 @@ def convert_official_checkpoint(in_path: str | Path, out_path: str | Path, unsaf
 
     The written file is ``{'model': state_dict, 'model_config': MonoCD kwargs, 'source': in_path}``.
     """
-    from monocd.engine.checkpoint import atomic_save
+    from monocd.io import atomic_save
     from monocd.models.detector import MonoCD
 
     official = load_official_checkpoint(in_path, unsafe_load=unsafe_load)

@@ -9,7 +9,9 @@ Class attributes
     3 for MonoFlex's keypoint groups, 1 for a host that gives only its projected 3D centre),
     ``fuses_complementary_stems`` (True: the host puts the branch's 3x3 stems into its own fused stem and
     passes them on; False: ``ComplementaryBranch(own_stems=True)``), ``branch_names`` (names of its ``D``
-    own depth branches, for ``analyze``), ``target_keys`` (the Batch keys its losses read).
+    own depth branches, for ``analyze``; the first is ``direct``), ``comp_branch_names`` (names of its ``G``
+    complementary depths; ``comp_center`` for the one at the box centre), ``target_keys`` (the Batch keys
+    its losses read).
 
 Constructor (keyword-only)
     ``in_channels`` (neck channels), ``num_classes``, ``head_conv``, ``complementary`` (a
@@ -63,6 +65,7 @@ class Host(Protocol):
     num_comp_depths: ClassVar[int]
     fuses_complementary_stems: ClassVar[bool]
     branch_names: ClassVar[tuple[str, ...]]
+    comp_branch_names: ClassVar[tuple[str, ...]]
     target_keys: ClassVar[tuple[str, ...]]
 
     def forward(self, features: Tensor, edge_indices: Tensor | None = None,

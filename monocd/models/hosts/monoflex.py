@@ -38,7 +38,8 @@ class MonoFlexHost(MonoFlexHead):
     name: ClassVar[str] = "monoflex"
     num_comp_depths: ClassVar[int] = 3
     fuses_complementary_stems: ClassVar[bool] = True
-    branch_names: ClassVar[tuple[str, ...]] = ("direct", "kp_center", "kp_02", "kp_13")
+    branch_names: ClassVar[tuple[str, ...]] = ("direct", "key_center", "key_02", "key_13")
+    comp_branch_names: ClassVar[tuple[str, ...]] = ("comp_center", "comp_02", "comp_13")
     target_keys: ClassVar[tuple[str, ...]] = (
         "heatmap", "horizon_heatmap", "mask", "cls", "center", "offset_3d", "trunc", "box2d_ltrb", "box2d_valid",
         "keypoints", "keypoint_vis", "depth_valid", "dims", "location", "depth", "ry", "ori_bin", "ori_offset",
