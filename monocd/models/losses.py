@@ -88,6 +88,7 @@ def training_y_glo(
     y_source: str = "horizon",
     horizon_fit: str = "ls",
     doubled_center: bool = False,
+    bottom_uv: Tensor | None = None,
 ) -> Tensor:
     """The training-time ground height ``y_glo [B, M]`` (no gradient; DESIGN §3).
 
@@ -95,7 +96,9 @@ def training_y_glo(
     on the plane of its own image: fitted to the current predicted horizon heatmap (``y_source='horizon'``),
     the flat road (``fixed``) or ``batch['ground_plane']`` (``plane``). Clamped to ``y_range``.
     ``doubled_center`` reproduces the release (spec §5.8 / §9.2 bug 1): the pixel
-    ``(2 center + keypoints[8]) * down_ratio - pad``, the centre added twice.
+    ``(2 center + keypoints[8]) * down_ratio - pad``, the centre added twice. A host whose targets
+    locate the bottom centre otherwise passes it as ``bottom_uv [B, M, 2]`` (img px; then
+    ``doubled_center`` does not apply).
     """
     device = outputs["heatmap"].device
     P2 = batch["P2"].to(device=device, dtype=torch.float32)
@@ -107,11 +110,14 @@ def training_y_glo(
             horizon_fit=horizon_fit)
         if plane is None:
             raise ValueError("complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')")
-        center = batch["center"].to(device=device, dtype=torch.float32)
-        kp8 = batch["keypoints"].to(device=device, dtype=torch.float32)[..., 8, :]
-        if doubled_center:
-            kp8 = kp8 + center  # the release passes absolute keypoints and adds the centre again
-        bottom = out_to_img(center + kp8, pad[:, None, :], down_ratio)  # [B, M, 2] GT bottom centre, img px
+        if bottom_uv is not None:
+            bottom = bottom_uv.to(device=device, dtype=torch.float32)
+        else:
+            center = batch["center"].to(device=device, dtype=torch.float32)
+            kp8 = batch["keypoints"].to(device=device, dtype=torch.float32)[..., 8, :]
+            if doubled_center:
+                kp8 = kp8 + center  # the release passes absolute keypoints and adds the centre again
+            bottom = out_to_img(center + kp8, pad[:, None, :], down_ratio)  # [B, M, 2] GT bottom centre, img px
         return ground_height(plane, Calibration(P2[:, None]), bottom, y_range)
 
 

@@ -25,12 +25,16 @@ tensors, callable on the class without a built network, e.g. by ``monocd.engine.
         (pre-activation); with a branch also ``horizon [B, 1, Ho, Wo]`` and ``comp_log_sigma [B, G, Ho, Wo]``.
         Hosts without edge fusion ignore the two extra arguments.
     ``losses(outputs, batch, **kw) -> dict[str, Tensor]``: named weighted terms whose sum is the objective;
-        keywords those of :func:`monocd.models.losses.compute_losses` (``weights``, ``dim_mean``,
-        ``complementary``, ``camera_height``, ``down_ratio``, ``comp_form``, ``comp_gradient``, ``y_source``,
-        ``horizon_fit``, ``num_positive_reducer``, ``num_replicas``, ...). A host uses the complementary
-        fields of ``weights`` (``compensated_depth``, ``horizon_hm``) and may keep its own weights for its
-        own terms. It computes the complementary terms with the functions of
-        :mod:`monocd.models.complementary` on its :class:`HostObjects`.
+        keywords those of :func:`monocd.models.losses.compute_losses`; ``monocd.engine.build.build_loss``
+        passes exactly ``weights`` (:class:`~monocd.models.losses.LossWeights`), ``dim_mean``,
+        ``complementary``, ``camera_height``, ``down_ratio``, ``num_positive_reducer``, ``num_replicas``,
+        ``comp_gradient``, ``horizon_fit``, ``y_source`` (``horizon`` | ``fixed`` | ``plane`` | ``local``),
+        ``comp_form``, ``horizon_only``, ``y_glo_doubled_center``, ``comp_loss_sum``. A host uses the
+        complementary fields of ``weights`` (``compensated_depth``, ``horizon_hm``) and may keep its own
+        weights for its own terms. It computes the complementary terms with the functions of
+        :mod:`monocd.models.complementary` on its :class:`HostObjects` (training ``y_glo``:
+        :func:`monocd.models.losses.training_y_glo`, ``bottom_uv=`` for its own ground-truth bottom centre;
+        ``local``: :func:`~monocd.models.complementary.local_ground_height`).
     ``host_objects(outputs, *, index, cls, pad, dim_mean, down_ratio, P2, image_size=None,
         depth_range=(0.1, 100.0), uncertainty_range=None) -> HostObjects``: the contract record of the objects at the flat output pixels
         ``index [B, N]`` (classes ``cls [B, N]``), batched ``[B, N]``.
@@ -38,8 +42,10 @@ tensors, callable on the class without a built network, e.g. by ``monocd.engine.
         keywords those of :func:`monocd.models.decode.decode` (``P2``, ``pad``, ``image_size``, ``dim_mean``,
         ``complementary``, ``down_ratio``, ``max_detections``, ``score_threshold``, ``camera_height``,
         ``horizon_fit``, ``mask_invalid_groups``, ``y_source``, ``plane``, ``comp_form``, ``indices``,
-        ``index_cls``, ``uncertainty_as_confidence``, ...); a host ignores those without meaning for it
-        (e.g. ``mask_invalid_groups`` with one segment) but accepts them. ``depths`` / ``sigmas`` list the
+        ``index_cls``, ``uncertainty_as_confidence``, ``released_semantics``, ...); a host ignores those
+        without meaning for it (e.g. ``mask_invalid_groups`` with one segment) but accepts them; one that
+        cannot honour a switch (``released_semantics=True`` reproduces the MonoCD release, a MonoFlex host)
+        raises a :class:`~monocd.errors.MonocdError`. ``depths`` / ``sigmas`` list the
         host's D branches, then the G complementary ones; ``keypoints`` may be ``[B, K, 0, 2]``.
     ``encode_targets(objects, P2, ground_plane, image_size, **target_kwargs) -> dict[str, np.ndarray]``
         (static): one image's targets, called by :class:`~monocd.data.dataset.KittiDataset`; a host that
