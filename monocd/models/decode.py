@@ -230,7 +230,8 @@ def decode(
         released_semantics: decode as the release does (spec §6, Appendix B): the horizon fitted to the
             clamped probabilities over the release's columns, ``y_glo`` and the 3D centre with its partial
             use of ``P2``'s translation column, its keypoint-depth denominator ``relu(h) + 1e-3``
-            (:mod:`monocd.geometry.released`). Off: the exact geometry.
+            (:mod:`monocd.geometry.released`), 2D boxes clamped to the padded canvas. Off: the exact
+            geometry, boxes clamped to the image.
     Returns:
         dict of ``[B, K, ...]`` tensors (see the module docstring) plus per image ``horizon_line [B, 2]``
         and ``ground_plane [B, 4]`` (NaN when no plane is available: baseline with ``y_source='horizon'``).
@@ -321,6 +322,9 @@ def decode(
     box = torch.cat((peak - ltrb[..., :2], peak + ltrb[..., 2:]), dim=-1) * down_ratio
     box = box - pad_f[:, None, :].repeat(1, 1, 2)
     lim_hi = (size.to(dtype) - 1)[:, None, :].repeat(1, 1, 2)  # [B, 1, 4] (W-1, H-1, W-1, H-1)
+    if released_semantics:  # the release clamps to the padded canvas size (spec §6.6, §9.3)
+        canvas = torch.tensor([Wo * down_ratio - 1, Ho * down_ratio - 1], device=size.device, dtype=dtype)
+        lim_hi = canvas.repeat(2).expand(B, 1, 4)
     box2d = torch.minimum(box.clamp(min=0), lim_hi)
 
     return {

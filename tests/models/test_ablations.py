@@ -148,6 +148,19 @@ def test_released_decode_formulas_by_hand(scene):
             assert loc[0] == pytest.approx((uc - cu) * z / fu - P[0, 3] / fu, abs=1e-4)
             assert loc[1] == pytest.approx((vc - cv) * z / fv - P[1, 3] / fv + H / 2, abs=1e-4)
             assert loc[2] == pytest.approx(z, abs=1e-5)
+    # 2D boxes: (peak -+ relu(ltrb)) * 4 - pad, clamped to the padded canvas [0, 4 Wo - 1] x [0, 4 Ho - 1]
+    Ho, Wo = out["heatmap"].shape[-2:]
+    for b in range(2):
+        for k in range(6):
+            x, y = (int(v) for v in rel["peak"][b, k])
+            ltrb = out["box2d"][b, :, y, x].clamp(min=0).double().numpy()
+            box = np.array([x - ltrb[0], y - ltrb[1], x + ltrb[2], y + ltrb[3]]) * 4 - np.tile(pad[b], 2)
+            box = np.minimum(np.maximum(box, 0), [4 * Wo - 1, 4 * Ho - 1] * 2)
+            np.testing.assert_allclose(rel["box2d"][b, k].double().numpy(), box, atol=1e-4)
+    wide = {**out, "box2d": out["box2d"] + 500.0}  # every box runs off the image
+    r_wide, o_wide = decode(wide, **kw, released_semantics=True), decode(wide, **kw)
+    assert float(r_wide["box2d"][..., 2].max()) == 4 * Wo - 1 and float(r_wide["box2d"][..., 3].max()) == 4 * Ho - 1
+    assert float(o_wide["box2d"][..., 2].max()) == float(scene["image_size"][0, 0] - 1)
     # the exact geometry differs (P2's translation, the keypoint-depth guard), if only by a little
     assert not torch.allclose(rel["location"], ours["location"], atol=1e-6, rtol=0)
 
