@@ -12,4 +12,5 @@ released_bugs:
   comp_loss_sum: true          # invalid compensated-depth term summed, not averaged (bug 2)
 decode:
   released_semantics: true     # horizon argmax over clamped probabilities on the release's columns,
-                               # y_glo / 3D centre without P2's translation terms, kp depth fu H / (h + 1e-3)
+                               # y_glo / 3D centre without P2's translation terms, kp depth fu H / (h + 1e-3),
+                               # 2D boxes clamped to the padded canvas
