@@ -44,7 +44,7 @@ from monocd.models.terms import focal_loss, uncertain_depth_loss
 __all__ = [
     "COMP_FORMS", "ComplementaryBranch", "HostObjects", "PLANE_SOURCES", "PaperHorizonHead", "Y_SOURCES",
     "clamp_depth", "complementary_depths_for", "compensated_depth_loss", "ground_height", "ground_planes",
-    "horizon_hm_loss", "local_ground_height", "merge_depths", "out_to_img",
+    "grouped_depths", "horizon_hm_loss", "local_ground_height", "merge_depths", "out_to_img",
 ]
 
 #: Forms of the complementary depth (paper Table 4): Eq. 14 (segment midpoint row at ``y_glo - H/2``, the
@@ -177,6 +177,24 @@ def _segment_depth(v_b: Tensor, v_t: Tensor, height: Tensor, y_ground: Tensor, c
     return depth_from_height(y_ground - height, v_t, calib)
 
 
+def grouped_depths(
+    seg_v: Tensor,  # [.., S, 2] (bottom, top) img px
+    height: Tensor,  # [..]
+    groups: tuple[tuple[int, ...], ...],
+    y_ground: Tensor,  # [..]
+    calib: Calibration,
+    form: str = "eq14",
+) -> Tensor:  # [.., G], unclamped
+    """The complementary depth of every segment in ``form``, averaged within each group (unclamped)."""
+    if form not in COMP_FORMS:
+        raise ValueError(f"comp_form must be one of {COMP_FORMS}, got {form!r}")
+    out = []
+    for members in groups:
+        zs = [_segment_depth(seg_v[..., s, 0], seg_v[..., s, 1], height, y_ground, calib, form) for s in members]
+        out.append(torch.stack(zs, dim=-1).mean(-1))
+    return torch.stack(out, dim=-1)
+
+
 def complementary_depths_for(
     objects: HostObjects,
     y_ground: Tensor,  # [..]
@@ -189,16 +207,10 @@ def complementary_depths_for(
     """The ``G`` complementary depths of the host's objects, each clamped to ``depth_range`` (``None``:
     unclamped). ``detach_inputs`` stops their gradient into ``seg_v`` and ``height`` (only the sigmas
     then learn from them; the ``model.comp_gradient=false`` ablation)."""
-    if form not in COMP_FORMS:
-        raise ValueError(f"comp_form must be one of {COMP_FORMS}, got {form!r}")
     seg_v, height = objects.seg_v, objects.height
     if detach_inputs:
         seg_v, height = seg_v.detach(), height.detach()
-    groups = []
-    for members in objects.groups:
-        zs = [_segment_depth(seg_v[..., s, 0], seg_v[..., s, 1], height, y_ground, calib, form) for s in members]
-        groups.append(torch.stack(zs, dim=-1).mean(-1))
-    z = torch.stack(groups, dim=-1)
+    z = grouped_depths(seg_v, height, objects.groups, y_ground, calib, form)
     return z if depth_range is None else clamp_depth(z, depth_range)
 
 

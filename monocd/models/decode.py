@@ -39,6 +39,7 @@ from monocd.models.complementary import (
     complementary_depths_for,
     ground_height,
     ground_planes,
+    grouped_depths,
     local_ground_height,
     merge_depths,
     out_to_img,
@@ -138,9 +139,7 @@ def compensated_depths(kp_v: Tensor, height: Tensor, y_ground: Tensor, calib: Ca
                        form: str = "eq14") -> Tensor:
     """MonoFlex's 3 complementary depths ``[..., 3]`` (unclamped) from its 10 keypoint rows ``kp_v [..., 10]``;
     see :func:`monocd.models.complementary.complementary_depths_for` for the forms."""
-    segs = HostObjects(depths=height[..., None], log_sigmas=height[..., None], height=height,
-                       seg_v=keypoint_segments(kp_v), groups=MONOFLEX_GROUPS, ground_uv=kp_v[..., :2])
-    return complementary_depths_for(segs, y_ground, calib, form, depth_range=None)
+    return grouped_depths(keypoint_segments(kp_v), height, MONOFLEX_GROUPS, y_ground, calib, form)
 
 
 def branch_depths(
