@@ -137,7 +137,6 @@ def analyze(cfg: Config, model: torch.nn.Module, device: torch.device, *, split:
     if ablations and cfg.model.complementary and not cfg.model.horizon_only:
         variants = {
             "y: predicted horizon (gl.)": {},
-            "y: the host's own bottom centre (lo.)": {"y_source": "local"},
             "y: fixed camera-height plane (fi.)": {"y_source": "fixed"},
             "y: ground-truth plane (gt.)": {"y_source": "plane"},
             "form: Eq. z_glo": {"comp_form": "z_glo"},
