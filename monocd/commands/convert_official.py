@@ -35,9 +35,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from monocd.engine.build import converted_config
     from monocd.models.convert import convert_official_checkpoint
 
-    ckpt = convert_official_checkpoint(args.input, args.output, unsafe_load=args.unsafe_load, config=args.config)
+    ckpt = convert_official_checkpoint(args.input, args.output, unsafe_load=args.unsafe_load,
+                                       config_for=lambda kwargs: converted_config(kwargs, args.config))
     n = sum(v.numel() for v in ckpt["model"].values() if v.is_floating_point())
     print(f"wrote {args.output}: {len(ckpt['model'])} tensors, {n / 1e6:.1f} M values, config {ckpt['model_config']}")
     return 0

@@ -7,14 +7,14 @@ but the config (layers: config < build < inference < analysis < pictures < repor
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import torch
 
 from monocd.data.dataset import KittiDataset
 from monocd.data.dataset import collate as _collate
-from monocd.engine.config import Config, config_to_dict
+from monocd.engine.config import Config, config_to_dict, load_config, replace
 from monocd.errors import MonocdError
 from monocd.models.detector import MonoCD
 from monocd.models.hosts import host_class
@@ -150,3 +150,31 @@ def log_metrics(writer, metrics: dict, step: int) -> None:
     for name, v in metrics.get("depth", {}).items():
         if isinstance(v, (int, float)):
             writer.add_scalar(f"val_depth/{name}", v, step)
+
+
+#: The config the released weights belong to (stored in the converted checkpoint, so ``monocd predict`` and
+#: ``monocd eval`` can rebuild the network from the file alone).
+RELEASED_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "monocd_released.yaml"
+
+
+def converted_config(kwargs: Mapping[str, object], config: str | Path | None = None) -> dict:
+    """The resolved config (a plain dict) to store with converted weights of ``MonoCD(**kwargs)``.
+
+    ``config`` (default ``configs/monocd_released.yaml``; the built-in defaults with the released horizon
+    settings when that file is not installed) gives everything the weights do not fix (canvas, decoding,
+    classes); the network fields come from the weights. A class count other than the weights' is an error.
+    """
+    if config is not None:
+        cfg = load_config(config)
+    elif RELEASED_CONFIG.is_file():
+        cfg = load_config(RELEASED_CONFIG)
+    else:
+        cfg = replace(Config(), data={"horizon_source": "planes"}, model={"horizon_profile": "released"})
+    n = int(kwargs["num_classes"])  # type: ignore[call-overload]
+    if len(cfg.data.classes) != n:
+        raise MonocdError(f"the released weights detect {n} classes but the config "
+                          f"({config or RELEASED_CONFIG.name}) names {len(cfg.data.classes)} "
+                          f"({', '.join(cfg.data.classes)}); pass --config with data.classes of {n} names")
+    model = {k: kwargs[k] for k in ("head_conv", "neck", "horizon_profile", "complementary", "edge_fusion")}
+    cfg = replace(cfg, model={**model, "pretrained": False, "pretrained_path": None})
+    return config_to_dict(cfg)

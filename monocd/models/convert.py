@@ -20,7 +20,7 @@ A checkpoint without ``horizon_head`` / ``reg_features.8`` (a MonoFlex-style rel
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import torch
@@ -188,42 +188,14 @@ def load_official_checkpoint(path: str | Path, unsafe_load: bool = False) -> dic
     return obj
 
 
-#: The config the released weights belong to (stored in the converted checkpoint, so ``monocd predict`` and
-#: ``monocd eval`` can rebuild the network from the file alone).
-RELEASED_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "monocd_released.yaml"
-
-
-def converted_config(kwargs: Mapping[str, object], config: str | Path | None = None) -> dict:
-    """The resolved config (a plain dict) to store with converted weights of ``MonoCD(**kwargs)``.
-
-    ``config`` (default ``configs/monocd_released.yaml``; the built-in defaults with the released horizon
-    settings when that file is not installed) gives everything the weights do not fix (canvas, decoding,
-    classes); the network fields come from the weights. A class count other than the weights' is an error.
-    """
-    from monocd.engine.config import Config, config_to_dict, load_config, replace
-
-    if config is not None:
-        cfg = load_config(config)
-    elif RELEASED_CONFIG.is_file():
-        cfg = load_config(RELEASED_CONFIG)
-    else:
-        cfg = replace(Config(), data={"horizon_source": "planes"}, model={"horizon_profile": "released"})
-    n = int(kwargs["num_classes"])  # type: ignore[call-overload]
-    if len(cfg.data.classes) != n:
-        raise MonocdError(f"the released weights detect {n} classes but the config "
-                          f"({config or RELEASED_CONFIG.name}) names {len(cfg.data.classes)} "
-                          f"({', '.join(cfg.data.classes)}); pass --config with data.classes of {n} names")
-    model = {k: kwargs[k] for k in ("head_conv", "neck", "horizon_profile", "complementary", "edge_fusion")}
-    cfg = replace(cfg, model={**model, "pretrained": False, "pretrained_path": None})
-    return config_to_dict(cfg)
-
-
 def convert_official_checkpoint(in_path: str | Path, out_path: str | Path, unsafe_load: bool = False,
-                                config: str | Path | None = None) -> dict:
+                                config_for: Callable[[dict], dict] | None = None) -> dict:
     """Reads a released checkpoint, converts it, checks it loads into our model, writes ``out_path``.
 
-    The written file is ``{'model': state_dict, 'model_config': MonoCD kwargs, 'config': resolved config
-    (:func:`converted_config`), 'source': in_path}``.
+    The written file is ``{'model': state_dict, 'model_config': MonoCD kwargs, 'config': resolved config,
+    'source': in_path}``; the config is ``config_for(model_config)`` (the command passes
+    :func:`monocd.engine.build.converted_config`; this module never imports the engine), left out when
+    ``config_for`` is None.
     """
     from monocd.io import atomic_save
     from monocd.models.detector import MonoCD
@@ -238,7 +210,8 @@ def convert_official_checkpoint(in_path: str | Path, out_path: str | Path, unsaf
             f"{in_path}: converted weights do not fit the model: missing {result.missing_keys[:5]}, "
             f"unexpected {result.unexpected_keys[:5]}"
         )
-    ckpt = {"model": model.state_dict(), "model_config": kwargs, "config": converted_config(kwargs, config),
-            "source": str(in_path)}
+    ckpt = {"model": model.state_dict(), "model_config": kwargs, "source": str(in_path)}
+    if config_for is not None:
+        ckpt["config"] = config_for(kwargs)
     atomic_save(ckpt, out_path)
     return ckpt
