@@ -11,6 +11,8 @@ import cv2
 import numpy as np
 
 from monocd.data.kitti import KittiObject
+from monocd.engine.analysis import rebuild_objects
+from monocd.engine.inference import DetectionRecords
 from monocd.viz import class_colour, draw_bev, frame_view, side_by_side
 from monocd.viz.common import HORIZON_COLOUR
 from monocd.viz.legend import draw_legend
@@ -18,9 +20,6 @@ from monocd.viz.legend import draw_legend
 
 def with_depth(objects: Sequence[KittiObject], depths: np.ndarray, P2: np.ndarray) -> list[KittiObject]:
     """The detections with their 3D centres moved along the camera ray to ``depths`` (one branch)."""
-    from monocd.engine.analysis import rebuild_objects
-    from monocd.engine.inference import DetectionRecords
-
     if not objects:
         return []
     arr = DetectionRecords(

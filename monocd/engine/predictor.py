@@ -23,7 +23,7 @@ from monocd.engine.checkpoint import load_checkpoint, model_state_from
 from monocd.engine.config import Config, apply_overrides, config_from_dict, load_config
 from monocd.errors import MonocdError
 from monocd.geometry import Calibration, plane_to_horizon
-from monocd.models.decode import decode, to_kitti_objects
+from monocd.models.decode import to_kitti_objects
 
 
 @dataclass
@@ -58,6 +58,8 @@ class Predictor:
         self.kwargs["dim_mean"] = self.kwargs["dim_mean"].to(self.device)
         if camera_height is not None:
             self.kwargs["camera_height"] = float(camera_height)
+        if self.kwargs["y_source"] == "plane":  # a single image has no ground-truth plane
+            self.kwargs["y_source"] = "horizon"
 
     @staticmethod
     def from_checkpoint(path: str | Path, device: str = "cpu", camera_height: float | None = None, *,
@@ -101,7 +103,7 @@ class Predictor:
         x = torch.from_numpy(normalize_and_pad(image, (Wc, Hc), pad))[None].to(self.device)
         outputs = self.model(x, torch.from_numpy(edges)[None].to(self.device),
                              torch.tensor([edge_len], device=self.device))
-        det = decode(outputs, P2=calib.P.float()[None].to(self.device),
+        det = build.host_decode(self.cfg)(outputs, P2=calib.P.float()[None].to(self.device),
                      pad=torch.tensor([pad], device=self.device), image_size=torch.tensor([[w, h]], device=self.device),
                      **self.kwargs)
         if scale != 1.0:

@@ -176,12 +176,12 @@ def prediction_record(pred, *, image: str, image_size: tuple[int, int]) -> dict:
 
 def picture_of(predictor, image_rgb: np.ndarray, P2: np.ndarray, pred, *, title: str, branches: bool) -> np.ndarray:
     """BGR picture of one prediction (:func:`monocd.engine.pictures.prediction_picture`)."""
-    from monocd.engine.inference import BRANCHES_BASELINE, BRANCHES_MONOCD
+    from monocd.engine.build import branch_names
     from monocd.engine.pictures import prediction_picture
 
     bgr = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)
     plane = pred.ground_plane if all(v == v for v in pred.ground_plane) else None
-    names = (BRANCHES_MONOCD if predictor.cfg.model.complementary else BRANCHES_BASELINE) if branches else ()
+    names = branch_names(predictor.cfg) if branches else ()
     return prediction_picture(bgr, P2, pred.objects, classes=predictor.cfg.data.classes, plane=plane, title=title,
                               branch_depths=pred.branch_depths, branch_names=names)
 
