@@ -77,10 +77,16 @@ class DecodeSettings:
 
 @dataclass(frozen=True)
 class SolverSettings:
-    optimizer: Literal["adamw"] = "adamw"
+    # adamw: decoupled weight decay (MonoCD / MonoFlex); adam: L2 weight decay in the gradient (MonoDLE)
+    optimizer: Literal["adamw", "adam"] = "adamw"
     lr: float = 3e-4
     weight_decay: float = 1e-5
     bias_lr_factor: float = 2.0
+    bias_weight_decay: bool = True  # false: biases are not decayed (MonoDLE's parameter groups)
+    # cosine warm-up over the first warmup_epochs epochs, constant within an epoch (MonoDLE: 5 from 1e-5):
+    # lr(e) = init + (lr - init) (1 - cos(pi e / warmup_epochs)) / 2 for epoch e < warmup_epochs
+    warmup_epochs: int = 0
+    warmup_init_lr: float = 1e-5
     betas: tuple[float, float] = (0.9, 0.99)
     batch_size: int = 8  # global batch (split over DDP ranks)
     epochs: int = 100

@@ -57,21 +57,39 @@ def seed_everything(seed: int, deterministic: bool = False) -> None:
 
 
 def make_optimizer(model: torch.nn.Module, *, lr: float, weight_decay: float, bias_lr_factor: float,
-                   betas: tuple[float, float]) -> torch.optim.Optimizer:
-    """AdamW with the released parameter groups: biases at ``lr * bias_lr_factor``, everything decayed."""
+                   betas: tuple[float, float], kind: str = "adamw", bias_weight_decay: bool = True
+                   ) -> torch.optim.Optimizer:
+    """The optimizer with the released parameter groups: biases at ``lr * bias_lr_factor``.
+
+    ``kind``: ``adamw`` (decoupled weight decay; MonoCD) or ``adam`` (L2 weight decay added to the gradient;
+    MonoDLE). ``bias_weight_decay=False`` leaves the biases undecayed (MonoDLE's groups).
+    """
     biases, others = [], []
     for name, p in model.named_parameters():
         if p.requires_grad:
             (biases if name.endswith("bias") else others).append(p)
-    groups = [{"params": others, "lr": lr}, {"params": biases, "lr": lr * bias_lr_factor}]
-    return torch.optim.AdamW(groups, lr=lr, betas=betas, weight_decay=weight_decay)
+    groups = [{"params": others, "lr": lr, "weight_decay": weight_decay},
+              {"params": biases, "lr": lr * bias_lr_factor, "weight_decay": weight_decay if bias_weight_decay else 0.0}]
+    if kind == "adamw":
+        return torch.optim.AdamW(groups, lr=lr, betas=betas, weight_decay=weight_decay)
+    if kind == "adam":
+        return torch.optim.Adam(groups, lr=lr, betas=betas, weight_decay=weight_decay)
+    raise MonocdError(f"solver.optimizer must be 'adamw' or 'adam', got {kind!r}")
 
 
-def step_lr_lambda(iters_per_epoch: int, decay_epochs: tuple[int, ...], factor: float) -> Callable[[int], float]:
-    """LR multiplier per iteration: ``factor ** (number of decay epochs passed)`` (stepped every iteration)."""
+def step_lr_lambda(iters_per_epoch: int, decay_epochs: tuple[int, ...], factor: float, *,
+                   warmup_epochs: int = 0, warmup_start: float = 1.0) -> Callable[[int], float]:
+    """LR multiplier per iteration: ``factor ** (number of decay epochs passed)`` (stepped every iteration).
+
+    With ``warmup_epochs > 0`` the epochs ``e < warmup_epochs`` use the cosine warm-up
+    ``s + (1 - s) (1 - cos(pi e / warmup_epochs)) / 2`` with ``s = warmup_start`` (warm-up start LR / LR),
+    constant within an epoch as MonoDLE's per-epoch warm-up scheduler.
+    """
 
     def fn(it: int) -> float:
         epoch = it // max(iters_per_epoch, 1)
+        if epoch < warmup_epochs:
+            return warmup_start + (1 - warmup_start) * (1 - math.cos(math.pi * epoch / warmup_epochs)) / 2
         return factor ** sum(epoch >= e for e in decay_epochs)
 
     return fn
@@ -141,9 +159,10 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
 
     s = cfg.solver
     optimizer = make_optimizer(model, lr=s.lr, weight_decay=s.weight_decay, bias_lr_factor=s.bias_lr_factor,
-                               betas=s.betas)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, step_lr_lambda(iters_per_epoch, s.decay_epochs,
-                                                                            s.decay_factor))
+                               betas=s.betas, kind=s.optimizer, bias_weight_decay=s.bias_weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, step_lr_lambda(
+        iters_per_epoch, s.decay_epochs, s.decay_factor, warmup_epochs=s.warmup_epochs,
+        warmup_start=s.warmup_init_lr / s.lr))
     scaler = torch.amp.GradScaler(dev.type, enabled=s.amp == "fp16")
     loss_fn = build.build_loss(cfg, reducer=distributed.all_reduce_sum if world > 1 else None, num_replicas=world)
 

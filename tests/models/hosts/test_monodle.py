@@ -1,0 +1,257 @@
+"""The MonoDLE host: heads, targets, every loss term against a hand computation, decode, training, the
+complementary branch on and off."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from monocd.models.hosts.monodle import (
+    HEATMAP_BIAS,
+    LOSS_NAMES,
+    MonoDLEHead,
+    MonoDLELossWeights,
+    heading_from_bins,
+    heading_to_bin,
+    monodle_losses,
+    monodle_targets,
+)
+from tests.models.helpers import DIM_MEAN, SCENE_BOXES, SCENE_BOXES_2, make_scene
+
+MEAN = DIM_MEAN[:1]
+SMALL = dict(image_size=(250, 90), canvas=(256, 96))  # a tiny canvas: output map 64 x 24
+SMALL_BOXES = [[(-1.0, 14.0, 1.5, 1.6, 3.9, 0.3, 0), (2.0, 22.0, 1.4, 1.7, 4.2, -2.0, 0)],
+               [(0.5, 9.0, 1.55, 1.65, 3.7, 1.3, 0)]]
+
+
+def small_scene(**kw) -> dict:
+    from tests.models.helpers import KITTI_P2
+
+    P2 = KITTI_P2.clone()
+    P2[0, 0] = P2[1, 1] = 180.0  # a camera that fits 9..25 m cars into 250 x 90 px
+    P2[0, 2], P2[1, 2] = 125.0, 40.0
+    return make_scene(SMALL_BOXES, P2=P2, **SMALL, **kw)
+
+
+def perfect_outputs(batch: dict, *, size_residual: bool = False, log_sigma: float = -1.0,
+                    logit: float = 15.0) -> dict[str, torch.Tensor]:
+    """The raw MonoDLE output that decodes exactly to the batch's ground truth (written from the formulas of
+    the module docstring, independently of the code under test)."""
+    heat = batch["heatmap"].float()
+    B, C, Ho, Wo = heat.shape
+    mask = batch["mask"]
+    pad = batch["pad"].float()[:, None, :]
+    box = batch["box2d"].float()
+    lo, hi = (box[..., :2] + pad) / 4, (box[..., 2:] + pad) / 4
+    ctr = batch["center"].float()
+    alpha = batch["alpha"].float()
+    k = torch.floor(torch.remainder(alpha + math.pi / 12, 2 * math.pi) / (math.pi / 6)).long() % 12
+    res = torch.remainder(alpha - k * math.pi / 6 + math.pi, 2 * math.pi) - math.pi
+    heading = torch.full((B, mask.shape[1], 24), -logit)
+    heading[..., 12:] = 0.0
+    heading.scatter_(-1, k[..., None], logit)
+    heading.scatter_(-1, 12 + k[..., None], res[..., None])
+    dims = batch["dims"].float()
+    values = {
+        "offset_2d": (lo + hi) / 2 - ctr, "size_2d": hi - lo,
+        "depth": torch.stack((-torch.log(batch["depth"].float().clamp(min=1e-3)),
+                              torch.full_like(alpha, log_sigma)), -1),
+        "offset_3d": batch["offset_3d"].float(),
+        "size_3d": dims - MEAN[batch["cls"].long()] if size_residual else dims,
+        "heading": heading,
+    }
+    out = {"heatmap": torch.where(heat >= 1, torch.tensor(logit), torch.tensor(-logit))}
+    b, m = mask.nonzero(as_tuple=True)
+    xs, ys = batch["center"][b, m].long().unbind(-1)
+    for key, val in values.items():
+        maps = torch.zeros(B, val.shape[-1], Ho, Wo)
+        maps[b, :, ys, xs] = val[b, m].float()
+        out[key] = maps
+    return out
+
+
+def random_outputs(batch: dict, seed: int = 0, scale: float = 1.0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    B, C, Ho, Wo = batch["heatmap"].shape
+    ch = {"heatmap": C, "offset_2d": 2, "size_2d": 2, "depth": 2, "offset_3d": 2, "size_3d": 3, "heading": 24}
+    return {k: scale * torch.randn(B, c, Ho, Wo, generator=g) for k, c in ch.items()}
+
+
+# ---------------------------------------------------------------------------------------------------------
+def test_head_channels_and_init():
+    head = MonoDLEHead(64, num_classes=3, head_conv=8)
+    out = head(torch.randn(2, 64, 6, 10))
+    assert {k: tuple(v.shape) for k, v in out.items()} == {
+        "heatmap": (2, 3, 6, 10), "offset_2d": (2, 2, 6, 10), "size_2d": (2, 2, 6, 10), "depth": (2, 2, 6, 10),
+        "offset_3d": (2, 2, 6, 10), "size_3d": (2, 3, 6, 10), "heading": (2, 24, 6, 10)}
+    assert torch.all(head.outputs["heatmap"].bias == HEATMAP_BIAS) and HEATMAP_BIAS == -2.19
+    for key in ("offset_2d", "depth", "heading"):
+        assert torch.all(head.outputs[key].bias == 0) and head.outputs[key].weight.std() < 0.003
+    # the fused stem equals seven separate "3x3 conv + ReLU + 1x1" heads on slices of its parameters
+    x = torch.randn(1, 64, 5, 7)
+    for i, key in enumerate(head.channels):
+        s = slice(i * 8, (i + 1) * 8)
+        y = torch.nn.functional.conv2d(x, head.stem.weight[s], head.stem.bias[s], padding=1).relu()
+        assert torch.allclose(head(x)[key], head.outputs[key](y), atol=1e-6)
+
+
+@pytest.mark.parametrize("deg", [0.0, 14.9, 15.1, 29.0, 179.0, -179.0, -15.1, 345.0, -90.0, 90.0, 180.0])
+def test_heading_bins_round_trip(deg):
+    alpha = torch.tensor([math.radians(deg)], dtype=torch.float64)
+    b, r = heading_to_bin(alpha)
+    k = round(deg / 30) % 12  # the nearest multiple of 30 deg
+    assert int(b) == k
+    assert float(r) == pytest.approx(math.radians(deg - 30 * round(deg / 30)), abs=1e-9)
+    logits = torch.full((1, 24), -3.0, dtype=torch.float64)
+    logits[0, b] = 4.0
+    logits[0, 12 + b] = r
+    back = heading_from_bins(logits)
+    assert math.isclose(math.cos(float(back) - alpha.item()), 1.0, abs_tol=1e-12)
+    assert -math.pi <= float(back) < math.pi
+
+
+def test_targets_from_the_batch():
+    batch = small_scene()
+    t = monodle_targets(batch, dim_mean=MEAN, size_residual=True)
+    b, m = 0, 1
+    x1, y1, x2, y2 = batch["box2d"][b, m].tolist()
+    px, py = batch["pad"][b].tolist()
+    cx, cy = batch["center"][b, m].tolist()
+    assert t["offset_2d"][b, m].tolist() == pytest.approx([((x1 + x2) / 2 + px) / 4 - cx, ((y1 + y2) / 2 + py) / 4 - cy], abs=1e-5)
+    assert t["size_2d"][b, m].tolist() == pytest.approx([(x2 - x1) / 4, (y2 - y1) / 4], abs=1e-5)
+    assert t["size_3d"][b, m].tolist() == pytest.approx((batch["dims"][b, m] - MEAN[0]).tolist())
+    assert torch.equal(monodle_targets(batch, dim_mean=MEAN, size_residual=False)["size_3d"], batch["dims"])
+    assert torch.equal(t["mask_3d"], batch["mask"]) and torch.equal(t["mask_2d"], batch["mask"])
+    flagged = dict(batch, crop_scale_aug=torch.tensor([True, False]))
+    t2 = monodle_targets(flagged, dim_mean=MEAN, size_residual=True)
+    assert not t2["mask_3d"][0].any() and torch.equal(t2["mask_3d"][1], batch["mask"][1])
+    assert torch.equal(t2["mask_2d"], batch["mask"])
+
+
+# ---------------------------------------------------------------------------------------------------------
+def hand_losses(out: dict, batch: dict, *, size_residual: bool, w: MonoDLELossWeights) -> dict[str, float]:
+    """Every MonoDLE term, object by object in plain Python from the formulas (module docstring)."""
+    heat_t = batch["heatmap"]
+    p = torch.sigmoid(out["heatmap"].double()).clamp(1e-4, 1 - 1e-4)
+    pos = heat_t >= 1
+    focal = torch.where(pos, (1 - p) ** 2 * torch.log(p), (1 - heat_t.double()) ** 4 * p ** 2 * torch.log(1 - p))
+    hm = -focal.sum().item() / max(1, int(pos.sum()))
+    terms = {k: 0.0 for k in ("off2d", "size2d", "off3d", "depth", "head")}
+    size_err, size_scaled = [], []
+    n = 0
+    for b in range(batch["mask"].shape[0]):
+        for m in range(batch["mask"].shape[1]):
+            if not batch["mask"][b, m]:
+                continue
+            n += 1
+            x, y = batch["center"][b, m].tolist()
+            o = {k: v[b, :, y, x].double() for k, v in out.items()}
+            px, py = batch["pad"][b].tolist()
+            x1, y1, x2, y2 = batch["box2d"][b, m].tolist()
+            c2d = [((x1 + x2) / 2 + px) / 4 - x, ((y1 + y2) / 2 + py) / 4 - y]
+            wh = [(x2 - x1) / 4, (y2 - y1) / 4]
+            terms["off2d"] += sum(abs(o["offset_2d"][i].item() - c2d[i]) for i in range(2)) / 2
+            terms["size2d"] += sum(abs(o["size_2d"][i].item() - wh[i]) for i in range(2)) / 2
+            terms["off3d"] += sum(abs(o["offset_3d"][i].item() - batch["offset_3d"][b, m, i].item())
+                                  for i in range(2)) / 2
+            z = 1 / torch.sigmoid(o["depth"][0]).item() - 1
+            c = o["depth"][1].item()
+            terms["depth"] += math.sqrt(2) * math.exp(-c) * abs(z - batch["depth"][b, m].item()) + c
+            dims = batch["dims"][b, m].tolist()
+            for i in range(3):
+                target = dims[i] - (MEAN[0, i].item() if size_residual else 0.0)
+                e = abs(o["size_3d"][i].item() - target)
+                size_err.append(e)
+                size_scaled.append(e / dims[i])
+            a = batch["alpha"][b, m].item() % (2 * math.pi)
+            k = int(((a + math.pi / 12) % (2 * math.pi)) // (math.pi / 6))
+            res = (a + math.pi / 12) % (2 * math.pi) - (k * math.pi / 6 + math.pi / 12)
+            logits = o["heading"][:12]
+            ce = torch.logsumexp(logits, 0).item() - logits[k].item()
+            terms["head"] += ce + abs(o["heading"][12 + k].item() - res)
+    n = max(n, 1)
+    comp = sum(size_err) / sum(size_scaled)
+    return {
+        "hm_loss": w.hm * hm, "offset2d_loss": w.offset2d * terms["off2d"] / n,
+        "size2d_loss": w.size2d * terms["size2d"] / n, "offset3d_loss": w.offset3d * terms["off3d"] / n,
+        "depth_loss": w.depth * terms["depth"] / n,
+        "size3d_loss": w.size3d * comp * sum(size_scaled) / len(size_scaled),
+        "heading_loss": w.heading * terms["head"] / n,
+    }
+
+
+@pytest.mark.parametrize("size_residual", [False, True])
+def test_every_loss_term_against_the_hand_computation(size_residual):
+    batch = small_scene()
+    out = random_outputs(batch, seed=3)
+    w = MonoDLELossWeights(hm=1.3, offset2d=0.7, size2d=1.1, offset3d=0.9, depth=1.7, size3d=0.6, heading=1.2)
+    got = monodle_losses(out, batch, dim_mean=MEAN, size_residual=size_residual, weights=w)
+    assert tuple(got) == LOSS_NAMES
+    expect = hand_losses(out, batch, size_residual=size_residual, w=w)
+    for name in LOSS_NAMES:
+        assert got[name].item() == pytest.approx(expect[name], rel=1e-5), name
+    # the dimension-aware term's value is the plain L1 mean; only its gradient is re-weighted by 1 / D*
+    plain = monodle_losses(out, batch, dim_mean=MEAN, size_residual=size_residual)["size3d_loss"]
+    mask = batch["mask"]
+    b, m = mask.nonzero(as_tuple=True)
+    xs, ys = batch["center"][b, m].unbind(-1)
+    tgt = batch["dims"][b, m] - (MEAN[0] if size_residual else 0)
+    assert plain.item() == pytest.approx((out["size_3d"][b, :, ys, xs] - tgt).abs().mean().item(), rel=1e-5)
+
+
+def test_dimension_aware_gradient_is_inverse_to_the_dimension():
+    batch = small_scene()
+    out = random_outputs(batch, seed=1)
+    out["size_3d"].requires_grad_(True)
+    monodle_losses(out, batch, dim_mean=MEAN)["size3d_loss"].backward()
+    b, m = batch["mask"].nonzero(as_tuple=True)
+    xs, ys = batch["center"][b, m].unbind(-1)
+    g = out["size_3d"].grad[b, :, ys, xs]  # [N, 3]
+    err = out["size_3d"].detach()[b, :, ys, xs] - batch["dims"][b, m]
+    dims = batch["dims"][b, m]
+    comp = err.abs().sum() / (err.abs() / dims).sum()
+    assert torch.allclose(g, comp * torch.sign(err) / dims / err.numel(), atol=1e-7)
+
+
+def test_perfect_outputs_give_the_minimum_and_empty_batches_are_finite():
+    batch = small_scene()
+    out = perfect_outputs(batch, log_sigma=-1.0)
+    got = monodle_losses(out, batch, dim_mean=MEAN)
+    for name in ("offset2d_loss", "size2d_loss", "offset3d_loss", "size3d_loss"):
+        assert got[name].item() == pytest.approx(0.0, abs=1e-5), name
+    assert got["depth_loss"].item() == pytest.approx(-1.0, abs=1e-4)  # |d - d*| = 0 leaves + c
+    assert got["heading_loss"].item() < 1e-4 and got["hm_loss"].item() < 1e-3
+    empty = make_scene([[], []], **SMALL)
+    out = random_outputs(empty, seed=0)
+    for v in out.values():
+        v.requires_grad_(True)
+    loss = monodle_losses(out, empty, dim_mean=MEAN)
+    assert all(torch.isfinite(v) for v in loss.values())
+    assert all(loss[k].item() == 0.0 for k in LOSS_NAMES[1:]) and loss["hm_loss"].item() > 0
+    sum(loss.values()).backward()
+    assert all(torch.isfinite(v.grad).all() for v in out.values())
+
+
+def test_three_d_terms_skip_crop_scale_augmented_images():
+    batch = small_scene()
+    out = random_outputs(batch, seed=2)
+    flagged = dict(batch, crop_scale_aug=torch.tensor([True, False]))
+    got = monodle_losses(out, flagged, dim_mean=MEAN)
+    only_1 = dict(batch, mask=batch["mask"] & torch.tensor([[False], [True]]))
+    ref = monodle_losses(out, only_1, dim_mean=MEAN)
+    full = monodle_losses(out, batch, dim_mean=MEAN)
+    for name in ("offset3d_loss", "depth_loss", "size3d_loss"):
+        assert got[name].item() == pytest.approx(ref[name].item(), rel=1e-6)
+    for name in ("offset2d_loss", "size2d_loss", "heading_loss", "hm_loss"):
+        assert got[name].item() == pytest.approx(full[name].item(), rel=1e-6)
+
+
+def test_loss_of_the_big_scene():
+    batch = make_scene([SCENE_BOXES, SCENE_BOXES_2])
+    out = random_outputs(batch, seed=5, scale=0.5)
+    got = monodle_losses(out, batch, dim_mean=MEAN)
+    expect = hand_losses(out, batch, size_residual=False, w=MonoDLELossWeights())
+    for name in LOSS_NAMES:
+        assert got[name].item() == pytest.approx(expect[name], rel=1e-5), name
