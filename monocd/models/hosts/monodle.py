@@ -67,8 +67,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from monocd.errors import MonocdError
-from monocd.geometry import wrap_angle
-from monocd.models.decode import decode_direct_depth, gather_at
+from monocd.geometry import Calibration, ry_from_alpha, wrap_angle
+from monocd.models.decode import decode_direct_depth, gather_at, sigmoid_clamped
 from monocd.models.losses import focal_loss
 
 #: The heads in the release's order: (output key, channels); ``None`` = the number of classes.
@@ -292,3 +292,89 @@ def decode_dims(raw: Tensor, cls: Tensor, dim_mean: Tensor, size_residual: bool)
     if size_residual:
         raw = raw + dim_mean.to(device=raw.device, dtype=raw.dtype)[cls.clamp(0, dim_mean.shape[0] - 1)]
     return raw.clamp(min=MIN_DIM)
+
+
+def _peaks(heat_logits: Tensor, max_detections: int, indices: Tensor | None, index_cls: Tensor | None
+           ) -> tuple[Tensor, Tensor, Tensor]:
+    """``(heat [B, K], cls [B, K], flat pixel [B, K])``: 3x3 max-pool peaks and top-K over classes and
+    pixels, or the heat at the given ``indices`` / ``index_cls``."""
+    B, C, Ho, Wo = heat_logits.shape
+    heat = sigmoid_clamped(heat_logits.float())
+    if indices is None:
+        pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
+        heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
+        score, flat = heat.reshape(B, -1).topk(min(max_detections, C * Ho * Wo), dim=1)  # [B, K]
+        cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
+        return score, cls, flat - cls * (Ho * Wo)
+    pix = indices.to(device=heat.device, dtype=torch.long).clamp(0, Ho * Wo - 1)
+    cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
+    cls = cls.clamp(0, C - 1)
+    return heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix), cls, pix
+
+
+def decode_monodle(
+    outputs: dict[str, Tensor],
+    *,
+    P2: Tensor,
+    pad: Tensor,
+    image_size: Tensor,
+    dim_mean: Tensor,
+    size_residual: bool = False,
+    down_ratio: int = 4,
+    max_detections: int = 50,
+    score_threshold: float = 0.2,
+    depth_range: tuple[float, float] = (0.1, 100.0),
+    indices: Tensor | None = None,
+    index_cls: Tensor | None = None,
+) -> dict[str, Tensor]:
+    """MonoDLE's own detections ``[B, K, ...]`` from its direct depth (module docstring, "Decoding").
+
+    Besides the keys of ``docs/interfaces.md`` ("Decoded detections") that MonoDLE defines (``valid``, ``cls``,
+    ``score``, ``heat``, ``box2d``, ``dims``, ``location``, ``ry``, ``alpha``, ``depth``, ``sigma``, ``peak``)
+    it returns ``center_uv [B, K, 2]`` (the projected 3D centre, img px), ``log_sigma [B, K]`` (c of the
+    direct depth) and ``bottom_uv [B, K, 2]`` (the bottom-face centre projected at the direct depth, img px).
+    ``indices`` / ``index_cls``: decode at these flat output pixels instead of the peaks.
+    """
+    heat_logits = outputs["heatmap"]
+    device, dtype = heat_logits.device, torch.float32
+    Wo = heat_logits.shape[-1]
+    P2 = P2.to(device=device, dtype=dtype)
+    pad_f = pad.to(device=device, dtype=dtype)[:, None, :]  # [B, 1, 2]
+    size = image_size.to(device=device)
+    heat, cls, pix = _peaks(heat_logits, max_detections, indices, index_cls)
+    ys = torch.div(pix, Wo, rounding_mode="floor")
+    peak = torch.stack((pix - ys * Wo, ys), dim=-1).to(dtype)  # [B, K, 2] out px
+
+    def at(key: str) -> Tensor:
+        return gather_at(outputs[key].float(), pix)
+
+    centre_2d = (peak + at("offset_2d")) * down_ratio - pad_f  # [B, K, 2] img px
+    half = at("size_2d") * (down_ratio / 2)
+    lim = (size.to(dtype) - 1)[:, None, :].repeat(1, 1, 2)  # [B, 1, 4]
+    box2d = torch.minimum(torch.cat((centre_2d - half, centre_2d + half), -1).clamp(min=0), lim)
+    raw_depth = at("depth")  # [B, K, 2]
+    z = decode_direct_depth(raw_depth[..., 0], depth_range)
+    log_sigma = raw_depth[..., 1]
+    dims = decode_dims(at("size_3d"), cls, dim_mean, size_residual)  # [B, K, 3]
+    centre_uv = (peak + at("offset_3d")) * down_ratio - pad_f  # [B, K, 2] img px
+    alpha = heading_from_bins(at("heading"))
+    out = {"valid": heat >= score_threshold, "cls": cls, "heat": heat, "peak": peak, "box2d": box2d, "dims": dims,
+           "alpha": alpha, "center_uv": centre_uv, "log_sigma": log_sigma}
+    out.update(place(out, P2=P2, depth=z, log_sigma=log_sigma))
+    bottom_uv, _ = Calibration(P2[:, None]).project(out["location"])  # [B, K, 2]
+    out["bottom_uv"] = bottom_uv
+    return out
+
+
+def place(decoded: dict[str, Tensor], *, P2: Tensor, depth: Tensor, log_sigma: Tensor) -> dict[str, Tensor]:
+    """``location``, ``ry``, ``depth``, ``sigma``, ``score`` of detections ``decoded`` placed at ``depth [B, K]``
+    with uncertainty ``log_sigma [B, K]``: the 3D centre unprojected at that depth (full ``P2 [B, 3, 4]``),
+    moved down by h/2; ``score = heat * exp(-log_sigma)`` (the release's confidence)."""
+    calib = Calibration(P2.to(depth.dtype)[:, None])  # [B, 1]
+    u, v = decoded["center_uv"].unbind(-1)
+    centre = calib.unproject(u, v, depth)  # [B, K, 3]
+    h = decoded["dims"][..., 0]
+    location = centre + torch.stack((torch.zeros_like(h), h / 2, torch.zeros_like(h)), dim=-1)
+    ry = ry_from_alpha(decoded["alpha"], centre[..., 0], centre[..., 2])
+    return {"location": location, "ry": ry, "depth": depth, "sigma": torch.exp(log_sigma),
+            "score": decoded["heat"] * torch.exp(-log_sigma)}

@@ -255,3 +255,47 @@ def test_loss_of_the_big_scene():
     expect = hand_losses(out, batch, size_residual=False, w=MonoDLELossWeights())
     for name in LOSS_NAMES:
         assert got[name].item() == pytest.approx(expect[name], rel=1e-5), name
+
+
+# ---------------------------------------------------------------------------------------------------------
+def _match(det: dict, batch: dict, b: int) -> list[tuple[int, int]]:
+    """(detection index, object slot) pairs of image b matched by their peak pixel."""
+    pairs = []
+    for m in batch["mask"][b].nonzero()[:, 0].tolist():
+        hit = (det["peak"][b] == batch["center"][b, m].float()).all(-1) & det["valid"][b]
+        assert hit.sum() == 1
+        pairs.append((int(hit.nonzero()[0, 0]), m))
+    return pairs
+
+
+@pytest.mark.parametrize("size_residual", [False, True])
+def test_decode_of_perfect_outputs_gives_the_ground_truth(size_residual):
+    from monocd.models.hosts.monodle import decode_monodle
+
+    batch = small_scene()
+    out = perfect_outputs(batch, size_residual=size_residual, log_sigma=-0.5)
+    det = decode_monodle(out, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], dim_mean=MEAN,
+                         size_residual=size_residual, max_detections=10)
+    assert int(det["valid"].sum()) == int(batch["mask"].sum())
+    for b in range(2):
+        for k, m in _match(det, batch, b):
+            assert torch.allclose(det["location"][b, k], batch["location"][b, m], atol=2e-3)
+            assert torch.allclose(det["dims"][b, k], batch["dims"][b, m], atol=1e-5)
+            assert math.cos(det["ry"][b, k] - batch["ry"][b, m]) == pytest.approx(1.0, abs=1e-8)
+            assert torch.allclose(det["box2d"][b, k], batch["box2d"][b, m], atol=1e-3)
+            assert det["score"][b, k].item() == pytest.approx(det["heat"][b, k].item() * math.exp(0.5), rel=1e-6)
+            # the bottom-face centre at the direct depth is where the ground truth's bottom centre projects
+            from monocd.geometry import Calibration
+
+            uv, _ = Calibration(batch["P2"][b]).project(batch["location"][b, m])
+            assert torch.allclose(det["bottom_uv"][b, k], uv, atol=2e-3)
+
+
+def test_threshold_is_on_the_heatmap_score():
+    from monocd.models.hosts.monodle import decode_monodle
+
+    batch = small_scene()
+    out = perfect_outputs(batch, log_sigma=3.0)  # exp(-3) = 0.05: every score below 0.2, every heat above
+    det = decode_monodle(out, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], dim_mean=MEAN)
+    assert int(det["valid"].sum()) == int(batch["mask"].sum())
+    assert (det["score"][det["valid"]] < 0.06).all()
