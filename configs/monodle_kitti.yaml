@@ -8,6 +8,15 @@ data:
   filters: {max_occlusion: 2, max_truncation: 0.5, min_box_height: 25, min_depth: 2, max_depth: 65}
   flip_prob: 0.5             # the release also crops / rescales (p 0.5) and masks the 3D losses there;
                              # our pipeline has flip only
+model:
+  host: monodle
+  complementary: false
+  backbone: dla34
+  pretrained: true           # ImageNet DLA-34 (the release loads it too)
+  neck: plain                # DLAUp with plain 3x3 convs (+ BN + ReLU), no DCN, as released
+  head_conv: 256             # every head: 3x3 conv (64 -> 256) + ReLU + 1x1
+  # size_3d regresses (h, w, l) directly: the release's default (meanshape: False); its paper's residual to
+  # the class mean is the host keyword size_residual=True (not a config field)
 decode:
   max_detections: 50
   score_threshold: 0.2       # on the heatmap score; the reported score is heat * exp(-log sigma)

@@ -142,6 +142,9 @@ def analyze(cfg: Config, model: torch.nn.Module, device: torch.device, *, split:
             "form: Eq. 15": {"comp_form": "eq15"},
             "form: Eq. 14": {},
         }
+        # a host without vertical segments (MonoDLE) has only Eq. 14 (its ``comp_forms``)
+        forms = getattr(build.host_class(cfg.model.host), "comp_forms", ("eq14", "z_glo", "eq15"))
+        variants = {k: v for k, v in variants.items() if v.get("comp_form", "eq14") in forms}
         cache: dict = {}
         for name, over in variants.items():
             key = tuple(sorted(over.items()))

@@ -31,6 +31,16 @@ BRANCHES_MONOCD = ("direct", "key_center", "key_02", "key_13", "comp_center", "c
 BRANCHES_BASELINE = BRANCHES_MONOCD[:4]
 
 
+def branch_names(cfg: Config) -> tuple[str, ...]:
+    """Names of the decoded depth branches (``depths`` columns): MonoFlex's 4 (+ 3 complementary), or another
+    host's own ``branch_names`` (+ its ``num_comp_depths`` complementary ones, e.g. MonoDLE: direct, comp_center)."""
+    from monocd.models.hosts import host_class
+
+    host = host_class(cfg.model.host)
+    own = BRANCHES_BASELINE if host.name == "monoflex" else tuple(host.branch_names)
+    return own + (BRANCHES_MONOCD[4:4 + host.num_comp_depths] if cfg.model.complementary else ())
+
+
 @dataclass
 class BranchRecords:
     """Per ground-truth object (N rows): the decoder read at its target centre."""
@@ -108,7 +118,7 @@ def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dat
     horizons: dict[str, tuple[float, float]] = {}
     frames: dict[str, DetectionRecords] = {}
     parts: list[BranchRecords] = []
-    branches = BRANCHES_MONOCD if cfg.model.complementary else BRANCHES_BASELINE
+    branches = branch_names(cfg)
     for batch in loader:
         batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         outputs = model(batch["image"], batch["edge_indices"], batch["edge_len"])
@@ -186,7 +196,7 @@ def depth_metrics(rec: BranchRecords | None) -> dict:
         j = rec.branches.index("comp_center")
         out["cs"] = comp.complementarity_score(out["esop_comp_center"], out["comp_center_mae"])
         out["y_glo_mae"] = comp.y_glo_mae(rec.y_glo, rec.y_true)
-    else:  # the baseline: ESOP between the keypoint and the direct depths (paper, Sec. 4.2)
+    elif "key_center" in rec.branches:  # the baseline: ESOP between the keypoint and the direct depths (Sec. 4.2)
         out["cs"] = comp.complementarity_score(out["esop_key_center"], out["key_center_mae"])
     return out
 

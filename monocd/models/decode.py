@@ -44,7 +44,7 @@ from monocd.models.terms import HEAT_CLAMP, sigmoid_clamped
 __all__ = [
     "COMP_FORMS", "HEAT_CLAMP", "MONOFLEX_GROUPS", "ORI_BIN_CENTERS", "Y_SOURCES", "branch_depths",
     "clamp_depth", "compensated_depths", "decode", "decode_alpha", "decode_dims", "decode_direct_depth",
-    "gather_at", "ground_planes", "keypoint_group_visible", "keypoint_segments", "result_lines",
+    "gather_at", "ground_planes", "heat_peaks", "keypoint_group_visible", "keypoint_segments", "result_lines",
     "sigmoid_clamped", "to_kitti_objects",
 ]
 
@@ -180,6 +180,36 @@ def keypoint_group_visible(kp_uv: Tensor, image_size: Tensor) -> Tensor:
 # ---------------------------------------------------------------------------------------------------------
 # decode
 # ---------------------------------------------------------------------------------------------------------
+def heat_peaks(
+    heat_logits: Tensor,  # [B, C, Ho, Wo]
+    max_detections: int,
+    indices: Tensor | None = None,  # [B, K] flat output pixels
+    index_cls: Tensor | None = None,  # [B, K]
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(heat [B, K], cls [B, K], pix [B, K], peak [B, K, 2] float (x, y) out px)`` of a class heatmap.
+
+    Peaks by 3x3 max-pool and top-``max_detections`` over classes and pixels (floor division); or, with
+    ``indices``, the heat at those flat pixels ``y * Wo + x`` (classes ``index_cls``, default 0).
+    """
+    B, C, Ho, Wo = heat_logits.shape
+    heat = sigmoid_clamped(heat_logits.float())
+    if indices is None:
+        pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
+        heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
+        K = min(max_detections, C * Ho * Wo)
+        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # [B, K]
+        cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
+        pix = flat - cls * (Ho * Wo)
+    else:  # read out at given pixels (e.g. the ground-truth centres, for the per-branch analysis)
+        pix = indices.to(device=heat.device, dtype=torch.long).clamp(0, Ho * Wo - 1)  # [B, K]
+        cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
+        cls = cls.clamp(0, C - 1)
+        score_heat = heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix)  # [B, K]
+    ys = torch.div(pix, Wo, rounding_mode="floor")
+    peak = torch.stack((pix - ys * Wo, ys), dim=-1).to(torch.float32)  # [B, K, 2] out px
+    return score_heat, cls, pix, peak
+
+
 def decode(
     outputs: dict[str, Tensor],
     *,
@@ -237,23 +267,8 @@ def decode(
     calib_k = Calibration(P2[:, None])  # batch shape [B, 1], broadcasts against [B, K]
 
     # -- peaks ---------------------------------------------------------------------------------------------
-    heat = sigmoid_clamped(heat_logits.float())
-    if indices is None:
-        pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
-        heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
-        K = min(max_detections, C * Ho * Wo)
-        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # [B, K]
-        cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
-        pix = flat - cls * (Ho * Wo)
-    else:  # read out at given pixels (e.g. the ground-truth centres, for the per-branch analysis)
-        pix = indices.to(device=heat.device, dtype=torch.long).clamp(0, Ho * Wo - 1)  # [B, K]
-        cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
-        cls = cls.clamp(0, C - 1)
-        K = pix.shape[1]
-        score_heat = heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix)  # [B, K]
-    ys = torch.div(pix, Wo, rounding_mode="floor")
-    xs = pix - ys * Wo
-    peak = torch.stack((xs, ys), dim=-1).to(dtype)  # [B, K, 2] out px
+    score_heat, cls, pix, peak = heat_peaks(heat_logits, max_detections, indices, index_cls)
+    K = pix.shape[1]
     valid = score_heat >= score_threshold
 
     def at(key: str) -> Tensor:

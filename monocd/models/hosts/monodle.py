@@ -61,15 +61,29 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from monocd.data.targets import encode_targets as _encode_targets
 from monocd.errors import MonocdError
 from monocd.geometry import Calibration, ry_from_alpha, wrap_angle
-from monocd.models.decode import decode_direct_depth, gather_at, sigmoid_clamped
-from monocd.models.losses import focal_loss
+from monocd.models.complementary import (
+    ComplementaryBranch,
+    HostObjects,
+    compensated_depth_loss,
+    complementary_depths_for,
+    ground_height,
+    ground_planes,
+    horizon_hm_loss,
+    merge_depths,
+    out_to_img,
+)
+from monocd.models.decode import decode_direct_depth, gather_at, heat_peaks
+from monocd.models.losses import LossWeights, training_y_glo
+from monocd.models.terms import focal_loss, masked_sum
 
 #: The heads in the release's order: (output key, channels); ``None`` = the number of classes.
 HEADS: tuple[tuple[str, int | None], ...] = (
@@ -80,7 +94,10 @@ HEATMAP_BIAS = -2.19  # as released: sigmoid(-2.19) = 0.1
 REGRESSION_INIT_STD = 0.001
 NUM_HEADING_BINS = 12
 HEADING_BIN_WIDTH = 2 * math.pi / NUM_HEADING_BINS
-#: Names of the returned loss terms, in the release's order.
+MIN_DIM = 0.01  # metres: decoded sizes are clamped to stay positive (the release does not clamp)
+LOG_SQRT2 = 0.5 * math.log(2.0)
+#: Names of MonoDLE's own loss terms, in the release's order (``complementary`` adds
+#: ``compensated_depth_loss`` and ``horizon_hm_loss``).
 LOSS_NAMES: tuple[str, ...] = (
     "hm_loss", "offset2d_loss", "size2d_loss", "offset3d_loss", "depth_loss", "size3d_loss", "heading_loss",
 )
@@ -187,13 +204,37 @@ def monodle_targets(batch: dict[str, Tensor], *, dim_mean: Tensor, size_residual
 # ---------------------------------------------------------------------------------------------------------
 # losses
 # ---------------------------------------------------------------------------------------------------------
-def _masked_sum(values: Tensor, mask: Tensor) -> Tensor:
-    return torch.where(mask, values, torch.zeros_like(values)).sum()
-
-
 def laplacian_depth_loss(depth: Tensor, log_sigma: Tensor, target: Tensor) -> Tensor:
     """``sqrt(2) exp(-c) |d - d*| + c`` elementwise (MonoDLE's aleatoric depth loss, c = log sigma)."""
     return math.sqrt(2.0) * torch.exp(-log_sigma) * (depth - target).abs() + log_sigma
+
+
+def check_comp_form(comp_form: str) -> None:
+    """MonoDLE has no vertical keypoint segments: only Eq. 14 at the projected 3D centre is defined."""
+    if comp_form != "eq14":
+        raise MonocdError(f"model.comp_form={comp_form!r} needs the bottom / top rows of vertical keypoint segments; "
+                          "the MonoDLE host has none (it gives Eq. 14 at the projected 3D centre): use 'eq14'")
+
+
+def decode_dims(raw: Tensor, cls: Tensor, dim_mean: Tensor, size_residual: bool) -> Tensor:
+    """(h, w, l) ``[..., 3]`` from the raw ``size_3d [..., 3]``: itself, or plus the class mean, >= MIN_DIM."""
+    if size_residual:
+        raw = raw + dim_mean.to(device=raw.device, dtype=raw.dtype)[cls.clamp(0, dim_mean.shape[0] - 1)]
+    return raw.clamp(min=MIN_DIM)
+
+
+def monodle_objects(depth: Tensor, log_sigma: Tensor, height: Tensor, center_v: Tensor, ground_uv: Tensor,
+                    seg_valid: Tensor | None = None) -> HostObjects:
+    """MonoDLE's :class:`HostObjects` (leading dims ``[..]``): D = 1 (the direct depth), S = 1 segment with
+    bottom = top = the projected 3D-centre row ``center_v`` (Eq. 14 at the box centre), G = 1.
+
+    ``log_sigma`` is MonoDLE's c = log sigma of its loss ``sqrt(2) e^-c |d - d*| + c``; the record holds
+    ``c - log sqrt(2)``, the log of the Laplace scale b that the complementary depth's loss
+    ``|d - d*| e^-u + u`` learns as u, so the merge (Eq. 2) weighs both on the same scale.
+    """
+    return HostObjects(depths=depth[..., None], log_sigmas=(log_sigma - LOG_SQRT2)[..., None], height=height,
+                       seg_v=torch.stack((center_v, center_v), dim=-1)[..., None, :], groups=((0,),),
+                       ground_uv=ground_uv, seg_valid=seg_valid)
 
 
 def monodle_losses(
@@ -201,20 +242,42 @@ def monodle_losses(
     batch: dict[str, Tensor],
     *,
     dim_mean: Tensor,
-    size_residual: bool = False,
-    weights: MonoDLELossWeights = MonoDLELossWeights(),
+    weights: LossWeights | None = None,
+    complementary: bool = False,
+    camera_height: float = 1.65,
     down_ratio: int = 4,
     depth_range: tuple[float, float] = (0.1, 100.0),
+    y_range: tuple[float, float] = (-2.14, 4.09),
+    uncertainty_range: tuple[float, float] = (-10.0, 10.0),
+    comp_form: str = "eq14",
+    comp_gradient: bool = True,
+    y_source: str = "horizon",
+    horizon_fit: str = "ls",
     num_positive_reducer: Callable[[Tensor], Tensor] | None = None,
     num_replicas: int = 1,
+    zero_if_empty: bool = False,
+    size_residual: bool = False,
+    host_weights: MonoDLELossWeights = MonoDLELossWeights(),
 ) -> dict[str, Tensor]:
-    """MonoDLE's named, weighted loss terms (:data:`LOSS_NAMES`; module docstring). Their sum is the objective.
+    """MonoDLE's named, weighted loss terms (:data:`LOSS_NAMES`; module docstring), plus with
+    ``complementary`` MonoCD's ``compensated_depth_loss`` and ``horizon_hm_loss`` (weights
+    ``weights.compensated_depth``, ``weights.horizon_hm``). Their sum is the objective.
 
     Predictions are read at the ground-truth integer centres; values at empty slots are detached, so nothing
     computed there reaches the network. Under DDP ``num_positive_reducer`` sums the counts over the
     ``num_replicas`` processes before ``max(1, .)`` (the size-3D compensation weight stays per process).
-    A batch without objects gives the heatmap's negative term and zero regression terms (as released).
+    A batch without objects gives the heatmap's negative term and zero regression terms, as released
+    (``zero_if_empty=True``: every term zero, MonoFlex's guard).
+
+    The complementary depth (one, Eq. 14 at the projected 3D centre): from the predicted 3D-centre row
+    (``center + offset_3d``) and height, with ``y_glo`` taken once at the ground-truth bottom centre
+    (:func:`monocd.models.losses.training_y_glo`, no gradient) on the ``y_source`` plane; its group is valid
+    where the 3D centre projects inside the image (``~trunc``), invalid groups only push their sigma up.
+    ``comp_gradient=False`` lets it train only its sigma. ``comp_form`` must be ``eq14`` (no segments).
     """
+    weights = weights or LossWeights()
+    w = host_weights
+
     def norm(count: Tensor) -> Tensor:
         c = count.to(torch.float32)
         if num_positive_reducer is not None:
@@ -234,82 +297,124 @@ def monodle_losses(
         g = gather_at(outputs[key].float(), index)
         return torch.where(mask[..., None], g, g.detach())
 
+    def gt(key: str, dtype=torch.float32) -> Tensor:
+        return batch[key].to(device=device, dtype=dtype)
+
     n_2d, n_3d = norm(mask_2d.sum()), norm(mask_3d.sum())
     losses: dict[str, Tensor] = {}
 
-    hm_sum, hm_pos = focal_loss(heat_logits, batch["heatmap"].to(device))
-    losses["hm_loss"] = weights.hm * hm_sum / norm(hm_pos)
+    hm_sum, hm_pos = focal_loss(heat_logits, gt("heatmap"))
+    losses["hm_loss"] = w.hm * hm_sum / norm(hm_pos)
 
     l1_off2d = (read("offset_2d", mask_2d) - t["offset_2d"]).abs().sum(-1)  # [B, M]
-    losses["offset2d_loss"] = weights.offset2d * _masked_sum(l1_off2d, mask_2d) / (2 * n_2d)
+    losses["offset2d_loss"] = w.offset2d * masked_sum(l1_off2d, mask_2d) / (2 * n_2d)
     l1_size2d = (read("size_2d", mask_2d) - t["size_2d"]).abs().sum(-1)
-    losses["size2d_loss"] = weights.size2d * _masked_sum(l1_size2d, mask_2d) / (2 * n_2d)
+    losses["size2d_loss"] = w.size2d * masked_sum(l1_size2d, mask_2d) / (2 * n_2d)
 
-    off3d_gt = batch["offset_3d"].to(device=device, dtype=torch.float32)
-    l1_off3d = (read("offset_3d", mask_3d) - off3d_gt).abs().sum(-1)
-    losses["offset3d_loss"] = weights.offset3d * _masked_sum(l1_off3d, mask_3d) / (2 * n_3d)
+    off3d = read("offset_3d", mask_3d)  # [B, M, 2]
+    losses["offset3d_loss"] = w.offset3d * masked_sum((off3d - gt("offset_3d")).abs().sum(-1), mask_3d) / (2 * n_3d)
 
     raw_depth = read("depth", mask_3d)  # [B, M, 2]
     z = decode_direct_depth(raw_depth[..., 0], depth_range)
-    z_gt = batch["depth"].to(device=device, dtype=torch.float32)
-    per = laplacian_depth_loss(z, raw_depth[..., 1], z_gt)
-    losses["depth_loss"] = weights.depth * _masked_sum(per, mask_3d) / n_3d
+    z_gt = gt("depth")
+    losses["depth_loss"] = w.depth * masked_sum(laplacian_depth_loss(z, raw_depth[..., 1], z_gt), mask_3d) / n_3d
 
-    dims_gt = batch["dims"].to(device=device, dtype=torch.float32)
+    dims_gt = gt("dims")
     dim_safe = torch.where(mask_3d[..., None], dims_gt, torch.ones_like(dims_gt)).clamp(min=1e-3)  # [B, M, 3]
-    err = (read("size_3d", mask_3d) - t["size_3d"]).abs()  # [B, M, 3]
+    raw_size = read("size_3d", mask_3d)
+    err = (raw_size - t["size_3d"]).abs()  # [B, M, 3]
     m3 = mask_3d[..., None].expand_as(err)
     scaled = err / dim_safe
     with torch.no_grad():
-        num, den = _masked_sum(err, m3), _masked_sum(scaled, m3)
+        num, den = masked_sum(err, m3), masked_sum(scaled, m3)
         compensation = torch.where(den > 0, num / den.clamp(min=1e-12), torch.ones_like(den))
-    losses["size3d_loss"] = weights.size3d * compensation * _masked_sum(scaled, m3) / (3 * n_3d)
+    losses["size3d_loss"] = w.size3d * compensation * masked_sum(scaled, m3) / (3 * n_3d)
 
     heading = read("heading", mask_2d)  # [B, M, 24]
     ce = F.cross_entropy(heading[..., :NUM_HEADING_BINS].flatten(0, 1), t["heading_bin"].flatten(),
                          reduction="none").view_as(mask_2d)
     res = heading[..., NUM_HEADING_BINS:].gather(-1, t["heading_bin"][..., None])[..., 0]
-    per_h = ce + (res - t["heading_res"]).abs()
-    losses["heading_loss"] = weights.heading * _masked_sum(per_h, mask_2d) / n_2d
-    return {name: losses[name] for name in LOSS_NAMES}
+    losses["heading_loss"] = w.heading * masked_sum(ce + (res - t["heading_res"]).abs(), mask_2d) / n_2d
 
-
-def check_comp_form(comp_form: str) -> None:
-    """MonoDLE has no vertical keypoint segments: only Eq. 14 at the projected 3D centre is defined."""
-    if comp_form != "eq14":
-        raise MonocdError(f"model.comp_form={comp_form!r} needs the bottom / top rows of vertical keypoint segments; "
-                          "the MonoDLE host has none (it gives Eq. 14 at the projected 3D centre): use 'eq14'")
+    if complementary:
+        check_comp_form(comp_form)
+        pad = gt("pad")[:, None, :]  # [B, 1, 2]
+        P2 = gt("P2")
+        center_f = center.to(torch.float32)
+        height = decode_dims(raw_size, gt("cls", torch.long), dim_mean, size_residual)[..., 0]  # [B, M]
+        center_v = out_to_img(center_f[..., 1] + off3d[..., 1], pad[..., 1], down_ratio)  # [B, M] img px
+        bottom = out_to_img(center_f + gt("keypoints")[..., 8, :], pad, down_ratio)  # GT bottom centre
+        objects = monodle_objects(z, raw_depth[..., 1], height, center_v, bottom)
+        y_ground = training_y_glo(outputs, batch, camera_height=camera_height, down_ratio=down_ratio,
+                                  y_range=y_range, y_source=y_source, horizon_fit=horizon_fit)  # [B, M]
+        z_comp = complementary_depths_for(objects, y_ground, Calibration(P2[:, None]), comp_form, depth_range,
+                                          detach_inputs=not comp_gradient)  # [B, M, 1]
+        u_comp = read("comp_log_sigma", mask_3d).clamp(*uncertainty_range)  # [B, M, 1]
+        trunc = gt("trunc", torch.bool)
+        ok, bad = (mask_3d & ~trunc)[..., None], (mask_3d & trunc)[..., None]
+        losses["compensated_depth_loss"] = compensated_depth_loss(
+            z_comp, u_comp, z_gt, group_valid=ok, group_invalid=bad, n_valid=norm(ok.sum()),
+            n_invalid=norm(bad.sum()), weight=weights.compensated_depth)
+        losses["horizon_hm_loss"] = horizon_hm_loss(outputs["horizon"], gt("horizon_heatmap"),
+                                                    weight=weights.horizon_hm, norm=norm)
+    if zero_if_empty:
+        total = mask_2d.sum().to(torch.float32)
+        if num_positive_reducer is not None:
+            total = num_positive_reducer(total)
+        losses = {k: v * (total > 0).to(torch.float32) for k, v in losses.items()}
+    return losses
 
 
 # ---------------------------------------------------------------------------------------------------------
 # decode
 # ---------------------------------------------------------------------------------------------------------
-MIN_DIM = 0.01  # metres: decoded sizes are clamped to stay positive (the release does not clamp)
+def monodle_host_objects(
+    outputs: dict[str, Tensor],
+    *,
+    index: Tensor,  # [B, N] flat output pixels
+    cls: Tensor,  # [B, N]
+    pad: Tensor,  # [B, 2]
+    dim_mean: Tensor,  # [C, 3]
+    down_ratio: int = 4,
+    P2: Tensor | None = None,  # [B, 3, 4]
+    image_size: Tensor | None = None,  # [B, 2] (W, H): gives seg_valid
+    depth_range: tuple[float, float] = (0.1, 100.0),
+    uncertainty_range: tuple[float, float] | None = None,
+    size_residual: bool = False,
+) -> HostObjects:
+    """The contract record of the objects at ``index`` (``[B, N]``), from the predictions alone.
 
+    ``ground_uv`` (where ``y_glo`` is read) is the bottom-face centre: the projected 3D centre unprojected at
+    the direct depth, moved down by h/2 and projected again (full ``P2``). For a box at its true depth this
+    is exactly its bottom centre, and a depth error moves it only along the object's vertical, which changes
+    ``y_glo`` only through the road's tilt. The 2D box bottom, the other candidate, is the lowest projected
+    corner, not the bottom centre (tens of pixels below it for a near car), and is cut by truncation and
+    occlusion. ``seg_valid [B, N, 1]``: the 3D centre projects inside the image.
+    """
+    if P2 is None:
+        raise ValueError("MonoDLEHost.host_objects needs P2 for the bottom-centre point")
+    Wo = outputs["heatmap"].shape[-1]
+    pix = index.to(torch.long)
+    peak = torch.stack((pix % Wo, torch.div(pix, Wo, rounding_mode="floor")), dim=-1).float()  # [B, N, 2]
 
-def decode_dims(raw: Tensor, cls: Tensor, dim_mean: Tensor, size_residual: bool) -> Tensor:
-    """(h, w, l) ``[..., 3]`` from the raw ``size_3d [..., 3]``: itself, or plus the class mean, >= MIN_DIM."""
-    if size_residual:
-        raw = raw + dim_mean.to(device=raw.device, dtype=raw.dtype)[cls.clamp(0, dim_mean.shape[0] - 1)]
-    return raw.clamp(min=MIN_DIM)
+    def at(key: str) -> Tensor:
+        return gather_at(outputs[key].float(), pix)
 
-
-def _peaks(heat_logits: Tensor, max_detections: int, indices: Tensor | None, index_cls: Tensor | None
-           ) -> tuple[Tensor, Tensor, Tensor]:
-    """``(heat [B, K], cls [B, K], flat pixel [B, K])``: 3x3 max-pool peaks and top-K over classes and
-    pixels, or the heat at the given ``indices`` / ``index_cls``."""
-    B, C, Ho, Wo = heat_logits.shape
-    heat = sigmoid_clamped(heat_logits.float())
-    if indices is None:
-        pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
-        heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
-        score, flat = heat.reshape(B, -1).topk(min(max_detections, C * Ho * Wo), dim=1)  # [B, K]
-        cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
-        return score, cls, flat - cls * (Ho * Wo)
-    pix = indices.to(device=heat.device, dtype=torch.long).clamp(0, Ho * Wo - 1)
-    cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
-    cls = cls.clamp(0, C - 1)
-    return heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix), cls, pix
+    raw_depth = at("depth")
+    z = decode_direct_depth(raw_depth[..., 0], depth_range)  # [B, N]
+    log_sigma = raw_depth[..., 1]
+    if uncertainty_range is not None:
+        log_sigma = log_sigma.clamp(*uncertainty_range)
+    h = decode_dims(at("size_3d"), cls, dim_mean, size_residual)[..., 0]
+    center_uv = out_to_img(peak + at("offset_3d"), pad.to(peak)[:, None, :], down_ratio)  # [B, N, 2] img px
+    calib = Calibration(P2.to(peak)[:, None])  # [B, 1]
+    centre = calib.unproject(center_uv[..., 0], center_uv[..., 1], z)  # [B, N, 3]
+    bottom_uv, _ = calib.project(centre + torch.stack((torch.zeros_like(h), h / 2, torch.zeros_like(h)), -1))
+    seg_valid = None
+    if image_size is not None:
+        lim = (image_size.to(peak) - 1)[:, None, :]  # [B, 1, 2]
+        seg_valid = ((center_uv >= 0) & (center_uv <= lim)).all(-1, keepdim=True)  # [B, N, 1]
+    return monodle_objects(z, log_sigma, h, center_uv[..., 1], bottom_uv, seg_valid)
 
 
 def decode_monodle(
@@ -319,62 +424,135 @@ def decode_monodle(
     pad: Tensor,
     image_size: Tensor,
     dim_mean: Tensor,
-    size_residual: bool = False,
+    complementary: bool = False,
     down_ratio: int = 4,
     max_detections: int = 50,
     score_threshold: float = 0.2,
+    camera_height: float = 1.65,
+    horizon_fit: str = "ls",
+    ransac_seed: int = 0,
+    mask_invalid_groups: bool = False,
     depth_range: tuple[float, float] = (0.1, 100.0),
+    y_range: tuple[float, float] = (-2.14, 4.09),
+    y_source: str = "horizon",
+    plane: Tensor | None = None,
+    comp_form: str = "eq14",
     indices: Tensor | None = None,
     index_cls: Tensor | None = None,
+    uncertainty_as_confidence: bool = True,
+    size_residual: bool = False,
 ) -> dict[str, Tensor]:
-    """MonoDLE's own detections ``[B, K, ...]`` from its direct depth (module docstring, "Decoding").
+    """MonoDLE's detections ``[B, K, ...]``: the "Decoded detections" dict of ``docs/interfaces.md``
+    (module docstring, "Decoding"), keywords as :func:`monocd.models.decode.decode`.
 
-    Besides the keys of ``docs/interfaces.md`` ("Decoded detections") that MonoDLE defines (``valid``, ``cls``,
-    ``score``, ``heat``, ``box2d``, ``dims``, ``location``, ``ry``, ``alpha``, ``depth``, ``sigma``, ``peak``)
-    it returns ``center_uv [B, K, 2]`` (the projected 3D centre, img px), ``log_sigma [B, K]`` (c of the
-    direct depth) and ``bottom_uv [B, K, 2]`` (the bottom-face centre projected at the direct depth, img px).
-    ``indices`` / ``index_cls``: decode at these flat output pixels instead of the peaks.
+    ``depths`` / ``sigmas`` ``[B, K, 1 or 2]``: the direct depth [and the complementary one]; ``sigmas`` are
+    Laplace scales b (as for every host; MonoDLE's c = log(sqrt(2) b)). ``depth`` / ``sigma``: their merge
+    (Eq. 2), or the direct depth. ``score = heat * exp(-c)`` with ``c = log(sqrt(2) sigma)`` (exactly the
+    release's confidence without the branch), or ``heat`` with ``uncertainty_as_confidence=False``.
+    ``keypoints`` is ``[B, K, 0, 2]`` (no keypoints). ``mask_invalid_groups`` leaves the complementary depth
+    out where the 3D centre projects outside the image.
     """
     heat_logits = outputs["heatmap"]
     device, dtype = heat_logits.device, torch.float32
-    Wo = heat_logits.shape[-1]
+    B = heat_logits.shape[0]
     P2 = P2.to(device=device, dtype=dtype)
-    pad_f = pad.to(device=device, dtype=dtype)[:, None, :]  # [B, 1, 2]
+    pad_f = pad.to(device=device, dtype=dtype)
     size = image_size.to(device=device)
-    heat, cls, pix = _peaks(heat_logits, max_detections, indices, index_cls)
-    ys = torch.div(pix, Wo, rounding_mode="floor")
-    peak = torch.stack((pix - ys * Wo, ys), dim=-1).to(dtype)  # [B, K, 2] out px
+    heat, cls, pix, peak = heat_peaks(heat_logits, max_detections, indices, index_cls)
+    K = pix.shape[1]
 
     def at(key: str) -> Tensor:
         return gather_at(outputs[key].float(), pix)
 
-    centre_2d = (peak + at("offset_2d")) * down_ratio - pad_f  # [B, K, 2] img px
+    centre_2d = out_to_img(peak + at("offset_2d"), pad_f[:, None, :], down_ratio)  # [B, K, 2] img px
     half = at("size_2d") * (down_ratio / 2)
     lim = (size.to(dtype) - 1)[:, None, :].repeat(1, 1, 2)  # [B, 1, 4]
     box2d = torch.minimum(torch.cat((centre_2d - half, centre_2d + half), -1).clamp(min=0), lim)
-    raw_depth = at("depth")  # [B, K, 2]
-    z = decode_direct_depth(raw_depth[..., 0], depth_range)
-    log_sigma = raw_depth[..., 1]
     dims = decode_dims(at("size_3d"), cls, dim_mean, size_residual)  # [B, K, 3]
-    centre_uv = (peak + at("offset_3d")) * down_ratio - pad_f  # [B, K, 2] img px
-    alpha = heading_from_bins(at("heading"))
-    out = {"valid": heat >= score_threshold, "cls": cls, "heat": heat, "peak": peak, "box2d": box2d, "dims": dims,
-           "alpha": alpha, "center_uv": centre_uv, "log_sigma": log_sigma}
-    out.update(place(out, P2=P2, depth=z, log_sigma=log_sigma))
-    bottom_uv, _ = Calibration(P2[:, None]).project(out["location"])  # [B, K, 2]
-    out["bottom_uv"] = bottom_uv
-    return out
+    objects = monodle_host_objects(outputs, index=pix, cls=cls, pad=pad_f, dim_mean=dim_mean, down_ratio=down_ratio,
+                                   P2=P2, image_size=size, depth_range=depth_range, size_residual=size_residual)
 
+    calib_k = Calibration(P2[:, None])  # [B, 1]
+    horizon_line, plane_b = ground_planes(
+        outputs, Calibration(P2), pad=pad_f, image_size=size, down_ratio=down_ratio, camera_height=camera_height,
+        y_source=y_source, plane=plane, horizon_fit=horizon_fit, ransac_seed=ransac_seed)
+    if plane_b is not None:
+        yg = ground_height(plane_b, calib_k, objects.ground_uv, y_range)  # [B, K]
+    else:
+        yg = torch.full((B, K), math.nan, device=device, dtype=dtype)
+        horizon_line = torch.full((B, 2), math.nan, device=device, dtype=dtype)
+        plane_b = torch.full((B, 4), math.nan, device=device, dtype=dtype)
+    z_comp = None
+    if complementary:
+        check_comp_form(comp_form)
+        z_comp = complementary_depths_for(objects, yg, calib_k, comp_form, depth_range)  # [B, K, 1]
+    assert objects.seg_valid is not None
+    branch_valid = torch.cat([torch.ones_like(objects.seg_valid)] + ([objects.seg_valid] if complementary else []), -1)
+    if not mask_invalid_groups:
+        branch_valid = torch.ones_like(branch_valid)
+    depth, sigma, depths, sigmas = merge_depths(
+        objects.depths, objects.log_sigmas, z_comp, at("comp_log_sigma") if complementary else None,
+        branch_valid if mask_invalid_groups else None)
+    score = heat * torch.exp(-(torch.log(sigma) + LOG_SQRT2)) if uncertainty_as_confidence else heat
 
-def place(decoded: dict[str, Tensor], *, P2: Tensor, depth: Tensor, log_sigma: Tensor) -> dict[str, Tensor]:
-    """``location``, ``ry``, ``depth``, ``sigma``, ``score`` of detections ``decoded`` placed at ``depth [B, K]``
-    with uncertainty ``log_sigma [B, K]``: the 3D centre unprojected at that depth (full ``P2 [B, 3, 4]``),
-    moved down by h/2; ``score = heat * exp(-log_sigma)`` (the release's confidence)."""
-    calib = Calibration(P2.to(depth.dtype)[:, None])  # [B, 1]
-    u, v = decoded["center_uv"].unbind(-1)
-    centre = calib.unproject(u, v, depth)  # [B, K, 3]
-    h = decoded["dims"][..., 0]
+    u, v = out_to_img(peak + at("offset_3d"), pad_f[:, None, :], down_ratio).unbind(-1)
+    centre = calib_k.unproject(u, v, depth)  # [B, K, 3]
+    h = dims[..., 0]
     location = centre + torch.stack((torch.zeros_like(h), h / 2, torch.zeros_like(h)), dim=-1)
-    ry = ry_from_alpha(decoded["alpha"], centre[..., 0], centre[..., 2])
-    return {"location": location, "ry": ry, "depth": depth, "sigma": torch.exp(log_sigma),
-            "score": decoded["heat"] * torch.exp(-log_sigma)}
+    alpha = heading_from_bins(at("heading"))
+    ry = ry_from_alpha(alpha, centre[..., 0], centre[..., 2])
+    return {
+        "valid": heat >= score_threshold, "cls": cls, "score": score, "heat": heat, "box2d": box2d, "dims": dims,
+        "location": location, "ry": ry, "alpha": alpha, "depths": depths, "sigmas": sigmas,
+        "branch_valid": branch_valid, "depth": depth, "sigma": sigma, "y_glo": yg, "peak": peak,
+        "keypoints": torch.zeros(B, K, 0, 2, device=device, dtype=dtype), "horizon_line": horizon_line,
+        "ground_plane": plane_b,
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the host
+# ---------------------------------------------------------------------------------------------------------
+class MonoDLEHost(MonoDLEHead):
+    """MonoDLE heads + losses + decode behind the host contract (:mod:`monocd.models.hosts.base`).
+
+    With ``complementary`` (a :class:`ComplementaryBranch` with ``num_depths=1`` and its own stems) the
+    forward also returns ``horizon [B, 1, Ho, Wo]`` and ``comp_log_sigma [B, 1, Ho, Wo]``.
+    """
+
+    name: ClassVar[str] = "monodle"
+    num_comp_depths: ClassVar[int] = 1
+    fuses_complementary_stems: ClassVar[bool] = False
+    branch_names: ClassVar[tuple[str, ...]] = ("direct",)
+    #: the complementary forms it defines (no vertical segments: Eq. 14 at the projected 3D centre only)
+    comp_forms: ClassVar[tuple[str, ...]] = ("eq14",)
+    target_keys: ClassVar[tuple[str, ...]] = (
+        "heatmap", "horizon_heatmap", "mask", "cls", "center", "offset_3d", "trunc", "box2d", "keypoints", "dims",
+        "depth", "alpha", "P2", "pad", "image_size", "ground_plane")
+
+    def __init__(
+        self,
+        *,
+        in_channels: int = 64,
+        num_classes: int = 1,
+        head_conv: int = 256,
+        complementary: ComplementaryBranch | None = None,
+    ) -> None:
+        super().__init__(in_channels, num_classes, head_conv)
+        if complementary is not None and (complementary.stems is None or complementary.num_depths != 1):
+            raise MonocdError("the MonoDLE host carries a ComplementaryBranch(own_stems=True, num_depths=1)")
+        self.complementary = complementary
+
+    def forward(self, features: Tensor, edge_indices: Tensor | None = None,
+                edge_len: Tensor | None = None) -> dict[str, Tensor]:  # no edge fusion: the extras are unused
+        out = super().forward(features)
+        if self.complementary is not None:
+            out.update(self.complementary(features))
+        return out
+
+    losses = staticmethod(monodle_losses)
+    host_objects = staticmethod(monodle_host_objects)
+    decode = staticmethod(decode_monodle)
+    #: the shared Batch (``monocd.data.targets.encode_targets``); MonoDLE's own targets are derived from it
+    #: in the loss (:func:`monodle_targets`)
+    encode_targets = staticmethod(_encode_targets)

@@ -13,6 +13,7 @@ from monocd.models.hosts.monodle import (
     LOSS_NAMES,
     MonoDLEHead,
     MonoDLELossWeights,
+    decode_monodle,
     heading_from_bins,
     heading_to_bin,
     monodle_losses,
@@ -187,7 +188,7 @@ def test_every_loss_term_against_the_hand_computation(size_residual):
     batch = small_scene()
     out = random_outputs(batch, seed=3)
     w = MonoDLELossWeights(hm=1.3, offset2d=0.7, size2d=1.1, offset3d=0.9, depth=1.7, size3d=0.6, heading=1.2)
-    got = monodle_losses(out, batch, dim_mean=MEAN, size_residual=size_residual, weights=w)
+    got = monodle_losses(out, batch, dim_mean=MEAN, size_residual=size_residual, host_weights=w)
     assert tuple(got) == LOSS_NAMES
     expect = hand_losses(out, batch, size_residual=size_residual, w=w)
     for name in LOSS_NAMES:
@@ -270,30 +271,55 @@ def _match(det: dict, batch: dict, b: int) -> list[tuple[int, int]]:
 
 @pytest.mark.parametrize("size_residual", [False, True])
 def test_decode_of_perfect_outputs_gives_the_ground_truth(size_residual):
-    from monocd.models.hosts.monodle import decode_monodle
-
     batch = small_scene()
     out = perfect_outputs(batch, size_residual=size_residual, log_sigma=-0.5)
     det = decode_monodle(out, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], dim_mean=MEAN,
                          size_residual=size_residual, max_detections=10)
     assert int(det["valid"].sum()) == int(batch["mask"].sum())
+    assert det["depths"].shape == (2, 10, 1) and det["keypoints"].shape == (2, 10, 0, 2)
     for b in range(2):
         for k, m in _match(det, batch, b):
             assert torch.allclose(det["location"][b, k], batch["location"][b, m], atol=2e-3)
             assert torch.allclose(det["dims"][b, k], batch["dims"][b, m], atol=1e-5)
             assert math.cos(det["ry"][b, k] - batch["ry"][b, m]) == pytest.approx(1.0, abs=1e-8)
             assert torch.allclose(det["box2d"][b, k], batch["box2d"][b, m], atol=1e-3)
-            assert det["score"][b, k].item() == pytest.approx(det["heat"][b, k].item() * math.exp(0.5), rel=1e-6)
-            # the bottom-face centre at the direct depth is where the ground truth's bottom centre projects
-            from monocd.geometry import Calibration
+            # the release's confidence: heat * exp(-c), c = -0.5; sigma is the Laplace scale e^c / sqrt(2)
+            assert det["score"][b, k].item() == pytest.approx(det["heat"][b, k].item() * math.exp(0.5), rel=1e-5)
+            assert det["sigma"][b, k].item() == pytest.approx(math.exp(-0.5) / math.sqrt(2), rel=1e-6)
+            assert det["depth"][b, k].item() == pytest.approx(batch["depth"][b, m].item(), rel=1e-5)
 
-            uv, _ = Calibration(batch["P2"][b]).project(batch["location"][b, m])
-            assert torch.allclose(det["bottom_uv"][b, k], uv, atol=2e-3)
+
+def test_host_objects_read_y_glo_at_the_bottom_centre():
+    """ground_uv is the bottom-face centre; with the true plane, y_glo there is the box's own y, and Eq. 14 at
+    the projected 3D centre gives back the true depth."""
+    from monocd.geometry import Calibration
+    from monocd.models.complementary import complementary_depths_for, ground_height
+    from monocd.models.hosts.monodle import monodle_host_objects
+
+    batch = small_scene()
+    out = perfect_outputs(batch)
+    b, m = batch["mask"].nonzero(as_tuple=True)
+    Wo = out["heatmap"].shape[-1]
+    index = batch["center"][..., 1] * Wo + batch["center"][..., 0]  # [B, M]
+    obj = monodle_host_objects(out, index=index, cls=batch["cls"], pad=batch["pad"], dim_mean=MEAN, P2=batch["P2"],
+                               image_size=batch["image_size"])
+    assert obj.seg_v.shape == (2, 8, 1, 2) and obj.groups == ((0,),) and obj.depths.shape == (2, 8, 1)
+    calib = Calibration(batch["P2"][:, None])
+    uv, _ = calib.project(batch["location"])  # [B, M, 2] true bottom centres
+    assert torch.allclose(obj.ground_uv[b, m], uv[b, m], atol=2e-3)
+    centre_uv, _ = calib.project(batch["location"] - torch.stack(
+        (torch.zeros_like(batch["depth"]), batch["dims"][..., 0] / 2, torch.zeros_like(batch["depth"])), -1))
+    assert torch.allclose(obj.seg_v[b, m, 0, 0], centre_uv[b, m, 1], atol=1e-3)
+    assert torch.equal(obj.seg_v[..., 0], obj.seg_v[..., 1])
+    yg = ground_height(batch["ground_plane"], calib, obj.ground_uv)
+    assert torch.allclose(yg[b, m], batch["location"][b, m, 1], atol=1e-3)
+    z = complementary_depths_for(obj, yg, calib)[..., 0]
+    assert torch.allclose(z[b, m], batch["depth"][b, m], rtol=1e-3)
+    # the log sigmas of the record are the Laplace scale: c - log sqrt(2)
+    assert torch.allclose(obj.log_sigmas[b, m, 0], torch.full_like(z[b, m], -1.0 - 0.5 * math.log(2)))
 
 
 def test_threshold_is_on_the_heatmap_score():
-    from monocd.models.hosts.monodle import decode_monodle
-
     batch = small_scene()
     out = perfect_outputs(batch, log_sigma=3.0)  # exp(-3) = 0.05: every score below 0.2, every heat above
     det = decode_monodle(out, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], dim_mean=MEAN)
