@@ -325,3 +325,196 @@ def test_threshold_is_on_the_heatmap_score():
     det = decode_monodle(out, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], dim_mean=MEAN)
     assert int(det["valid"].sum()) == int(batch["mask"].sum())
     assert (det["score"][det["valid"]] < 0.06).all()
+
+
+def test_decode_gives_valid_kitti_lines():
+    from monocd.data.kitti import parse_label_line
+    from monocd.models.decode import result_lines
+
+    batch = small_scene()
+    det = decode_monodle(perfect_outputs(batch), P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"],
+                         dim_mean=MEAN)
+    for b in range(2):
+        lines = result_lines(det, b, ["Car"])
+        assert len(lines) == int(batch["mask"][b].sum())
+        objs = [parse_label_line(line, require_score=True) for line in lines]
+        for m in batch["mask"][b].nonzero()[:, 0].tolist():
+            loc = batch["location"][b, m].tolist()
+            hit = [o for o in objs if max(abs(a - c) for a, c in zip(o.location, loc)) < 0.01]
+            assert len(hit) == 1
+            assert hit[0].dims == pytest.approx(tuple(batch["dims"][b, m].tolist()), abs=0.006)
+            assert 0 <= hit[0].box2d[0] <= hit[0].box2d[2] <= 249 and hit[0].score > 0
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the host in the network, and the complementary branch
+# ---------------------------------------------------------------------------------------------------------
+def tiny_net(complementary: bool, seed: int = 0):
+    from monocd.models.detector import MonoCD
+
+    torch.manual_seed(seed)
+    return MonoCD(host="monodle", complementary=complementary, backbone="resnet18", neck="plain", head_conv=8)
+
+
+def with_branch_outputs(out: dict, seed: int = 7) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    B, _, Ho, Wo = out["heatmap"].shape
+    return dict(out, horizon=torch.randn(B, 1, Ho, Wo, generator=g), comp_log_sigma=torch.randn(B, 1, Ho, Wo, generator=g))
+
+
+def test_network_outputs_and_the_host_contract():
+    from monocd.models.hosts import HOSTS, Host, MonoDLEHost
+
+    assert HOSTS["monodle"] is MonoDLEHost
+    on, off = tiny_net(True).eval(), tiny_net(False).eval()
+    assert isinstance(on.host, Host) and on.host.name == "monodle" and MonoDLEHost.num_comp_depths == 1
+    x = torch.randn(2, 3, 96, 256)
+    with torch.no_grad():
+        out_on, out_off = on(x), off(x)
+    heads = {"heatmap": 1, "offset_2d": 2, "size_2d": 2, "depth": 2, "offset_3d": 2, "size_3d": 3, "heading": 24}
+    assert {k: v.shape[1] for k, v in out_off.items()} == heads
+    assert {k: v.shape[1] for k, v in out_on.items()} == {**heads, "horizon": 1, "comp_log_sigma": 1}
+    assert all(v.shape[2:] == (24, 64) for v in out_on.values())
+    # the branch adds parameters under heads.complementary only; MonoDLE's own outputs do not change
+    result = on.load_state_dict(off.state_dict(), strict=False)
+    assert not result.unexpected_keys and result.missing_keys
+    assert all(k.startswith("heads.complementary.") for k in result.missing_keys)
+    with torch.no_grad():
+        again = on(x)
+    for k in heads:
+        assert torch.equal(again[k], out_off[k]), k
+
+
+def test_complementary_on_off_changes_only_what_it_should():
+    batch = small_scene()
+    out = with_branch_outputs(random_outputs(batch, seed=4, scale=0.5))
+    kw = dict(dim_mean=MEAN, y_source="fixed")
+    off = monodle_losses(out, batch, complementary=False, **kw)
+    on = monodle_losses(out, batch, complementary=True, **kw)
+    assert tuple(on) == LOSS_NAMES + ("compensated_depth_loss", "horizon_hm_loss") and tuple(off) == LOSS_NAMES
+    for name in LOSS_NAMES:
+        assert torch.equal(on[name], off[name]), name
+    dk = dict(P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], dim_mean=MEAN, y_source="fixed")
+    d_off = decode_monodle(out, complementary=False, score_threshold=0.0, **dk)
+    d_on = decode_monodle(out, complementary=True, score_threshold=0.0, **dk)
+    for key in ("valid", "cls", "heat", "box2d", "dims", "alpha", "peak", "y_glo", "keypoints"):
+        assert torch.equal(d_on[key], d_off[key]), key
+    assert d_off["depths"].shape[-1] == 1 and d_on["depths"].shape[-1] == 2
+    assert torch.equal(d_on["depths"][..., 0], d_off["depth"]) and torch.equal(d_on["sigmas"][..., :1], d_off["sigmas"])
+    assert not torch.allclose(d_on["depth"], d_off["depth"])
+    # the location moves along the viewing ray of the same projected centre: same image point, new depth
+    from monocd.geometry import Calibration
+
+    calib = Calibration(batch["P2"][:, None])
+    up = torch.stack((torch.zeros_like(d_on["depth"]), d_on["dims"][..., 0] / 2, torch.zeros_like(d_on["depth"])), -1)
+    uv_on, _ = calib.project(d_on["location"] - up)
+    uv_off, _ = calib.project(d_off["location"] - up)
+    assert torch.allclose(uv_on, uv_off, atol=1e-2)
+
+
+def test_complementary_terms_against_the_hand_computation():
+    from monocd.models.losses import LossWeights
+
+    batch = small_scene()
+    batch["trunc"] = batch["trunc"].clone()
+    batch["trunc"][0, 1] = True  # its complementary depth only pushes its sigma up
+    out = with_branch_outputs(random_outputs(batch, seed=8, scale=0.5), seed=9)
+    weights = LossWeights(compensated_depth=0.3, horizon_hm=0.7)
+    got = monodle_losses(out, batch, dim_mean=MEAN, complementary=True, y_source="fixed", weights=weights)
+    fy, cy, ty, tz = (batch["P2"][0, 1, 1].item(), batch["P2"][0, 1, 2].item(), batch["P2"][0, 1, 3].item(),
+                      batch["P2"][0, 2, 3].item())
+    good, bad, n_good, n_bad = 0.0, 0.0, 0, 0
+    for b, m in batch["mask"].nonzero().tolist():
+        x, y = batch["center"][b, m].tolist()
+        v = (y + out["offset_3d"][b, 1, y, x].item()) * 4 - batch["pad"][b, 1].item()  # 3D-centre row, img px
+        H = max(out["size_3d"][b, 0, y, x].item(), 0.01)
+        z = (fy * (1.65 - H / 2) + ty - v * tz) / (v - cy)  # Eq. 14 with y_glo = 1.65 (the flat road)
+        z = min(max(z, 0.1), 100.0)
+        u = out["comp_log_sigma"][b, 0, y, x].item()
+        e = abs(z - batch["depth"][b, m].item()) * math.exp(-u)
+        if batch["trunc"][b, m]:
+            bad, n_bad = bad + e, n_bad + 1
+        else:
+            good, n_good = good + e + u, n_good + 1
+    assert n_bad == 1 and n_good == 2
+    assert got["compensated_depth_loss"].item() == pytest.approx(0.3 * (good / n_good + bad / n_bad), rel=1e-5)
+    p = torch.sigmoid(out["horizon"].double()).clamp(1e-4, 1 - 1e-4)
+    t = batch["horizon_heatmap"].double()
+    pos = t >= 1
+    focal = torch.where(pos, (1 - p) ** 2 * torch.log(p), (1 - t) ** 4 * p ** 2 * torch.log(1 - p))
+    assert got["horizon_hm_loss"].item() == pytest.approx(0.7 * -focal.sum().item() / int(pos.sum()), rel=1e-5)
+
+
+@pytest.mark.parametrize("comp_gradient", [True, False])
+def test_complementary_gradient_reaches_offset_and_height_unless_ablated(comp_gradient):
+    batch = small_scene()
+    out = with_branch_outputs(random_outputs(batch, seed=8, scale=0.5), seed=9)
+    out["size_3d"] = (out["size_3d"].abs() + 1.0).requires_grad_(True)  # heights above the clamp
+    out["offset_3d"].requires_grad_(True)
+    out["comp_log_sigma"].requires_grad_(True)
+    loss = monodle_losses(out, batch, dim_mean=MEAN, complementary=True, y_source="fixed",
+                          comp_gradient=comp_gradient)["compensated_depth_loss"]
+    loss.backward()
+    assert out["comp_log_sigma"].grad.abs().sum() > 0
+    for key in ("size_3d", "offset_3d"):
+        grad = out[key].grad
+        assert (grad is not None and bool(grad.abs().sum() > 0)) == comp_gradient, key
+
+
+def test_merge_and_score_by_hand():
+    batch = small_scene()
+    out = with_branch_outputs(perfect_outputs(batch, log_sigma=0.3))
+    det = decode_monodle(out, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], dim_mean=MEAN,
+                         complementary=True, y_source="fixed")
+    for b in range(2):
+        for k, m in _match(det, batch, b):
+            z_d, z_c = det["depths"][b, k].tolist()
+            assert z_d == pytest.approx(batch["depth"][b, m].item(), rel=1e-5)
+            x, y = batch["center"][b, m].tolist()
+            b_d, b_c = math.exp(0.3) / math.sqrt(2), math.exp(out["comp_log_sigma"][b, 0, y, x].item())
+            assert det["sigmas"][b, k].tolist() == pytest.approx([b_d, b_c], rel=1e-5)
+            z = (z_d / b_d + z_c / b_c) / (1 / b_d + 1 / b_c)
+            sigma = 2 / (1 / b_d + 1 / b_c)
+            assert det["depth"][b, k].item() == pytest.approx(z, rel=1e-5)
+            assert det["score"][b, k].item() == pytest.approx(det["heat"][b, k].item() / (math.sqrt(2) * sigma),
+                                                              rel=1e-5)
+    with pytest.raises(Exception, match="comp_form"):
+        decode_monodle(out, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], dim_mean=MEAN,
+                       complementary=True, comp_form="z_glo")
+
+
+def test_a_few_training_steps_lower_the_loss():
+    batch = small_scene()
+    net = tiny_net(True, seed=1).train()
+    image = torch.randn(2, 3, 96, 256, generator=torch.Generator().manual_seed(0))
+    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
+    history = []
+    for _ in range(5):
+        losses = net.host.losses(net(image), batch, dim_mean=MEAN, complementary=True)
+        total = sum(losses.values())
+        assert torch.isfinite(total)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        history.append(total.item())
+    assert sum(history[-2:]) < 0.9 * sum(history[:2])
+
+
+def test_train_and_eval_commands_run_end_to_end(tmp_path):
+    """``monocd train configs/tiny_cpu.yaml --set model.host=monodle`` for 2 iterations, then ``monocd eval``."""
+    from monocd.cli import main
+    from monocd.data.kitti import read_label
+    from monocd.data.synthetic import generate_dataset
+
+    root = tmp_path / "data"
+    generate_dataset(root, frames=6, seed=2, size=(256, 96), val_fraction=0.34)
+    common = ["--set", "model.host=monodle", "--set", f"data.root={root}", "--set", "data.synthetic=false"]
+    assert main(["train", "configs/tiny_cpu.yaml", *common, "--out", str(tmp_path / "run"), "--stop-at", "2"]) == 0
+    ckpt = tmp_path / "run" / "last.pth"
+    out = tmp_path / "results"
+    assert main(["eval", "configs/tiny_cpu.yaml", "--ckpt", str(ckpt), *common, "--set", "decode.score_threshold=0",
+                 "--set", "eval.sampling=recall", "--out", str(out)]) == 0
+    files = sorted(out.glob("*.txt"))
+    assert [f.stem for f in files] == sorted((root / "ImageSets" / "val.txt").read_text().split())
+    objs = [o for f in files for o in read_label(f, require_score=True)]
+    assert objs and all(o.type == "Car" and o.dims[0] > 0 for o in objs)
