@@ -1,12 +1,12 @@
 """The one place where the run configuration meets the constructors.
 
 Every function here reads :class:`~monocd.engine.config.Config` and calls a module with explicit keyword
-arguments; nothing below the engine sees the config object.
+arguments; nothing below the engine sees the config object. This module imports no other engine module
+but the config (layers: config < build < inference < analysis < pictures < reporting < trainer).
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from pathlib import Path
 
@@ -72,7 +72,15 @@ def build_model(cfg: Config) -> MonoCD:
         num_classes=len(cfg.data.classes), head_conv=m.head_conv, neck=m.neck, dcn_impl=m.dcn_impl,
         horizon_profile=m.horizon_profile, complementary=m.complementary, edge_fusion=m.edge_fusion,
         pretrained=m.pretrained, pretrained_path=m.pretrained_path, backbone=m.backbone, host=m.host,
+        horizon_only=m.horizon_only,
     )
+
+
+def branch_names(cfg: Config) -> tuple[str, ...]:
+    """Names of the decoded ``depths`` columns: the host's own branches, then its complementary ones."""
+    host = host_class(cfg.model.host)
+    comp = cfg.model.complementary and not cfg.model.horizon_only
+    return tuple(host.branch_names) + (tuple(host.comp_branch_names) if comp else ())
 
 
 def host_decode(cfg: Config) -> Callable[..., dict]:
@@ -92,19 +100,24 @@ def build_loss(cfg: Config, reducer: Callable | None = None, num_replicas: int =
                               complementary=cfg.model.complementary, camera_height=cfg.data.camera_height,
                               down_ratio=cfg.data.down_ratio, num_positive_reducer=reducer,
                               num_replicas=num_replicas, comp_gradient=cfg.model.comp_gradient,
-                              horizon_fit=cfg.decode.horizon_fit)
+                              horizon_fit=cfg.decode.horizon_fit, y_source=cfg.model.y_source,
+                              comp_form=cfg.model.comp_form, horizon_only=cfg.model.horizon_only,
+                              y_glo_doubled_center=cfg.released_bugs.y_glo_doubled_center,
+                              comp_loss_sum=cfg.released_bugs.comp_loss_sum)
 
     return loss_fn
 
 
 def decode_kwargs(cfg: Config) -> dict:
     """Keyword arguments of :func:`monocd.models.decode.decode` for this config (all but the per-batch ones)."""
-    dc = cfg.decode
-    return dict(dim_mean=dim_mean(cfg.data.classes), complementary=cfg.model.complementary,
+    dc, m = cfg.decode, cfg.model
+    return dict(dim_mean=dim_mean(cfg.data.classes), complementary=m.complementary and not m.horizon_only,
                 down_ratio=cfg.data.down_ratio, max_detections=dc.max_detections,
                 score_threshold=dc.score_threshold, camera_height=dc.camera_height, horizon_fit=dc.horizon_fit,
                 mask_invalid_groups=dc.mask_invalid_groups,
-                uncertainty_as_confidence=dc.uncertainty_as_confidence)
+                uncertainty_as_confidence=dc.uncertainty_as_confidence,
+                y_source=dc.y_source or m.y_source, comp_form=dc.comp_form or m.comp_form,
+                released_semantics=dc.released_semantics)
 
 
 def make_writer(path: Path):
@@ -114,17 +127,6 @@ def make_writer(path: Path):
     except ImportError:  # pragma: no cover - tensorboard is a declared dependency
         return None
     return SummaryWriter(str(path))
-
-
-@functools.cache
-def _lazy_inference():
-    from monocd.engine import inference
-
-    return inference
-
-
-def evaluate_model(cfg: Config, model: torch.nn.Module, device: torch.device, *, split: str) -> dict:
-    return _lazy_inference().evaluate_split(cfg, model, device, split=split)
 
 
 def select_score(metrics: dict, key: str) -> float:
@@ -148,44 +150,3 @@ def log_metrics(writer, metrics: dict, step: int) -> None:
     for name, v in metrics.get("depth", {}).items():
         if isinstance(v, (int, float)):
             writer.add_scalar(f"val_depth/{name}", v, step)
-
-
-def log_images(writer, cfg: Config, model: torch.nn.Module, device: torch.device, step: int) -> None:
-    """TensorBoard pictures of the first val frame: detections (front view + BEV) and the predicted horizon
-    heatmap over the image."""
-    import cv2
-
-    from monocd.engine.pictures import prediction_view
-    from monocd.models.decode import to_kitti_objects
-    from monocd.viz import overlay_heatmap
-
-    dataset = build_dataset(cfg, split=cfg.data.val_split, train=False)
-    if not len(dataset):
-        return
-    sample = collate([dataset[0]])
-    was = model.training
-    model.eval()
-    with torch.no_grad():
-        out = model(sample["image"].to(device), sample["edge_indices"].to(device), sample["edge_len"].to(device))
-        kw = decode_kwargs(cfg)
-        kw["dim_mean"] = kw["dim_mean"].to(device)
-        det = host_decode(cfg)(out, P2=sample["P2"].to(device), pad=sample["pad"].to(device),
-                     image_size=sample["image_size"].to(device), **kw)
-    model.train(was)
-    fid = sample["frame_id"][0]
-    from monocd.data.dataset import read_image
-
-    bgr = cv2.cvtColor(read_image(dataset.path(dataset.image_dir, fid, "png")), cv2.COLOR_RGB2BGR)
-    P2 = sample["P2"][0].double().numpy()
-    plane = det["ground_plane"][0].double().cpu().numpy()
-    view = prediction_view(bgr, P2, to_kitti_objects(det, 0, cfg.data.classes),
-                           gt=dataset.load_labels(fid), plane=plane if (plane == plane).all() else None)
-    writer.add_image("val/detections", cv2.cvtColor(view, cv2.COLOR_BGR2RGB), step, dataformats="HWC")
-    if "horizon" in out:
-        heat = torch.sigmoid(out["horizon"][0, 0]).cpu().numpy()
-        over = overlay_heatmap(bgr, heat, pad=tuple(int(v) for v in sample["pad"][0]), down_ratio=cfg.data.down_ratio)
-        writer.add_image("val/horizon_heatmap", cv2.cvtColor(over, cv2.COLOR_BGR2RGB), step, dataformats="HWC")
-
-
-def format_metrics(metrics: dict, title: str = "") -> str:
-    return _lazy_inference().format_metrics(metrics, title)
