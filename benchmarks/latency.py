@@ -63,9 +63,9 @@ def max_difference(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> tu
 
 
 def build(device: torch.device, head_conv: int, seed: int = 0, host: str = "monoflex",
-          complementary: bool = True) -> MonoCD:
+          complementary: bool = True, neck: str = "dcn") -> MonoCD:
     torch.manual_seed(seed)
-    model = MonoCD(horizon_profile="released", neck="dcn", head_conv=head_conv, dcn_impl="torchvision", host=host,
+    model = MonoCD(horizon_profile="released", neck=neck, head_conv=head_conv, dcn_impl="torchvision", host=host,
                    complementary=complementary)
     with torch.no_grad():
         for name, p in model.named_parameters():
@@ -141,6 +141,7 @@ def main() -> None:
     parser.add_argument("--json", default=None, help="also write the JSON object to this file")
     parser.add_argument("--host", default="monoflex", help="model.host: monoflex | monodle | monocon")
     parser.add_argument("--no-complementary", action="store_true", help="the plain host (no complementary branch)")
+    parser.add_argument("--neck", default="dcn", choices=("dcn", "plain"), help="model.neck (MonoDLE: plain)")
     parser.add_argument("--train-step", type=int, default=0, metavar="N",
                         help="also time N interleaved training steps (forward + backward of a proxy loss, "
                         "batch 1, train mode) per variant")
@@ -149,8 +150,8 @@ def main() -> None:
     device = torch.device(args.device)
     canvas = (args.canvas[0], args.canvas[1])
     result: dict = {"machine": machine_info(str(device)), "input": [1, 3, canvas[1], canvas[0]], "head_conv": args.head_conv,
-                    "repeat": args.repeat, "host": args.host, "complementary": not args.no_complementary}
-    model = build(device, args.head_conv, host=args.host, complementary=not args.no_complementary)
+                    "repeat": args.repeat, "host": args.host, "complementary": not args.no_complementary, "neck": args.neck}
+    model = build(device, args.head_conv, host=args.host, complementary=not args.no_complementary, neck=args.neck)
     x = inputs(device, canvas)
     image, ei, el = x["image"], x["edge_indices"], x["edge_len"]
     result["parameters"] = sum(p.numel() for p in model.parameters())
@@ -181,14 +182,16 @@ def main() -> None:
         levels = model.backbone(image)
         feats = model.neck(levels)
         backbone = interleaved_times({"backbone": lambda: model.backbone(image)}, args.repeat, device)
-        neck = interleaved_times({impl: impl_fn(model, impl, lambda: model.neck(levels))
-                                  for impl in ("torchvision", "grid_sample", "gather")}, args.repeat, device)
+        impls = ("torchvision", "grid_sample", "gather") if args.neck == "dcn" else ("plain",)
+        neck = interleaved_times({impl: impl_fn(model, impl, lambda: model.neck(levels)) if args.neck == "dcn"
+                                  else (lambda: model.neck(levels)) for impl in impls}, args.repeat, device)
         heads = interleaved_times({v: variant_fn(model, v, device, lambda: model.heads(feats, ei, el))
                                    for v in ("released", "fast")}, args.repeat, device)
         set_variant(model, "fast", device)
-        fast_impl = model.neck.dla_up.ida_0.proj_1.conv.resolved_impl(device)  # what 'auto' picks here
+        dcn = args.neck == "dcn"
+        fast_impl = model.neck.dla_up.ida_0.proj_1.conv.resolved_impl(device) if dcn else "plain"  # 'auto' here
         parts: dict[str, dict[str, float]] = {}
-        for v, impl in (("released", "torchvision"), ("fast", fast_impl)):
+        for v, impl in (("released", "torchvision" if dcn else "plain"), ("fast", fast_impl)):
             parts[v] = {"backbone_s": statistics.median(backbone["backbone"]),
                         "neck_s": statistics.median(neck[impl]),
                         "heads_s": statistics.median(heads[v]),

@@ -78,6 +78,7 @@ from monocd.models.complementary import (
     ground_height,
     ground_planes,
     horizon_hm_loss,
+    local_ground_height,
     merge_depths,
     out_to_img,
 )
@@ -255,6 +256,9 @@ def monodle_losses(
     horizon_fit: str = "ls",
     num_positive_reducer: Callable[[Tensor], Tensor] | None = None,
     num_replicas: int = 1,
+    horizon_only: bool = False,
+    y_glo_doubled_center: bool = False,
+    comp_loss_sum: bool = False,
     zero_if_empty: bool = False,
     size_residual: bool = False,
     host_weights: MonoDLELossWeights = MonoDLELossWeights(),
@@ -272,9 +276,15 @@ def monodle_losses(
     The complementary depth (one, Eq. 14 at the projected 3D centre): from the predicted 3D-centre row
     (``center + offset_3d``) and height, with ``y_glo`` taken once at the ground-truth bottom centre
     (:func:`monocd.models.losses.training_y_glo`, no gradient) on the ``y_source`` plane; its group is valid
-    where the 3D centre projects inside the image (``~trunc``), invalid groups only push their sigma up.
-    ``comp_gradient=False`` lets it train only its sigma. ``comp_form`` must be ``eq14`` (no segments).
+    where the 3D centre projects inside the image (``~trunc``), invalid groups only push their sigma up
+    (averaged, or summed with ``comp_loss_sum``). ``y_source='local'`` ("lo."): the predicted bottom centre
+    at the direct depth instead of a plane. ``comp_gradient=False`` lets it train only its sigma;
+    ``horizon_only`` keeps only ``horizon_hm_loss``. ``comp_form`` must be ``eq14`` (no segments);
+    ``y_glo_doubled_center`` (a bug of the MonoCD release, which has no MonoDLE variant) is refused.
     """
+    if y_glo_doubled_center:
+        raise MonocdError("released_bugs.y_glo_doubled_center reproduces the MonoCD (MonoFlex) release; the MonoDLE "
+                          "host has no released MonoCD variant: set it to false")
     weights = weights or LossWeights()
     w = host_weights
 
@@ -336,25 +346,32 @@ def monodle_losses(
     res = heading[..., NUM_HEADING_BINS:].gather(-1, t["heading_bin"][..., None])[..., 0]
     losses["heading_loss"] = w.heading * masked_sum(ce + (res - t["heading_res"]).abs(), mask_2d) / n_2d
 
-    if complementary:
+    if complementary and not horizon_only:
         check_comp_form(comp_form)
         pad = gt("pad")[:, None, :]  # [B, 1, 2]
-        P2 = gt("P2")
+        calib = Calibration(gt("P2")[:, None])  # [B, 1]
         center_f = center.to(torch.float32)
         height = decode_dims(raw_size, gt("cls", torch.long), dim_mean, size_residual)[..., 0]  # [B, M]
-        center_v = out_to_img(center_f[..., 1] + off3d[..., 1], pad[..., 1], down_ratio)  # [B, M] img px
-        bottom = out_to_img(center_f + gt("keypoints")[..., 8, :], pad, down_ratio)  # GT bottom centre
-        objects = monodle_objects(z, raw_depth[..., 1], height, center_v, bottom)
-        y_ground = training_y_glo(outputs, batch, camera_height=camera_height, down_ratio=down_ratio,
-                                  y_range=y_range, y_source=y_source, horizon_fit=horizon_fit)  # [B, M]
-        z_comp = complementary_depths_for(objects, y_ground, Calibration(P2[:, None]), comp_form, depth_range,
+        center_uv = out_to_img(center_f + off3d, pad, down_ratio)  # [B, M, 2] img px
+        if y_source == "local":  # the predicted bottom centre, at the direct depth
+            objects = monodle_objects(z, raw_depth[..., 1], height, center_uv[..., 1],
+                                      bottom_center_uv(center_uv, z, height, calib))
+            y_ground = local_ground_height(objects, calib, y_range)
+        else:  # y_glo once at the ground-truth bottom centre, on the y_source plane
+            bottom = out_to_img(center_f + gt("keypoints")[..., 8, :], pad, down_ratio)  # [B, M, 2]
+            objects = monodle_objects(z, raw_depth[..., 1], height, center_uv[..., 1], bottom)
+            y_ground = training_y_glo(outputs, batch, camera_height=camera_height, down_ratio=down_ratio,
+                                      y_range=y_range, y_source=y_source, horizon_fit=horizon_fit,
+                                      bottom_uv=bottom)  # [B, M]
+        z_comp = complementary_depths_for(objects, y_ground, calib, comp_form, depth_range,
                                           detach_inputs=not comp_gradient)  # [B, M, 1]
         u_comp = read("comp_log_sigma", mask_3d).clamp(*uncertainty_range)  # [B, M, 1]
         trunc = gt("trunc", torch.bool)
         ok, bad = (mask_3d & ~trunc)[..., None], (mask_3d & trunc)[..., None]
         losses["compensated_depth_loss"] = compensated_depth_loss(
             z_comp, u_comp, z_gt, group_valid=ok, group_invalid=bad, n_valid=norm(ok.sum()),
-            n_invalid=norm(bad.sum()), weight=weights.compensated_depth)
+            n_invalid=norm(bad.sum()), weight=weights.compensated_depth, sum_invalid=comp_loss_sum)
+    if complementary:
         losses["horizon_hm_loss"] = horizon_hm_loss(outputs["horizon"], gt("horizon_heatmap"),
                                                     weight=weights.horizon_hm, norm=norm)
     if zero_if_empty:
@@ -368,6 +385,14 @@ def monodle_losses(
 # ---------------------------------------------------------------------------------------------------------
 # decode
 # ---------------------------------------------------------------------------------------------------------
+def bottom_center_uv(center_uv: Tensor, depth: Tensor, height: Tensor, calib: Calibration) -> Tensor:
+    """The bottom-face centre ``[.., 2]`` img px of boxes whose 3D centre projects to ``center_uv [.., 2]`` at
+    camera depth ``depth [..]``: unprojected there (full ``P2``), moved down by ``height / 2``, projected."""
+    centre = calib.unproject(center_uv[..., 0], center_uv[..., 1], depth)  # [.., 3]
+    down = torch.stack((torch.zeros_like(height), height / 2, torch.zeros_like(height)), dim=-1)
+    return calib.project(centre + down)[0]
+
+
 def monodle_host_objects(
     outputs: dict[str, Tensor],
     *,
@@ -407,9 +432,7 @@ def monodle_host_objects(
         log_sigma = log_sigma.clamp(*uncertainty_range)
     h = decode_dims(at("size_3d"), cls, dim_mean, size_residual)[..., 0]
     center_uv = out_to_img(peak + at("offset_3d"), pad.to(peak)[:, None, :], down_ratio)  # [B, N, 2] img px
-    calib = Calibration(P2.to(peak)[:, None])  # [B, 1]
-    centre = calib.unproject(center_uv[..., 0], center_uv[..., 1], z)  # [B, N, 3]
-    bottom_uv, _ = calib.project(centre + torch.stack((torch.zeros_like(h), h / 2, torch.zeros_like(h)), -1))
+    bottom_uv = bottom_center_uv(center_uv, z, h, Calibration(P2.to(peak)[:, None]))
     seg_valid = None
     if image_size is not None:
         lim = (image_size.to(peak) - 1)[:, None, :]  # [B, 1, 2]
@@ -440,6 +463,7 @@ def decode_monodle(
     indices: Tensor | None = None,
     index_cls: Tensor | None = None,
     uncertainty_as_confidence: bool = True,
+    released_semantics: bool = False,
     size_residual: bool = False,
 ) -> dict[str, Tensor]:
     """MonoDLE's detections ``[B, K, ...]``: the "Decoded detections" dict of ``docs/interfaces.md``
@@ -450,8 +474,12 @@ def decode_monodle(
     (Eq. 2), or the direct depth. ``score = heat * exp(-c)`` with ``c = log(sqrt(2) sigma)`` (exactly the
     release's confidence without the branch), or ``heat`` with ``uncertainty_as_confidence=False``.
     ``keypoints`` is ``[B, K, 0, 2]`` (no keypoints). ``mask_invalid_groups`` leaves the complementary depth
-    out where the 3D centre projects outside the image.
+    out where the 3D centre projects outside the image. ``y_source='local'``: ``y`` of the bottom centre at
+    the direct depth (no plane). ``released_semantics`` (the MonoCD release's decoder) is refused.
     """
+    if released_semantics:
+        raise MonocdError("decode.released_semantics reproduces the MonoCD (MonoFlex) release's decoder; the MonoDLE "
+                          "host has no released MonoCD variant: set it to false")
     heat_logits = outputs["heatmap"]
     device, dtype = heat_logits.device, torch.float32
     B = heat_logits.shape[0]
@@ -479,7 +507,8 @@ def decode_monodle(
     if plane_b is not None:
         yg = ground_height(plane_b, calib_k, objects.ground_uv, y_range)  # [B, K]
     else:
-        yg = torch.full((B, K), math.nan, device=device, dtype=dtype)
+        yg = (local_ground_height(objects, calib_k, y_range) if y_source == "local"
+              else torch.full((B, K), math.nan, device=device, dtype=dtype))
         horizon_line = torch.full((B, 2), math.nan, device=device, dtype=dtype)
         plane_b = torch.full((B, 4), math.nan, device=device, dtype=dtype)
     z_comp = None
@@ -517,13 +546,15 @@ class MonoDLEHost(MonoDLEHead):
     """MonoDLE heads + losses + decode behind the host contract (:mod:`monocd.models.hosts.base`).
 
     With ``complementary`` (a :class:`ComplementaryBranch` with ``num_depths=1`` and its own stems) the
-    forward also returns ``horizon [B, 1, Ho, Wo]`` and ``comp_log_sigma [B, 1, Ho, Wo]``.
+    forward also returns ``horizon [B, 1, Ho, Wo]`` and ``comp_log_sigma [B, 1, Ho, Wo]`` (``num_depths=0``,
+    the horizon-only control: ``horizon`` alone).
     """
 
     name: ClassVar[str] = "monodle"
     num_comp_depths: ClassVar[int] = 1
     fuses_complementary_stems: ClassVar[bool] = False
     branch_names: ClassVar[tuple[str, ...]] = ("direct",)
+    comp_branch_names: ClassVar[tuple[str, ...]] = ("comp_center",)
     #: the complementary forms it defines (no vertical segments: Eq. 14 at the projected 3D centre only)
     comp_forms: ClassVar[tuple[str, ...]] = ("eq14",)
     target_keys: ClassVar[tuple[str, ...]] = (
@@ -539,8 +570,10 @@ class MonoDLEHost(MonoDLEHead):
         complementary: ComplementaryBranch | None = None,
     ) -> None:
         super().__init__(in_channels, num_classes, head_conv)
-        if complementary is not None and (complementary.stems is None or complementary.num_depths != 1):
-            raise MonocdError("the MonoDLE host carries a ComplementaryBranch(own_stems=True, num_depths=1)")
+        if complementary is not None and (complementary.num_depths not in (0, 1)
+                                          or (complementary.stem_names and complementary.stems is None)):
+            raise MonocdError("the MonoDLE host carries a ComplementaryBranch(own_stems=True, num_depths=1 or 0 for "
+                              "the horizon-only control)")
         self.complementary = complementary
 
     def forward(self, features: Tensor, edge_indices: Tensor | None = None,

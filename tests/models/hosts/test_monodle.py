@@ -518,3 +518,84 @@ def test_train_and_eval_commands_run_end_to_end(tmp_path):
     assert [f.stem for f in files] == sorted((root / "ImageSets" / "val.txt").read_text().split())
     objs = [o for f in files for o in read_label(f, require_score=True)]
     assert objs and all(o.type == "Car" and o.dims[0] > 0 for o in objs)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the ablation and release switches
+# ---------------------------------------------------------------------------------------------------------
+def test_local_y_gives_back_the_direct_depth():
+    """y_source='local' ("lo."): y is the host's own bottom centre at its own depth. MonoDLE has one depth, so
+    Eq. 14 at the 3D centre with that y returns exactly the direct depth: no new information (a property of
+    a host without keypoints, unlike MonoFlex whose local y comes from 4 merged branches)."""
+    batch = small_scene()
+    out = with_branch_outputs(random_outputs(batch, seed=8, scale=0.3), seed=9)
+    out["size_3d"] = out["size_3d"].abs() + 1.0
+    out["depth"][:, 0] = out["depth"][:, 0] - 2.5  # depths around e^2.5 = 12 m: y stays inside y_range
+    det = decode_monodle(out, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], dim_mean=MEAN,
+                         complementary=True, y_source="local", score_threshold=0.0)
+    assert torch.isnan(det["ground_plane"]).all()
+    inside = (det["y_glo"] > -2.1) & (det["y_glo"] < 4.0)
+    assert inside.sum() > 10
+    assert torch.allclose(det["depths"][..., 1][inside], det["depths"][..., 0][inside], rtol=1e-4)
+    got = monodle_losses(out, batch, dim_mean=MEAN, complementary=True, y_source="local")
+    b, m = batch["mask"].nonzero(as_tuple=True)
+    xs, ys = batch["center"][b, m].unbind(-1)
+    z = torch.exp(-out["depth"][b, 0, ys, xs])
+    u = out["comp_log_sigma"][b, 0, ys, xs]
+    expect = 0.1 * ((z - batch["depth"][b, m]).abs() * torch.exp(-u) + u).mean()  # all groups valid here
+    assert got["compensated_depth_loss"].item() == pytest.approx(expect.item(), rel=1e-4)
+
+
+def test_horizon_only_control_and_comp_loss_sum():
+    from monocd.models.losses import LossWeights
+
+    net = tiny_net(True)
+    from monocd.models.detector import MonoCD
+
+    ctrl = MonoCD(host="monodle", complementary=True, horizon_only=True, backbone="resnet18", neck="plain",
+                  head_conv=8).eval()
+    with torch.no_grad():
+        keys = set(ctrl(torch.randn(1, 3, 96, 256)))
+    assert "horizon" in keys and "comp_log_sigma" not in keys
+    assert sum(p.numel() for p in ctrl.parameters()) < sum(p.numel() for p in net.parameters())
+    batch = small_scene()
+    out = with_branch_outputs(random_outputs(batch, seed=3, scale=0.5))
+    only = monodle_losses(out, batch, dim_mean=MEAN, complementary=True, horizon_only=True)
+    assert tuple(only) == LOSS_NAMES + ("horizon_hm_loss",)
+    # the released sum over invalid groups: two truncated objects, their term summed instead of averaged
+    batch["trunc"] = batch["trunc"].clone()
+    batch["trunc"][0, :2] = True
+    w = LossWeights(compensated_depth=1.0)
+    kw = dict(dim_mean=MEAN, complementary=True, y_source="fixed", weights=w)
+    mean = monodle_losses(out, batch, **kw)["compensated_depth_loss"]
+    summed = monodle_losses(out, batch, comp_loss_sum=True, **kw)["compensated_depth_loss"]
+    valid_only = monodle_losses(out, dict(batch, mask=batch["mask"] & ~batch["trunc"]), **kw)["compensated_depth_loss"]
+    bad_mean = mean - valid_only
+    assert summed.item() == pytest.approx(valid_only.item() + 2 * bad_mean.item(), rel=1e-5)
+    assert bad_mean.item() > 0
+
+
+def test_monocd_release_switches_are_refused():
+    from monocd.errors import MonocdError
+
+    batch = small_scene()
+    out = with_branch_outputs(random_outputs(batch))
+    with pytest.raises(MonocdError, match="y_glo_doubled_center"):
+        monodle_losses(out, batch, dim_mean=MEAN, complementary=True, y_glo_doubled_center=True)
+    with pytest.raises(MonocdError, match="released_semantics"):
+        decode_monodle(out, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], dim_mean=MEAN,
+                       released_semantics=True)
+
+
+@pytest.mark.parametrize("switch", ["model.horizon_only=true", "model.y_source=plane"])
+def test_switches_train_through_the_engine(tmp_path, switch):
+    from monocd.engine.config import load_config
+    from monocd.engine.trainer import train
+
+    cfg = load_config("configs/tiny_cpu.yaml", [
+        "model.host=monodle", f"data.root={tmp_path / 'data'}", "data.synthetic_frames=6", "solver.epochs=1",
+        "eval.interval=0", switch])
+    res = train(cfg, tmp_path / "run", progress=False, log=lambda s: None, device="cpu", stop_at=2)
+    assert res.iterations == 2 and all(math.isfinite(v) for v in res.loss_history)
+    assert ("compensated_depth_loss" in res.last_losses) == (switch != "model.horizon_only=true")
+    assert "horizon_hm_loss" in res.last_losses
