@@ -186,7 +186,7 @@ def depth_metrics(rec: BranchRecords | None) -> dict:
         j = rec.branches.index("comp_center")
         out["cs"] = comp.complementarity_score(out["esop_comp_center"], out["comp_center_mae"])
         out["y_glo_mae"] = comp.y_glo_mae(rec.y_glo, rec.y_true)
-    else:  # the baseline: ESOP between the keypoint and the direct depths (paper, Sec. 4.2)
+    elif "key_center" in rec.branches:  # the baseline: ESOP between the keypoint and the direct depths (Sec. 4.2)
         out["cs"] = comp.complementarity_score(out["esop_key_center"], out["key_center_mae"])
     return out
 

@@ -51,7 +51,7 @@ from monocd.models.terms import HEAT_CLAMP, sigmoid_clamped
 __all__ = [
     "COMP_FORMS", "HEAT_CLAMP", "MONOFLEX_GROUPS", "ORI_BIN_CENTERS", "Y_SOURCES", "branch_depths",
     "clamp_depth", "compensated_depths", "decode", "decode_alpha", "decode_dims", "decode_direct_depth",
-    "gather_at", "ground_planes", "keypoint_group_visible", "keypoint_segments", "result_lines",
+    "gather_at", "ground_planes", "heat_peaks", "keypoint_group_visible", "keypoint_segments", "result_lines",
     "sigmoid_clamped", "to_kitti_objects",
 ]
 
@@ -198,6 +198,40 @@ def valid_region_mask(*, pad: Tensor, image_size: Tensor, down_ratio: int, out_s
 # ---------------------------------------------------------------------------------------------------------
 # decode
 # ---------------------------------------------------------------------------------------------------------
+def heat_peaks(
+    heat_logits: Tensor,  # [B, C, Ho, Wo]
+    max_detections: int,
+    indices: Tensor | None = None,  # [B, K] flat output pixels
+    index_cls: Tensor | None = None,  # [B, K]
+    region: Tensor | None = None,  # [B, Ho, Wo] bool
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(heat [B, K], cls [B, K], pix [B, K], peak [B, K, 2] float (x, y) out px)`` of a class heatmap.
+
+    Peaks by 3x3 max-pool and top-``max_detections`` over classes and pixels (floor division); or, with
+    ``indices``, the heat at those flat pixels ``y * Wo + x`` (classes ``index_cls``, default 0).
+    ``region`` (:func:`valid_region_mask`) zeroes the heat outside it before the peak search.
+    """
+    B, C, Ho, Wo = heat_logits.shape
+    heat = sigmoid_clamped(heat_logits.float())
+    if indices is None:
+        if region is not None:
+            heat = heat * region[:, None]  # [B, C, Ho, Wo]
+        pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
+        heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
+        K = min(max_detections, C * Ho * Wo)
+        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # [B, K]
+        cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
+        pix = flat - cls * (Ho * Wo)
+    else:  # read out at given pixels (e.g. the ground-truth centres, for the per-branch analysis)
+        pix = indices.to(device=heat.device, dtype=torch.long).clamp(0, Ho * Wo - 1)  # [B, K]
+        cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
+        cls = cls.clamp(0, C - 1)
+        score_heat = heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix)  # [B, K]
+    ys = torch.div(pix, Wo, rounding_mode="floor")
+    peak = torch.stack((pix - ys * Wo, ys), dim=-1).to(torch.float32)  # [B, K, 2] out px
+    return score_heat, cls, pix, peak
+
+
 def decode(
     outputs: dict[str, Tensor],
     *,
@@ -262,29 +296,15 @@ def decode(
     calib_k = Calibration(P2[:, None])  # batch shape [B, 1], broadcasts against [B, K]
 
     # -- peaks ---------------------------------------------------------------------------------------------
-    heat = sigmoid_clamped(heat_logits.float())
+    region = None
     if indices is None:
         # peaks only on the real image: the padding's heat is zeroed before the peak search (so it neither
         # suppresses nor crowds out the image's peaks), and a padding cell picked to fill K is not valid
         region = valid_region_mask(pad=pad_f, image_size=size, down_ratio=down_ratio, out_size=(Wo, Ho))
-        heat = heat * region[:, None]  # [B, C, Ho, Wo]
-        pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
-        heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
-        K = min(max_detections, C * Ho * Wo)
-        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # [B, K]
-        cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
-        pix = flat - cls * (Ho * Wo)
-    else:  # read out at given pixels (e.g. the ground-truth centres, for the per-branch analysis)
-        pix = indices.to(device=heat.device, dtype=torch.long).clamp(0, Ho * Wo - 1)  # [B, K]
-        cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
-        cls = cls.clamp(0, C - 1)
-        K = pix.shape[1]
-        score_heat = heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix)  # [B, K]
-    ys = torch.div(pix, Wo, rounding_mode="floor")
-    xs = pix - ys * Wo
-    peak = torch.stack((xs, ys), dim=-1).to(dtype)  # [B, K, 2] out px
+    score_heat, cls, pix, peak = heat_peaks(heat_logits, max_detections, indices, index_cls, region=region)
+    K = pix.shape[1]
     valid = score_heat >= score_threshold
-    if indices is None:
+    if region is not None:
         valid = valid & region.reshape(B, -1).gather(1, pix)  # [B, K]
 
     def at(key: str) -> Tensor:
