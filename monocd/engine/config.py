@@ -86,6 +86,14 @@ class SolverSettings:
     epochs: int = 100
     decay_epochs: tuple[int, ...] = (80, 90)
     decay_factor: float = 0.1
+    # "step": x decay_factor at each of decay_epochs; "onecycle": torch's OneCycleLR over the whole run (cosine,
+    # from lr up to lr * onecycle_peak at onecycle_pct_up of the iterations, then down to lr * onecycle_final),
+    # with Adam's beta1 cycled the other way between onecycle_momentum (low at the LR peak, high at the ends)
+    lr_schedule: Literal["step", "onecycle"] = "step"
+    onecycle_peak: float = 10.0
+    onecycle_final: float = 1e-4
+    onecycle_pct_up: float = 0.4
+    onecycle_momentum: tuple[float, float] = (0.85, 0.95)
     grad_clip: float = 0.0  # 0: off
     amp: Literal["off", "bf16", "fp16"] = "off"
     channels_last: bool = False

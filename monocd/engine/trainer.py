@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader
 
 from monocd.engine import build, distributed
 from monocd.engine.checkpoint import atomic_save, load_checkpoint, rng_state, set_rng_state
-from monocd.engine.config import Config, save_config
+from monocd.engine.config import Config, SolverSettings, save_config
 from monocd.engine.sampler import EpochSampler
 from monocd.errors import MonocdError
 
@@ -75,6 +75,24 @@ def step_lr_lambda(iters_per_epoch: int, decay_epochs: tuple[int, ...], factor: 
         return factor ** sum(epoch >= e for e in decay_epochs)
 
     return fn
+
+
+def make_scheduler(optimizer: torch.optim.Optimizer, s: SolverSettings, *, iters_per_epoch: int,
+                   total_iters: int) -> torch.optim.lr_scheduler.LRScheduler:
+    """The per-iteration LR schedule of ``solver.lr_schedule`` (``step`` or ``onecycle``, see SolverSettings).
+
+    ``onecycle`` is :class:`torch.optim.lr_scheduler.OneCycleLR` with each parameter group's peak at
+    ``onecycle_peak`` times its own starting LR (so the bias groups keep their factor), cosine annealing and
+    ``beta1`` cycled within ``onecycle_momentum`` (MonoCon's cyclic LR and momentum schedule).
+    """
+    if s.lr_schedule == "step":
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, step_lr_lambda(iters_per_epoch, s.decay_epochs,
+                                                                           s.decay_factor))
+    lo, hi = s.onecycle_momentum
+    return torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=[g["lr"] * s.onecycle_peak for g in optimizer.param_groups], total_steps=max(total_iters, 1),
+        pct_start=s.onecycle_pct_up, anneal_strategy="cos", cycle_momentum=True, base_momentum=lo, max_momentum=hi,
+        div_factor=s.onecycle_peak, final_div_factor=1.0 / s.onecycle_final)
 
 
 def set_train_mode(model: torch.nn.Module, freeze_bn: bool) -> None:
@@ -142,8 +160,7 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
     s = cfg.solver
     optimizer = make_optimizer(model, lr=s.lr, weight_decay=s.weight_decay, bias_lr_factor=s.bias_lr_factor,
                                betas=s.betas)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, step_lr_lambda(iters_per_epoch, s.decay_epochs,
-                                                                            s.decay_factor))
+    scheduler = make_scheduler(optimizer, s, iters_per_epoch=iters_per_epoch, total_iters=total_iters)
     scaler = torch.amp.GradScaler(dev.type, enabled=s.amp == "fp16")
     loss_fn = build.build_loss(cfg, reducer=distributed.all_reduce_sum if world > 1 else None, num_replicas=world)
 
