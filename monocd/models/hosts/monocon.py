@@ -32,15 +32,29 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import ClassVar
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from monocd.data.targets import encode_targets as _encode_common
 from monocd.errors import MonocdError
 from monocd.geometry import Calibration, ry_from_alpha, wrap_angle
-from monocd.models.decode import decode_direct_depth, gather_at, sigmoid_clamped
-from monocd.models.losses import focal_loss
+from monocd.models.complementary import (
+    ComplementaryBranch,
+    HostObjects,
+    compensated_depth_loss,
+    complementary_depths_for,
+    ground_height,
+    ground_planes,
+    horizon_hm_loss,
+    merge_depths,
+    out_to_img,
+)
+from monocd.models.decode import decode_direct_depth, gather_at
+from monocd.models.terms import focal_loss, masked_sum, sigmoid_clamped
 
 NUM_KEYPOINTS = 9  # 8 corners (monocd.geometry.box_corners order) + the projected 3D box centre
 NUM_BINS = 12
@@ -215,63 +229,134 @@ def bin_to_alpha(ori_cls: Tensor, ori_offset: Tensor) -> Tensor:
     return wrap_angle(idx[..., 0].to(res.dtype) * (2 * math.pi / num_bins) + res)
 
 
-def keypoints_out(batch: dict[str, Tensor]) -> Tensor:
-    """The 9 MonoCon keypoints ``[B, M, 9, 2]`` out px (absolute): the 8 projected corners
-    (``center + keypoints[:8]``) and the projected 3D box centre (``center + offset_3d``)."""
-    center = batch["center"].float()[..., None, :]  # [B, M, 1, 2]
-    corners = center + batch["keypoints"].float()[..., :8, :]
-    c3d = center + batch["offset_3d"].float()[..., None, :]
-    return torch.cat((corners, c3d), dim=-2)
+def keypoints_out(center: Tensor, keypoints: Tensor, offset_3d: Tensor) -> Tensor:
+    """The 9 MonoCon keypoints ``[B, M, 9, 2]`` out px (absolute) from the common Batch keys: the 8 projected
+    corners (``center + keypoints[:8]``) and the projected 3D box centre (``center + offset_3d``)."""
+    c = center.float()[..., None, :]  # [B, M, 1, 2]
+    return torch.cat((c + keypoints.float()[..., :8, :], c + offset_3d.float()[..., None, :]), dim=-2)
 
 
-def encode_targets(batch: dict[str, Tensor], *, num_classes: int, out_size: tuple[int, int], down_ratio: int = 4,
-                   min_overlap: float = 0.3) -> dict[str, Tensor]:
-    """MonoCon's targets ``[B, M, ...]`` / maps ``[B, ch, Ho, Wo]`` from the common Batch (batched, on its device).
+def segments(kp: Tensor) -> Tensor:
+    """The 5 vertical segments ``[..., 5, 2]`` as (bottom, top) rows of the 9 keypoints ``[..., 9, 2]``: the 4
+    box edges (corner k, corner k + 4) for k = 0..3, then a centre segment through the projected 3D centre
+    (keypoint 8), as tall as the 4 edges on average.
 
-    The 2D centre is the centre of ``box2d`` (out px), its integer peak the floor of it (clamped to the map,
-    as the release truncates); ``wh`` the box size in out px; the radius :func:`gaussian_radius` of that
-    size (min overlap 0.3), shared by the object's 2D-centre Gaussian (channel = class) and its keypoint
+    Eq. 14 reads only a segment's midpoint row, so the centre segment gives the exact Eq. 14 depth of the
+    box centre (the 3D centre projects to that row); the mean rows of the bottom and top corners would not
+    (their midpoint is off the centre's projection by perspective: 2 % of the depth at 12 m in our tests).
+    The "z_glo" / Eq. 15 forms read its ends, which stand for the bottom / top face centres to within the
+    same perspective term.
+    """
+    v = kp[..., 1]  # [..., 9]
+    edges = torch.stack((v[..., 0:4], v[..., 4:8]), dim=-1)  # [..., 4, 2]
+    half = (v[..., 0:4] - v[..., 4:8]).mean(-1) / 2  # [...]
+    centre = torch.stack((v[..., 8] + half, v[..., 8] - half), dim=-1)[..., None, :]
+    return torch.cat((edges, centre), dim=-2)
+
+
+def ground_uv(kp: Tensor) -> Tensor:
+    """Where y_glo is read: the mean ``[..., 2]`` of the 4 bottom corners' points (the bottom-face centre,
+    up to perspective)."""
+    return kp[..., 0:4, :].mean(-2)
+
+
+def group_valid(inside: Tensor) -> Tensor:
+    """Validity ``[..., 3]`` of the :data:`COMP_GROUPS` from the keypoints inside the image ``[..., 9]``: an
+    edge counts when one of its ends is inside (MonoFlex's modified visibility), a group when all its edges
+    do; the centre segment when the projected 3D centre is inside."""
+    edge = inside[..., 0:4] | inside[..., 4:8]  # [..., 4]
+    return torch.stack((inside[..., 8], edge[..., 0] & edge[..., 2], edge[..., 1] & edge[..., 3]), dim=-1)
+
+
+def _inside_image(kp_img: Tensor, image_size: Tensor) -> Tensor:
+    """``[..., 9]``: keypoints ``[..., 9, 2]`` img px inside ``[0, W) x [0, H)``; ``image_size [..., 1, 2]``."""
+    return ((kp_img >= 0) & (kp_img < image_size.to(kp_img.dtype))).all(-1)
+
+
+def monocon_targets(batch: dict[str, Tensor], *, num_classes: int, out_size: tuple[int, int], down_ratio: int = 4,
+                    min_overlap: float = 0.3) -> dict[str, Tensor]:
+    """MonoCon's own targets ``mc_* [B, M, ...]`` / maps ``[B, ch, Ho, Wo]`` from the common Batch (batched,
+    on its device; ``out_size = (Ho, Wo)``).
+
+    The 2D centre is the centre of ``box2d`` (out px), its integer peak the floor of it (clamped to the map;
+    the release truncates); ``mc_wh`` the box size in out px; the radius :func:`gaussian_radius` of that
+    size (min overlap 0.3) serves the object's 2D-centre Gaussian (channel = class) and its keypoint
     Gaussians (channel = keypoint). Keypoint offsets from the peak are trained for every keypoint of an
-    object; heatmaps and sub-pixel offsets only for keypoints inside the original image. ``out_size`` is
-    ``(Ho, Wo)``.
+    object (``mc_keypoints``, all 9); heatmaps and sub-pixel offsets only for keypoints inside the
+    original image (``mc_kpt_inside``).
     """
     device = batch["box2d"].device
     Ho, Wo = out_size
     mask = batch["mask"].to(device=device, dtype=torch.bool)  # [B, M]
+    B, M = mask.shape
     pad = batch["pad"].to(device=device, dtype=torch.float32)[:, None, :]  # [B, 1, 2]
-    size = batch["image_size"].to(device=device, dtype=torch.float32)[:, None, :]  # [B, 1, 2] (W, H)
-    box = batch["box2d"].to(device=device, dtype=torch.float32)  # [B, M, 4] img px
-    box_out = (box + pad.repeat(1, 1, 2)) / down_ratio
+    size = batch["image_size"].to(device=device, dtype=torch.float32)[:, None, None, :]  # [B, 1, 1, 2] (W, H)
+    box_out = (batch["box2d"].to(device=device, dtype=torch.float32) + pad.repeat(1, 1, 2)) / down_ratio
     ct = (box_out[..., :2] + box_out[..., 2:]) / 2  # [B, M, 2]
     lim = torch.tensor([Wo - 1, Ho - 1], device=device, dtype=torch.float32)
     ct_int = torch.minimum(ct.floor().clamp(min=0), lim)
     wh = box_out[..., 2:] - box_out[..., :2]
     radius = gaussian_radius(wh[..., 1], wh[..., 0], min_overlap).floor().clamp(min=0)  # [B, M]
 
-    kpts = keypoints_out({k: batch[k].to(device) for k in ("center", "keypoints", "offset_3d")})  # [B, M, 9, 2]
-    kp_img = kpts * down_ratio - pad[:, :, None, :]
-    inside = ((kp_img >= 0) & (kp_img < size[:, :, None, :])).all(-1) & mask[..., None]  # [B, M, 9]
+    kpts = keypoints_out(*(batch[k].to(device) for k in ("center", "keypoints", "offset_3d")))  # [B, M, 9, 2]
+    inside = _inside_image(out_to_img(kpts, pad[:, :, None, :], down_ratio), size) & mask[..., None]  # [B, M, 9]
     kp_int = torch.minimum(kpts.floor().clamp(min=0), lim)
-    B, M = mask.shape
     cls = batch["cls"].to(device=device, dtype=torch.long)
     heatmap = draw_heatmaps(ct_int, radius, cls, mask, num_classes, (Ho, Wo))
-    kp_channel = torch.arange(NUM_KEYPOINTS, device=device).expand(B, M, NUM_KEYPOINTS)
-    kpt_heatmap = draw_heatmaps(kp_int.reshape(B, M * NUM_KEYPOINTS, 2),
-                                radius[..., None].expand(B, M, NUM_KEYPOINTS).reshape(B, -1),
-                                kp_channel.reshape(B, -1), inside.reshape(B, -1), NUM_KEYPOINTS, (Ho, Wo))
+    zero = torch.zeros_like(cls)
+    kpt_heatmap = torch.cat([draw_heatmaps(kp_int[:, :, k], radius, zero, inside[..., k], 1, (Ho, Wo))
+                             for k in range(NUM_KEYPOINTS)], dim=1)  # [B, 9, Ho, Wo]
     ori_bin, ori_res = alpha_to_bin(batch["alpha"].to(device=device, dtype=torch.float32))
-    return {
-        "heatmap": heatmap, "kpt_heatmap": kpt_heatmap, "mask": mask, "cls": cls,
-        "index": (ct_int[..., 1] * Wo + ct_int[..., 0]).long(),  # [B, M]
-        "wh": wh, "offset_2d": ct - ct_int,
-        "keypoints": kpts - ct_int[..., None, :],  # [B, M, 9, 2] from the integer peak
-        "keypoint_mask": mask[..., None].expand(B, M, NUM_KEYPOINTS),
-        "kpt_index": (kp_int[..., 1] * Wo + kp_int[..., 0]).long(),  # [B, M, 9]
-        "kpt_offset": kpts - kp_int, "kpt_inside": inside,
-        "dims": batch["dims"].to(device=device, dtype=torch.float32),
-        "depth": batch["depth"].to(device=device, dtype=torch.float32),
-        "ori_bin": ori_bin, "ori_res": ori_res,
+    rows = {
+        "mc_index": (ct_int[..., 1] * Wo + ct_int[..., 0]).long(),  # [B, M]
+        "mc_wh": wh, "mc_offset_2d": ct - ct_int,
+        "mc_keypoints": kpts - ct_int[..., None, :],  # [B, M, 9, 2] from the integer peak
+        "mc_kpt_index": (kp_int[..., 1] * Wo + kp_int[..., 0]).long(),  # [B, M, 9]
+        "mc_kpt_offset": kpts - kp_int, "mc_kpt_inside": inside,
+        "mc_ori_bin": ori_bin, "mc_ori_res": ori_res,
     }
+    out = {"mc_heatmap": heatmap, "mc_kpt_heatmap": kpt_heatmap}
+    for key, v in rows.items():  # empty slots hold zeros
+        m = mask.reshape(B, M, *([1] * (v.dim() - 2)))
+        out[key] = torch.where(m, v, torch.zeros_like(v))
+    return out
+
+
+#: Batch keys :func:`monocon_targets` adds (``docs/interfaces.md``, "Batch", MonoCon host).
+TARGET_KEYS: tuple[str, ...] = (
+    "mc_heatmap", "mc_kpt_heatmap", "mc_index", "mc_wh", "mc_offset_2d", "mc_keypoints", "mc_kpt_index",
+    "mc_kpt_offset", "mc_kpt_inside", "mc_ori_bin", "mc_ori_res")
+
+
+def encode_targets(objects, P2, ground_plane, image_size: tuple[int, int], **kwargs) -> dict[str, np.ndarray]:
+    """One image's targets: the common ones (:func:`monocd.data.targets.encode_targets`, same keywords) plus
+    MonoCon's ``mc_*`` keys of :func:`monocon_targets` (computed on the image's filled slots only)."""
+    out = _encode_common(objects, P2, ground_plane, image_size, **kwargs)
+    num_classes = len(kwargs.get("classes", ("Car",)))
+    C, Ho, Wo = out["heatmap"].shape
+    m = int(out["mask"].sum())  # filled slots come first
+    keys = ("box2d", "mask", "pad", "image_size", "center", "keypoints", "offset_3d", "cls", "alpha")
+    one = {k: torch.from_numpy(np.asarray(out[k]))[None] for k in keys}
+    for k in ("box2d", "mask", "center", "keypoints", "offset_3d", "cls", "alpha"):
+        one[k] = one[k][:, :m]
+    t = monocon_targets(one, num_classes=num_classes, out_size=(Ho, Wo), down_ratio=int(kwargs.get("down_ratio", 4)))
+    M = out["mask"].shape[0]
+    for key, value in t.items():
+        v = value[0].numpy()
+        if key not in ("mc_heatmap", "mc_kpt_heatmap"):  # per-object rows: pad back to M slots
+            v = np.concatenate((v, np.zeros((M - m, *v.shape[1:]), v.dtype)), axis=0)
+        out[key] = v
+    return out
+
+
+def batch_targets(batch: dict[str, Tensor], *, num_classes: int, out_size: tuple[int, int], down_ratio: int,
+                  device: torch.device) -> dict[str, Tensor]:
+    """The ``mc_*`` targets: from the batch when its encoder added them, else computed here on the device."""
+    if all(k in batch for k in TARGET_KEYS):
+        return {k: batch[k].to(device) for k in TARGET_KEYS}
+    sub = {k: batch[k].to(device) for k in ("box2d", "mask", "pad", "image_size", "center", "keypoints",
+                                             "offset_3d", "cls", "alpha")}
+    return monocon_targets(sub, num_classes=num_classes, out_size=out_size, down_ratio=down_ratio)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -295,39 +380,63 @@ class MonoConLossWeights:
 
 LOSS_NAMES: tuple[str, ...] = (
     "hm_loss", "wh_loss", "offset_loss", "dims_loss", "keypoint_loss", "kpt_hm_loss", "kpt_offset_loss",
-    "alpha_cls_loss", "alpha_reg_loss", "depth_loss",
+    "alpha_cls_loss", "alpha_reg_loss", "depth_loss", "compensated_depth_loss", "horizon_hm_loss",
 )
-
-
-def _sum(values: Tensor, mask: Tensor) -> Tensor:
-    return torch.where(mask, values, torch.zeros_like(values)).sum()
+#: ``log b = log std - log sqrt(2)``: MonoCon's depth channel is the log std of a Laplacian; the merge and the
+#: complementary sigmas use its scale b (MonoFlex's ``|dz| / b + log b``).
+LOG_SQRT2 = 0.5 * math.log(2.0)
 
 
 def compute_losses(
     outputs: dict[str, Tensor],
-    targets: dict[str, Tensor],
+    batch: dict[str, Tensor],
     *,
-    weights: MonoConLossWeights = MonoConLossWeights(),
+    weights=None,
+    host_weights: MonoConLossWeights = MonoConLossWeights(),
+    complementary: bool = False,
+    camera_height: float = 1.65,
+    down_ratio: int = 4,
+    depth_range: tuple[float, float] = (0.1, 100.0),
+    y_range: tuple[float, float] = (-2.14, 4.09),
+    uncertainty_range: tuple[float, float] = (-10.0, 10.0),
+    comp_form: str = "eq14",
+    comp_gradient: bool = True,
+    y_source: str = "horizon",
+    horizon_fit: str = "ls",
     num_positive_reducer: Callable[[Tensor], Tensor] | None = None,
     num_replicas: int = 1,
+    comp_loss_sum: bool = False,
+    **_unused,
 ) -> dict[str, Tensor]:
-    """MonoCon's named, weighted loss terms (their sum is the objective), from :func:`encode_targets`.
+    """MonoCon's named, weighted loss terms (their sum is the objective); with ``complementary`` also MonoCD's.
 
-    - ``hm_loss``, ``kpt_hm_loss``: penalty-reduced focal loss / number of peaks (:func:`focal_loss`).
+    ``host_weights`` weigh MonoCon's own terms; ``weights`` (the config's :class:`~monocd.models.losses.
+    LossWeights`) only gives the complementary ones (``compensated_depth``, ``horizon_hm``). Other keywords
+    as :func:`monocd.models.losses.compute_losses` (those meaningless here are accepted and ignored).
+
+    - ``hm_loss``, ``kpt_hm_loss``: penalty-reduced focal loss / number of peaks.
     - ``wh_loss``, ``offset_loss``: L1 averaged over every coordinate of every object.
     - ``keypoint_loss``, ``kpt_offset_loss``: L1 averaged over the trained keypoint coordinates.
     - ``dims_loss``: dimension-aware L1 (MonoDLE): ``mean(|d - d*| / d*) * c`` with the detached
       ``c = mean |d - d*| / mean(|d - d*| / d*)``: the value of the plain L1 mean, each coordinate's
       gradient scaled by ``1 / d*`` (the release divides by its own detached prediction instead, which
       starts near 0 at its N(0, 0.001) init; we divide by the target, MonoDLE's definition).
-    - ``depth_loss``: Laplacian aleatoric uncertainty ``sqrt(2) exp(-s) |z - z*| + s`` (s = log sigma),
-      averaged over objects.
+    - ``depth_loss``: Laplacian aleatoric uncertainty ``sqrt(2) exp(-s) |z - z*| + s`` (s = log std),
+      averaged over objects (not clamped, as released).
     - ``alpha_cls_loss``: per-bin sigmoid cross-entropy against the one-hot bin, averaged over objects x
       bins (the release's ``use_sigmoid=True``); ``alpha_reg_loss``: L1 of the true bin's residual.
+    - ``compensated_depth_loss`` (MonoCD, weight ``weights.compensated_depth``): the uncertainty-aware loss
+      of the 3 complementary depths from the predicted corner rows and height, with ``y_glo`` (no gradient)
+      at the ground-truth bottom-corner mean on the plane of ``y_source``; groups whose edges leave the
+      image only raise their sigma. ``horizon_hm_loss``: focal loss of the horizon heatmap.
     """
+    hw = host_weights
     heat = outputs["heatmap"]
     device = heat.device
-    mask = targets["mask"]  # [B, M]
+    B, C, Ho, Wo = heat.shape
+    t = batch_targets(batch, num_classes=C, out_size=(Ho, Wo), down_ratio=down_ratio, device=device)
+    mask = batch["mask"].to(device=device, dtype=torch.bool)  # [B, M]
+    M = mask.shape[1]
 
     def norm(count: Tensor) -> Tensor:
         c = count.to(torch.float32)
@@ -335,72 +444,128 @@ def compute_losses(
             c = num_positive_reducer(c)
         return c.clamp(min=1.0) / num_replicas
 
-    index = targets["index"]
+    def read(key: str) -> Tensor:  # [B, M, ch] at the integer 2D centres; empty slots detached
+        g = gather_at(outputs[key].float(), t["mc_index"])
+        return torch.where(mask[..., None], g, g.detach())
 
-    def read(key: str) -> Tensor:  # [B, M, ch] at the integer 2D centres
-        return gather_at(outputs[key].float(), index)
+    def gt(key: str) -> Tensor:
+        return batch[key].to(device=device, dtype=torch.float32)
 
     n_obj = norm(mask.sum())
     losses: dict[str, Tensor] = {}
-    hm_sum, hm_pos = focal_loss(heat, targets["heatmap"])
-    losses["hm_loss"] = weights.hm * hm_sum / norm(hm_pos)
-    m2 = mask[..., None].expand(*mask.shape, 2)
-    losses["wh_loss"] = weights.wh * _sum((read("wh") - targets["wh"]).abs(), m2) / (2 * n_obj)
-    losses["offset_loss"] = weights.offset_2d * _sum((read("offset_2d") - targets["offset_2d"]).abs(), m2) / (
-        2 * n_obj)
+    hm_sum, hm_pos = focal_loss(heat, t["mc_heatmap"])
+    losses["hm_loss"] = hw.hm * hm_sum / norm(hm_pos)
+    m2 = mask[..., None].expand(B, M, 2)
+    losses["wh_loss"] = hw.wh * masked_sum((read("wh") - t["mc_wh"]).abs(), m2) / (2 * n_obj)
+    losses["offset_loss"] = hw.offset_2d * masked_sum((read("offset_2d") - t["mc_offset_2d"]).abs(), m2) / (2 * n_obj)
 
-    dims_gt = targets["dims"]
-    err = (read("dims") - dims_gt).abs()  # [B, M, 3]
+    dims_pred, dims_gt = read("dims"), gt("dims")  # [B, M, 3]
+    err = (dims_pred - dims_gt).abs()
     m3 = mask[..., None].expand_as(err)
     scaled = err / dims_gt.clamp(min=1e-3)
     with torch.no_grad():
-        comp = _sum(err, m3) / _sum(scaled, m3).clamp(min=1e-12)
-    losses["dims_loss"] = weights.dims * _sum(scaled * comp, m3) / (3 * n_obj)
+        comp = masked_sum(err, m3) / masked_sum(scaled, m3).clamp(min=1e-12)
+    losses["dims_loss"] = hw.dims * masked_sum(scaled * comp, m3) / (3 * n_obj)
 
-    kp_err = (read("keypoints").reshape(*mask.shape, NUM_KEYPOINTS, 2) - targets["keypoints"]).abs()
-    kp_mask = targets["keypoint_mask"][..., None].expand_as(kp_err)
-    losses["keypoint_loss"] = weights.keypoint * _sum(kp_err, kp_mask) / norm(kp_mask.sum())
+    kp_pred = read("keypoints").reshape(B, M, NUM_KEYPOINTS, 2)
+    kp_err = (kp_pred - t["mc_keypoints"]).abs()
+    kp_mask = mask[..., None, None].expand_as(kp_err)
+    losses["keypoint_loss"] = hw.keypoint * masked_sum(kp_err, kp_mask) / norm(kp_mask.sum())
 
     if "kpt_heatmap" in outputs:
-        k_sum, k_pos = focal_loss(outputs["kpt_heatmap"], targets["kpt_heatmap"])
-        losses["kpt_hm_loss"] = weights.kpt_hm * k_sum / norm(k_pos)
-        B, M = mask.shape
-        sub = gather_at(outputs["kpt_offset"].float(), targets["kpt_index"].reshape(B, -1))  # [B, M*9, 2]
-        sub_err = (sub.reshape(B, M, NUM_KEYPOINTS, 2) - targets["kpt_offset"]).abs()
-        sub_mask = targets["kpt_inside"][..., None].expand_as(sub_err)
-        losses["kpt_offset_loss"] = weights.kpt_offset * _sum(sub_err, sub_mask) / norm(sub_mask.sum())
+        k_sum, k_pos = focal_loss(outputs["kpt_heatmap"], t["mc_kpt_heatmap"])
+        losses["kpt_hm_loss"] = hw.kpt_hm * k_sum / norm(k_pos)
+        sub = gather_at(outputs["kpt_offset"].float(), t["mc_kpt_index"].reshape(B, -1))  # [B, M*9, 2]
+        sub_err = (sub.reshape(B, M, NUM_KEYPOINTS, 2) - t["mc_kpt_offset"]).abs()
+        sub_mask = t["mc_kpt_inside"].bool()[..., None].expand_as(sub_err)
+        losses["kpt_offset_loss"] = hw.kpt_offset * masked_sum(sub_err, sub_mask) / norm(sub_mask.sum())
 
     logits = read("ori_cls")  # [B, M, 12]
-    onehot = F.one_hot(targets["ori_bin"], logits.shape[-1]).to(logits.dtype)
+    onehot = F.one_hot(t["mc_ori_bin"], logits.shape[-1]).to(logits.dtype)
     bce = F.binary_cross_entropy_with_logits(logits, onehot, reduction="none")
-    losses["alpha_cls_loss"] = weights.alpha_cls * _sum(bce, mask[..., None].expand_as(bce)) / (
+    losses["alpha_cls_loss"] = hw.alpha_cls * masked_sum(bce, mask[..., None].expand_as(bce)) / (
         logits.shape[-1] * n_obj)
-    res = read("ori_offset").gather(-1, targets["ori_bin"][..., None])[..., 0]  # [B, M]
-    losses["alpha_reg_loss"] = weights.alpha_reg * _sum((res - targets["ori_res"]).abs(), mask) / n_obj
+    res = read("ori_offset").gather(-1, t["mc_ori_bin"][..., None])[..., 0]  # [B, M]
+    losses["alpha_reg_loss"] = hw.alpha_reg * masked_sum((res - t["mc_ori_res"]).abs(), mask) / n_obj
 
-    z = decode_direct_depth(read("depth")[..., 0])
+    z_gt = gt("depth")
+    z = decode_direct_depth(read("depth")[..., 0], depth_range)
     s = read("depth_log_sigma")[..., 0]
-    per = math.sqrt(2.0) * torch.exp(-s) * (z - targets["depth"]).abs() + s
-    losses["depth_loss"] = weights.depth * _sum(per, mask) / n_obj
-    return {name: losses[name].to(device) for name in LOSS_NAMES if name in losses}
+    per = math.sqrt(2.0) * torch.exp(-s) * (z - z_gt).abs() + s
+    losses["depth_loss"] = hw.depth * masked_sum(per, mask) / n_obj
+
+    if complementary:
+        if weights is None:
+            raise ValueError("complementary MonoCon losses need weights (compensated_depth, horizon_hm)")
+        P2 = batch["P2"].to(device=device, dtype=torch.float32)
+        pad = batch["pad"].to(device=device, dtype=torch.float32)
+        calib_m = Calibration(P2[:, None])
+        ct_int = torch.stack((t["mc_index"] % Wo, torch.div(t["mc_index"], Wo, rounding_mode="floor")), -1).float()
+        kp_img = out_to_img(ct_int[..., None, :] + kp_pred, pad[:, None, None, :], down_ratio)  # [B, M, 9, 2]
+        kp_gt_img = out_to_img(ct_int[..., None, :] + t["mc_keypoints"], pad[:, None, None, :], down_ratio)
+        objects = HostObjects(depths=z[..., None], log_sigmas=s[..., None] - LOG_SQRT2, height=dims_pred[..., 0],
+                              seg_v=segments(kp_img), groups=COMP_GROUPS, ground_uv=ground_uv(kp_gt_img))
+        with torch.no_grad():
+            _, plane = ground_planes(outputs, Calibration(P2), pad=pad, image_size=batch["image_size"].to(device),
+                                     down_ratio=down_ratio, camera_height=camera_height, y_source=y_source,
+                                     plane=batch.get("ground_plane"), horizon_fit=horizon_fit)
+            if plane is None:
+                raise ValueError("complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')")
+            y_ground = ground_height(plane, calib_m, objects.ground_uv, y_range)  # [B, M]
+        z_comp = complementary_depths_for(objects, y_ground, calib_m, comp_form, depth_range,
+                                          detach_inputs=not comp_gradient)  # [B, M, 3]
+        u_comp = read("comp_log_sigma").clamp(*uncertainty_range)
+        ok = group_valid(t["mc_kpt_inside"].bool())  # [B, M, 3]
+        good, bad = mask[..., None] & ok, mask[..., None] & ~ok
+        losses["compensated_depth_loss"] = compensated_depth_loss(
+            z_comp, u_comp, z_gt, group_valid=good, group_invalid=bad, n_valid=norm(good.sum()),
+            n_invalid=norm(bad.sum()), weight=weights.compensated_depth, sum_invalid=comp_loss_sum)
+        losses["horizon_hm_loss"] = horizon_hm_loss(outputs["horizon"], gt("horizon_heatmap"),
+                                                    weight=weights.horizon_hm, norm=norm)
+    return {name: losses[name] for name in LOSS_NAMES if name in losses}
 
 
 # ---------------------------------------------------------------------------------------------------------
-# decode
+# host objects and decode
 # ---------------------------------------------------------------------------------------------------------
-def segments(kp_img: Tensor) -> Tensor:
-    """The 5 vertical segments ``[..., 5, 2]`` (bottom, top) image rows from the 9 keypoints ``[..., 9, 2]``
-    img px: the 4 box edges (corner k, corner k + 4) for k = 0..3, then a centre segment from the mean row
-    of the 4 bottom corners to the mean row of the 4 top corners."""
-    v = kp_img[..., 1]  # [..., 9]
-    edges = torch.stack((v[..., 0:4], v[..., 4:8]), dim=-1)  # [..., 4, 2]
-    centre = torch.stack((v[..., 0:4].mean(-1), v[..., 4:8].mean(-1)), dim=-1)[..., None, :]
-    return torch.cat((edges, centre), dim=-2)
+def host_objects(
+    outputs: dict[str, Tensor],
+    *,
+    index: Tensor,  # [B, N] flat output pixels
+    cls: Tensor | None = None,  # [B, N] (unused: MonoCon's dims have no class prior)
+    pad: Tensor,  # [B, 2]
+    dim_mean: Tensor | None = None,  # unused
+    down_ratio: int = 4,
+    P2: Tensor | None = None,  # unused (no keypoint depths)
+    image_size: Tensor | None = None,  # [B, 2] (W, H): gives seg_valid
+    depth_range: tuple[float, float] = (0.1, 100.0),
+    uncertainty_range: tuple[float, float] | None = None,
+) -> HostObjects:
+    """MonoCon's contract record at ``index``: D = 1 depth (direct; log sigma = log of its Laplace scale
+    ``b = std / sqrt 2``, so that it merges on the scale of the complementary sigmas), H = predicted height,
+    S = 5 segments (:func:`segments` of the predicted keypoints) in the G = 3 groups :data:`COMP_GROUPS`
+    (as MonoFlex's, so that Table 2's hosts carry the same branch: centre, edges 0-4 / 2-6, edges 1-5 / 3-7;
+    a diagonal pair averages to the box centre's depth), y_glo at the mean of the 4 bottom corners (the
+    bottom-face centre up to perspective; on a flat road exactly the same height)."""
+    Wo = outputs["heatmap"].shape[-1]
+    pix = index.to(torch.long)
+    peak = torch.stack((pix % Wo, torch.div(pix, Wo, rounding_mode="floor")), dim=-1).float()  # [B, N, 2]
 
+    def at(key: str) -> Tensor:
+        return gather_at(outputs[key].float(), pix)
 
-def ground_uv(kp_img: Tensor) -> Tensor:
-    """Where y_glo is read: the mean ``[..., 2]`` of the 4 bottom corners' image points."""
-    return kp_img[..., 0:4, :].mean(-2)
+    B, N = pix.shape
+    kp_img = out_to_img(peak[..., None, :] + at("keypoints").reshape(B, N, NUM_KEYPOINTS, 2),
+                        pad.to(peak)[:, None, None, :], down_ratio)  # [B, N, 9, 2]
+    log_sigma = at("depth_log_sigma")
+    if uncertainty_range is not None:
+        log_sigma = log_sigma.clamp(*uncertainty_range)
+    seg_valid = None
+    if image_size is not None:
+        seg_valid = group_valid(_inside_image(kp_img, image_size.to(pix.device)[:, None, None, :]))
+    return HostObjects(depths=decode_direct_depth(at("depth"), depth_range), log_sigmas=log_sigma - LOG_SQRT2,
+                       height=at("dims")[..., 0], seg_v=segments(kp_img), groups=COMP_GROUPS,
+                       ground_uv=ground_uv(kp_img), seg_valid=seg_valid)
 
 
 def decode(
@@ -409,37 +574,61 @@ def decode(
     P2: Tensor,
     pad: Tensor,
     image_size: Tensor,
+    complementary: bool = False,
     down_ratio: int = 4,
     max_detections: int = 30,
     score_threshold: float = 0.4,
+    camera_height: float = 1.65,
+    horizon_fit: str = "ls",
+    ransac_seed: int = 0,
+    mask_invalid_groups: bool = False,
     depth_range: tuple[float, float] = (0.1, 100.0),
-    depth_confidence: bool = True,
+    y_range: tuple[float, float] = (-2.14, 4.09),
+    y_source: str = "horizon",
+    plane: Tensor | None = None,
+    comp_form: str = "eq14",
+    indices: Tensor | None = None,
+    index_cls: Tensor | None = None,
+    uncertainty_as_confidence: bool = True,
+    **_unused,
 ) -> dict[str, Tensor]:
     """MonoCon detections padded to ``K = max_detections`` (``docs/interfaces.md``, "Decoded detections").
 
-    Peaks: 3x3 max-pool on the 2D-centre heatmap, top-K over classes x pixels. 2D box from the peak +
-    offset +- wh / 2; the projected 3D centre from the 9th keypoint offset; depth ``exp(-o)``; the 3D centre
-    unprojected with the full P2 at that depth (the release uses the 3x3 intrinsics); dims direct; alpha
-    from the argmax bin, ``ry = alpha + atan2(x, z)``. ``score = heat * exp(-log sigma)`` (the release's
-    depth confidence; ``depth_confidence=False``: heat). ``depths`` / ``sigmas`` hold the one direct depth;
-    ``keypoints [B, K, 9, 2]`` img px. No ground plane: ``y_glo``, ``horizon_line``, ``ground_plane`` NaN.
+    Peaks: 3x3 max-pool on the 2D-centre heatmap, top-K over classes x pixels (or the given ``indices`` /
+    ``index_cls``). 2D box: peak + offset +- wh / 2. The projected 3D centre is the 9th keypoint; the depth
+    is the direct one, or with ``complementary`` its uncertainty-weighted merge with the 3 complementary
+    depths (paper Eq. 2; ``y_glo`` from the plane of ``y_source``, ``mask_invalid_groups`` leaves groups
+    off the image out); the 3D centre is unprojected with the full P2 at that depth (the release uses
+    the 3x3 intrinsics); dims direct; alpha from the argmax bin, ``ry = alpha + atan2(x, z)``.
+    ``score = heat * exp(-log std)`` of the depth used (``std = sqrt 2 * sigma``; without the branch this
+    is the release's ``heat * exp(-s)`` with s its log-std channel); ``uncertainty_as_confidence=False``:
+    heat; ``valid`` is ``score >= score_threshold`` (the release thresholds that product at 0.4).
+    ``depths`` / ``sigmas``: direct [, 3 complementary] (sigmas on the Laplace scale b); ``keypoints``
+    ``[B, K, 9, 2]`` img px. Without a plane ``y_glo``, ``horizon_line``, ``ground_plane`` are NaN.
     """
     heat_logits = outputs["heatmap"]
     B, C, Ho, Wo = heat_logits.shape
     dtype = torch.float32
     dev = heat_logits.device
     P2 = P2.to(device=dev, dtype=dtype)
-    pad_f = pad.to(device=dev, dtype=dtype)[:, None, :]  # [B, 1, 2]
+    pad_f = pad.to(device=dev, dtype=dtype)
     size = image_size.to(device=dev)
     calib_k = Calibration(P2[:, None])
 
     heat = sigmoid_clamped(heat_logits.float())
-    pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
-    heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
-    K = min(max_detections, C * Ho * Wo)
-    score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # [B, K]
-    cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
-    pix = flat - cls * (Ho * Wo)
+    if indices is None:
+        pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
+        heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
+        K = min(max_detections, C * Ho * Wo)
+        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # [B, K]
+        cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
+        pix = flat - cls * (Ho * Wo)
+    else:
+        pix = indices.to(device=dev, dtype=torch.long).clamp(0, Ho * Wo - 1)
+        cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=dev, dtype=torch.long)
+        cls = cls.clamp(0, C - 1)
+        K = pix.shape[1]
+        score_heat = heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix)
     ys = torch.div(pix, Wo, rounding_mode="floor")
     peak = torch.stack((pix - ys * Wo, ys), dim=-1).to(dtype)  # [B, K, 2] out px
 
@@ -448,27 +637,84 @@ def decode(
 
     ct = peak + at("offset_2d")
     wh = at("wh")
-    box = torch.cat((ct - wh / 2, ct + wh / 2), dim=-1) * down_ratio - pad_f.repeat(1, 1, 2)
-    lim_hi = (size.to(dtype) - 1)[:, None, :].repeat(1, 1, 2)
-    box2d = torch.minimum(box.clamp(min=0), lim_hi)
+    box = out_to_img(torch.cat((ct - wh / 2, ct + wh / 2), dim=-1), pad_f[:, None, :].repeat(1, 1, 2), down_ratio)
+    box2d = torch.minimum(box.clamp(min=0), (size.to(dtype) - 1)[:, None, :].repeat(1, 1, 2))
 
-    kp_img = (peak[..., None, :] + at("keypoints").reshape(B, K, NUM_KEYPOINTS, 2)) * down_ratio - pad_f[:, :, None]
-    depth = decode_direct_depth(at("depth")[..., 0], depth_range)  # [B, K]
-    log_sigma = at("depth_log_sigma")[..., 0]
-    sigma = torch.exp(log_sigma)
-    score = score_heat * torch.exp(-log_sigma) if depth_confidence else score_heat
+    obj = host_objects(outputs, index=pix, pad=pad_f, down_ratio=down_ratio, image_size=size, depth_range=depth_range)
+    kp_img = out_to_img(peak[..., None, :] + at("keypoints").reshape(B, K, NUM_KEYPOINTS, 2),
+                        pad_f[:, None, None, :], down_ratio)  # [B, K, 9, 2]
+    horizon_line, plane_b = ground_planes(
+        outputs, Calibration(P2), pad=pad_f, image_size=size, down_ratio=down_ratio, camera_height=camera_height,
+        y_source=y_source, plane=plane, horizon_fit=horizon_fit, ransac_seed=ransac_seed)
+    if plane_b is not None:
+        yg = ground_height(plane_b, calib_k, obj.ground_uv, y_range)
+    else:
+        yg = torch.full((B, K), math.nan, device=dev, dtype=dtype)
+        horizon_line = torch.full((B, 2), math.nan, device=dev, dtype=dtype)
+        plane_b = torch.full((B, 4), math.nan, device=dev, dtype=dtype)
+    z_comp = u_comp = valid_b = None
+    if complementary:
+        z_comp = complementary_depths_for(obj, yg, calib_k, comp_form, depth_range)  # [B, K, 3]
+        u_comp = at("comp_log_sigma")
+        valid_b = torch.cat((torch.ones_like(obj.seg_valid[..., :1]), obj.seg_valid), dim=-1)
+    depth, sigma, depths, sigmas = merge_depths(obj.depths, obj.log_sigmas, z_comp, u_comp,
+                                                valid_b if mask_invalid_groups else None)
+    branch_valid = valid_b if (mask_invalid_groups and valid_b is not None) else torch.ones_like(depths, dtype=torch.bool)
+    score = score_heat / (math.sqrt(2.0) * sigma) if uncertainty_as_confidence else score_heat
+
     dims = at("dims")
     height = dims[..., 0]
     c3d = calib_k.unproject(kp_img[..., 8, 0], kp_img[..., 8, 1], depth)  # [B, K, 3]
     location = c3d + torch.stack((torch.zeros_like(height), height / 2, torch.zeros_like(height)), -1)
     alpha = bin_to_alpha(at("ori_cls"), at("ori_offset"))
     ry = ry_from_alpha(alpha, c3d[..., 0], c3d[..., 2])
-    nan = torch.full((B, K), math.nan, device=dev, dtype=dtype)
     return {
         "valid": score >= score_threshold, "cls": cls, "score": score, "heat": score_heat, "box2d": box2d,
-        "dims": dims, "location": location, "ry": ry, "alpha": alpha, "depths": depth[..., None],
-        "sigmas": sigma[..., None], "branch_valid": torch.ones_like(depth[..., None], dtype=torch.bool),
-        "depth": depth, "sigma": sigma, "y_glo": nan, "peak": peak, "keypoints": kp_img,
-        "horizon_line": torch.full((B, 2), math.nan, device=dev, dtype=dtype),
-        "ground_plane": torch.full((B, 4), math.nan, device=dev, dtype=dtype),
+        "dims": dims, "location": location, "ry": ry, "alpha": alpha, "depths": depths, "sigmas": sigmas,
+        "branch_valid": branch_valid, "depth": depth, "sigma": sigma, "y_glo": yg, "peak": peak,
+        "keypoints": kp_img, "horizon_line": horizon_line, "ground_plane": plane_b,
     }
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the host (contract: monocd.models.hosts.base)
+# ---------------------------------------------------------------------------------------------------------
+class MonoConHost(MonoConHead):
+    """MonoCon heads + targets + losses + decode behind the host contract; with a
+    :class:`~monocd.models.complementary.ComplementaryBranch` (own stems) also the horizon heatmap and the 3
+    complementary-depth log sigmas."""
+
+    name: ClassVar[str] = "monocon"
+    num_comp_depths: ClassVar[int] = len(COMP_GROUPS)
+    fuses_complementary_stems: ClassVar[bool] = False
+    branch_names: ClassVar[tuple[str, ...]] = ("direct",)
+    target_keys: ClassVar[tuple[str, ...]] = (
+        "mask", "cls", "box2d", "center", "keypoints", "offset_3d", "dims", "depth", "alpha", "P2", "pad",
+        "image_size", "horizon_heatmap", "ground_plane", *TARGET_KEYS)
+
+    def __init__(
+        self,
+        *,
+        in_channels: int = 64,
+        num_classes: int = 1,
+        head_conv: int = 64,
+        complementary: ComplementaryBranch | None = None,
+        norm: str = "an",
+    ) -> None:
+        super().__init__(in_channels, num_classes, head_conv, norm=norm)
+        if complementary is not None and complementary.num_depths != self.num_comp_depths:
+            raise MonocdError(f"MonoCon carries {self.num_comp_depths} complementary depths, the branch has "
+                              f"{complementary.num_depths}")
+        self.complementary = complementary
+
+    def forward(self, features: Tensor, edge_indices: Tensor | None = None, edge_len: Tensor | None = None,
+                aux: bool | None = None) -> dict[str, Tensor]:
+        out = super().forward(features, aux)
+        if self.complementary is not None:
+            out.update(self.complementary(features))
+        return out
+
+    losses = staticmethod(compute_losses)
+    host_objects = staticmethod(host_objects)
+    decode = staticmethod(decode)
+    encode_targets = staticmethod(encode_targets)

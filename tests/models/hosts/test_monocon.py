@@ -8,8 +8,10 @@ import math
 import pytest
 import torch
 
-from monocd.geometry import Calibration, box_center, box_corners
+from monocd.geometry import Calibration, box_center, box_corners, flat_plane
+from monocd.models.complementary import ComplementaryBranch, complementary_depths_for, ground_height
 from monocd.models.hosts import monocon as mc
+from monocd.models.losses import LossWeights
 from tests.models.helpers import SCENE_BOXES, SCENE_BOXES_2, make_scene
 
 OUT = (96, 320)  # (Ho, Wo) of make_scene's 1280 x 384 canvas
@@ -20,9 +22,22 @@ def scene():
     return make_scene([SCENE_BOXES, SCENE_BOXES_2])
 
 
+def encode(batch: dict) -> dict:
+    """The Batch plus MonoCon's targets under their names without the ``mc_`` prefix (test shorthand)."""
+    t = mc.monocon_targets(batch, num_classes=1, out_size=OUT)
+    short = {k[3:]: v for k, v in t.items()}
+    short.update(mask=batch["mask"], dims=batch["dims"], depth=batch["depth"], batch=batch)
+    short["keypoint_mask"] = batch["mask"][..., None].expand(*batch["mask"].shape, 9)
+    return short
+
+
 @pytest.fixture(scope="module")
 def targets(scene):
-    return mc.encode_targets(scene, num_classes=1, out_size=OUT)
+    return encode(scene)
+
+
+def losses(out, t, **kw):
+    return mc.compute_losses(out, t["batch"], **kw)
 
 
 def perfect_outputs(t: dict, *, log_sigma: float = 0.0, scale: float = 15.0) -> dict[str, torch.Tensor]:
@@ -135,7 +150,7 @@ def test_encoded_targets_by_hand(scene, targets):
 
 def test_keypoints_outside_the_image_get_no_heatmap_but_an_offset():
     scene = make_scene([[(-3.0, 4.0, 1.5, 1.6, 3.9, 0.2, 0)]])  # a near car: corners leave the image
-    t = mc.encode_targets(scene, num_classes=1, out_size=OUT)
+    t = encode(scene)
     inside = t["kpt_inside"][0, 0]
     assert not bool(inside.all()) and bool(inside.any())
     assert bool(t["keypoint_mask"][0, 0].all())
@@ -145,21 +160,21 @@ def test_keypoints_outside_the_image_get_no_heatmap_but_an_offset():
 
 def test_empty_batch_encodes_and_gives_zero_regression_losses():
     scene = make_scene([[], []])
-    t = mc.encode_targets(scene, num_classes=1, out_size=OUT)
+    t = encode(scene)
     assert float(t["heatmap"].sum()) == 0 and float(t["kpt_heatmap"].sum()) == 0
     out = {k: v.requires_grad_() for k, v in perfect_outputs(t).items()}
-    terms = mc.compute_losses(out, t)
+    terms = losses(out, t)
     for name in ("wh_loss", "offset_loss", "dims_loss", "keypoint_loss", "kpt_offset_loss", "alpha_cls_loss",
                  "alpha_reg_loss", "depth_loss"):
-        assert float(terms[name]) == 0.0, name
+        assert float(terms[name].detach()) == 0.0, name
     assert float(terms["hm_loss"]) > 0  # negatives still count (no positive: divided by 1)
     sum(terms.values()).backward()
 
 
 # -- losses -------------------------------------------------------------------------------------------------
 def test_perfect_outputs_give_the_minimum(targets):
-    terms = mc.compute_losses(perfect_outputs(targets), targets)
-    assert list(terms) == list(mc.LOSS_NAMES)
+    terms = losses(perfect_outputs(targets), targets)
+    assert list(terms) == list(mc.LOSS_NAMES[:10])  # without the complementary terms
     for name, value in terms.items():
         assert abs(float(value)) < 1e-4, (name, float(value))
 
@@ -172,7 +187,7 @@ def _random_outputs(t, seed=0):
 
 def test_every_loss_term_against_its_formula(targets):
     out = _random_outputs(targets)
-    terms = mc.compute_losses(out, targets)
+    terms = losses(out, targets)
     mask = targets["mask"]
     objs = [(b, m) for b in range(mask.shape[0]) for m in range(mask.shape[1]) if mask[b, m]]
     N = len(objs)
@@ -227,7 +242,7 @@ def test_every_loss_term_against_its_formula(targets):
 
 def test_dimension_aware_l1_scales_each_gradient_by_one_over_the_target(targets):
     out = {k: v.clone().requires_grad_(k == "dims") for k, v in _random_outputs(targets, seed=3).items()}
-    mc.compute_losses(out, targets)["dims_loss"].backward()
+    losses(out, targets)["dims_loss"].backward()
     b, m = 0, 0
     p = int(targets["index"][b, m])
     grad = out["dims"].grad[b, :, p // OUT[1], p % OUT[1]]  # [3]
@@ -240,10 +255,10 @@ def test_dimension_aware_l1_scales_each_gradient_by_one_over_the_target(targets)
 
 def test_loss_weights_scale_their_terms(targets):
     out = _random_outputs(targets)
-    base = mc.compute_losses(out, targets, weights=mc.MonoConLossWeights(wh=1.0))
-    default = mc.compute_losses(out, targets)
+    base = losses(out, targets, host_weights=mc.MonoConLossWeights(wh=1.0))
+    default = losses(out, targets)
     assert float(default["wh_loss"]) == pytest.approx(0.1 * float(base["wh_loss"]), rel=1e-6)
-    doubled = mc.compute_losses(out, targets, weights=mc.MonoConLossWeights(depth=2.0, kpt_hm=2.0))
+    doubled = losses(out, targets, host_weights=mc.MonoConLossWeights(depth=2.0, kpt_hm=2.0))
     assert float(doubled["depth_loss"]) == pytest.approx(2 * float(default["depth_loss"]), rel=1e-6)
     assert float(doubled["kpt_hm_loss"]) == pytest.approx(2 * float(default["kpt_hm_loss"]), rel=1e-6)
 
@@ -251,7 +266,7 @@ def test_loss_weights_scale_their_terms(targets):
 def test_without_auxiliary_maps_the_auxiliary_terms_are_absent(targets):
     out = perfect_outputs(targets)
     del out["kpt_heatmap"], out["kpt_offset"]
-    assert "kpt_hm_loss" not in mc.compute_losses(out, targets)
+    assert "kpt_hm_loss" not in losses(out, targets)
 
 
 # -- decode -------------------------------------------------------------------------------------------------
@@ -273,7 +288,7 @@ def test_perfect_outputs_decode_to_the_ground_truth(scene, targets):
         # score = heat * exp(-log sigma) (the release's depth confidence)
         assert torch.allclose(sel["score"], torch.sigmoid(torch.tensor(15.0)).clamp(max=1 - 1e-4) * math.e, rtol=1e-5)
     plain = mc.decode(out, P2=scene["P2"], pad=scene["pad"], image_size=scene["image_size"], max_detections=10,
-                      depth_confidence=False)
+                      uncertainty_as_confidence=False)
     assert torch.equal(plain["score"], plain["heat"])
 
 
@@ -294,7 +309,8 @@ def test_segments_and_ground_point_from_the_corners():
     seg = mc.segments(kp)  # [2, 5, 2]
     for k in range(4):
         assert torch.equal(seg[:, k, 0], kp[:, k, 1]) and torch.equal(seg[:, k, 1], kp[:, k + 4, 1])
-    assert torch.allclose(seg[:, 4, 0], kp[:, :4, 1].mean(-1)) and torch.allclose(seg[:, 4, 1], kp[:, 4:8, 1].mean(-1))
+    half = (kp[:, :4, 1] - kp[:, 4:8, 1]).mean(-1) / 2  # centre segment: through the 3D centre, mean edge height
+    assert torch.allclose(seg[:, 4, 0], kp[:, 8, 1] + half) and torch.allclose(seg[:, 4, 1], kp[:, 8, 1] - half)
     assert torch.allclose(mc.ground_uv(kp), kp[:, :4].mean(-2))
 
 
@@ -306,9 +322,130 @@ def test_a_few_steps_on_synthetic_maps_lower_the_loss(targets):
     opt = torch.optim.Adam(head.parameters(), lr=1e-2)
     first = None
     for _ in range(12):
-        total = sum(mc.compute_losses(head(feats), targets).values())
+        total = sum(losses(head(feats), targets).values())
         first = float(total) if first is None else first
         opt.zero_grad()
         total.backward()
         opt.step()
     assert float(total) < 0.7 * first
+
+
+# -- complementary depth ------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def flat_scene():
+    return make_scene([SCENE_BOXES, SCENE_BOXES_2], planes=flat_plane(1.65, dtype=torch.float32))
+
+
+def _with_comp(out: dict, t: dict, comp_log_sigma: float) -> dict:
+    out = dict(out)
+    B, _, Ho, Wo = out["heatmap"].shape
+    out["comp_log_sigma"] = torch.full((B, 3, Ho, Wo), comp_log_sigma)
+    out["horizon"] = torch.where(t["batch"]["horizon_heatmap"] >= 1, 15.0, -15.0)
+    return out
+
+
+def test_host_objects_contract_and_exact_complementary_depths_on_a_flat_road(flat_scene):
+    t = encode(flat_scene)
+    out = perfect_outputs(t, log_sigma=0.4)
+    obj = mc.host_objects(out, index=t["index"], pad=flat_scene["pad"], image_size=flat_scene["image_size"])
+    B, M = t["mask"].shape
+    assert obj.depths.shape == (B, M, 1) and obj.log_sigmas.shape == (B, M, 1) and obj.height.shape == (B, M)
+    assert obj.seg_v.shape == (B, M, 5, 2) and obj.ground_uv.shape == (B, M, 2) and obj.seg_valid.shape == (B, M, 3)
+    assert obj.groups == ((4,), (0, 2), (1, 3)) and obj.num_comp == 3
+    mask = t["mask"]
+    assert torch.allclose(obj.depths[..., 0][mask], flat_scene["depth"][mask], rtol=1e-5)
+    # the log std 0.4 of MonoCon's channel is reported as the Laplace scale b = std / sqrt 2
+    assert torch.allclose(obj.log_sigmas[mask], torch.full_like(obj.log_sigmas[mask], 0.4 - 0.5 * math.log(2)))
+    assert torch.allclose(obj.height[mask], flat_scene["dims"][..., 0][mask], atol=1e-6)
+    assert bool(obj.seg_valid[mask].all())
+    calib = Calibration(flat_scene["P2"][:, None])
+    yg = ground_height(flat_scene["ground_plane"], calib, obj.ground_uv)
+    assert torch.allclose(yg[mask], torch.full_like(yg[mask], 1.65), atol=1e-4)
+    z = complementary_depths_for(obj, yg, calib)  # [B, M, 3]
+    z_gt = flat_scene["depth"][mask]
+    # Eq. 14 is exact for every group: the centre segment's midpoint is the 3D centre's row, and opposite
+    # corners average to the box centre's depth
+    assert torch.allclose(z[mask], z_gt[:, None].expand(-1, 3), rtol=1e-4)
+
+
+def test_complementary_adds_only_its_two_terms(flat_scene):
+    t = encode(flat_scene)
+    out = _random_outputs(t, seed=5)
+    plain = mc.compute_losses(out, flat_scene)
+    out_c = _with_comp(out, t, 0.0)
+    with_c = mc.compute_losses(out_c, flat_scene, complementary=True, weights=LossWeights(), y_source="plane")
+    assert list(with_c) == list(mc.LOSS_NAMES)
+    for name, value in plain.items():
+        assert torch.equal(with_c[name], value), name
+    # compensated depth loss by hand: |z_comp - z*| e^-u + u over valid groups, weight 0.1 (u = 0)
+    obj = mc.host_objects(out, index=t["index"], pad=flat_scene["pad"])
+    gt_kp = mc.out_to_img(torch.stack((t["index"] % OUT[1], t["index"] // OUT[1]), -1).float()[..., None, :]
+                          + t["keypoints"], flat_scene["pad"][:, None, None, :].float(), 4)
+    calib = Calibration(flat_scene["P2"][:, None])
+    yg = ground_height(flat_scene["ground_plane"], calib, mc.ground_uv(gt_kp))
+    z = complementary_depths_for(obj, yg, calib)
+    ok = mc.group_valid(t["kpt_inside"]) & t["mask"][..., None]
+    expect = 0.1 * (z - flat_scene["depth"][..., None]).abs()[ok].sum() / ok.sum()
+    assert float(with_c["compensated_depth_loss"]) == pytest.approx(float(expect), rel=1e-5)
+    assert float(with_c["horizon_hm_loss"]) < 1e-3  # perfect horizon logits
+
+
+def test_decode_with_complementary_merges_four_depths(flat_scene):
+    t = encode(flat_scene)
+    base = perfect_outputs(t, log_sigma=0.0)
+    kw = dict(P2=flat_scene["P2"], pad=flat_scene["pad"], image_size=flat_scene["image_size"], max_detections=10,
+              y_source="plane", plane=flat_scene["ground_plane"])
+    plain = mc.decode(base, **kw)
+    assert plain["depths"].shape[-1] == 1 and bool(torch.isnan(plain["y_glo"]).all()) is False
+    confident = mc.decode(_with_comp(base, t, -3.0), complementary=True, **kw)
+    doubtful = mc.decode(_with_comp(base, t, 8.0), complementary=True, **kw)
+    assert confident["depths"].shape[-1] == 4 and confident["sigmas"].shape[-1] == 4
+    v = plain["valid"]
+    assert torch.equal(confident["valid"] | ~v, torch.ones_like(v))
+    # near-certain complementary depths dominate the merge; near-useless ones leave the direct depth
+    z_c = confident["depths"][..., 1:][v]
+    w = torch.tensor([math.exp(0.5 * math.log(2)), *(3 * [math.exp(3.0)])])  # 1 / sigma_b
+    expect = (confident["depths"][v] * w).sum(-1) / w.sum()
+    assert torch.allclose(confident["depth"][v], expect, rtol=1e-5)
+    assert torch.allclose(doubtful["depth"][v], plain["depth"][v], rtol=1e-3)
+    assert float((z_c[:, 1:] - plain["depth"][v][:, None]).abs().max()) < 0.02
+    # only depth-derived fields change: 2D boxes, classes, peaks, dims and alpha stay
+    for key in ("box2d", "cls", "peak", "dims", "alpha", "heat", "keypoints"):
+        assert torch.equal(confident[key], plain[key]), key
+
+
+def test_host_module_with_its_branch(flat_scene):
+    branch = ComplementaryBranch(8, 8, "paper", own_stems=True, num_depths=3)
+    host = mc.MonoConHost(in_channels=8, num_classes=1, head_conv=8, complementary=branch)
+    out = host(torch.randn(2, 8, *OUT))
+    assert out["horizon"].shape == (2, 1, *OUT) and out["comp_log_sigma"].shape == (2, 3, *OUT)
+    assert "kpt_heatmap" in out
+    with pytest.raises(Exception, match="3 complementary depths"):
+        mc.MonoConHost(in_channels=8, complementary=ComplementaryBranch(8, 8, own_stems=True, num_depths=1))
+    terms = host.losses(out, flat_scene, complementary=True, weights=LossWeights())
+    sum(terms.values()).backward()
+    assert all(p.grad is not None for p in host.parameters())
+
+
+def test_per_image_encoder_equals_the_batched_one(kitti_root):
+    import cv2
+
+    from monocd.data.dataset import collate
+    from monocd.data.kitti import objects_to_arrays, read_label, read_p2, read_plane
+    from monocd.data.targets import FilterConfig
+
+    base = kitti_root / "training"
+    samples = []
+    for frame in ("000000", "000001"):
+        H, W = cv2.imread(str(base / "image_2" / f"{frame}.png"), cv2.IMREAD_UNCHANGED).shape[:2]
+        labels = objects_to_arrays(read_label(base / "label_2" / f"{frame}.txt"))
+        samples.append(mc.encode_targets(labels, read_p2(base / "calib" / f"{frame}.txt"),
+                                         read_plane(base / "planes" / f"{frame}.txt"), (W, H),
+                                         classes=("Car", "Pedestrian"), filters=FilterConfig.lenient()))
+    batch = collate(samples)
+    assert int(batch["mask"].sum()) >= 2
+    Ho, Wo = batch["heatmap"].shape[-2:]
+    again = mc.monocon_targets(batch, num_classes=2, out_size=(Ho, Wo))
+    for key in mc.TARGET_KEYS:
+        assert torch.allclose(batch[key].to(again[key].dtype), again[key], atol=1e-6), key
+    assert float(batch["mc_heatmap"].max()) == 1.0
