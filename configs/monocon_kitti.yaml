@@ -4,7 +4,7 @@
 # Deviations, all stated:
 # - neck: our DLAUp + IDAUp with plain 3x3 convs (neck: plain), the release's DLAUp has no deformable conv either;
 # - heads: 3x3 conv + attentive BN (10 affine transforms, momentum 0.03, eps 1e-3) + ReLU + 1x1, as released;
-#   model.head_norm=bn gives plain BatchNorm instead;
+#   plain BatchNorm instead: MonoCD(host="monocon", host_options={"norm": "bn"}) (no config field);
 # - dims loss: dimension-aware L1 divided by the target dims (MonoDLE's definition); the release divides by its
 #   own detached prediction;
 # - 2D-centre target: the centre of our `box2d` target (the projected box when it lies inside the image, else
@@ -25,7 +25,6 @@ model:
   pretrained: true
   neck: plain
   head_conv: 64
-  head_norm: an
 decode:
   max_detections: 30         # the release's topk 30, threshold 0.4 on heat * exp(-depth log sigma)
   score_threshold: 0.4

@@ -76,14 +76,14 @@ def run(args: argparse.Namespace) -> int:
         }
         (out / f"{path.stem}.json").write_text(json.dumps(record, indent=1))
         if args.viz:
-            from monocd.engine.inference import BRANCHES_BASELINE, BRANCHES_MONOCD
+            from monocd.engine.inference import branch_names
             from monocd.engine.pictures import branch_panels, prediction_view
             from monocd.viz import side_by_side
 
             bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
             plane = pred.ground_plane if all(v == v for v in pred.ground_plane) else None
             view = prediction_view(bgr, P2, pred.objects, plane=plane, title=f"{path.name} ({pred.fit})")
-            names = BRANCHES_MONOCD if predictor.cfg.model.complementary else BRANCHES_BASELINE
+            names = branch_names(predictor.cfg)
             panels = branch_panels(pred.objects, pred.branch_depths, names, P2, image.shape[1])
             cv2.imwrite(str(out / f"{path.stem}.png"), side_by_side(view, panels))
         print(f"{path}: {len(pred.objects)} objects ({pred.fit}) -> {out / (path.stem + '.txt')}")

@@ -40,7 +40,7 @@ def _pictures(cfg, model, device, dataset, preds, out: Path, n: int = 3) -> list
 
     names = []
     ids = dataset.ids[:n]
-    branch_names = inference.BRANCHES_MONOCD if cfg.model.complementary else inference.BRANCHES_BASELINE
+    branch_names = inference.branch_names(cfg)
     for fid in ids:
         rgb = read_image(dataset.path("image_2", fid, "png"))
         bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)

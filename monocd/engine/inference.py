@@ -31,6 +31,29 @@ BRANCHES_MONOCD = ("direct", "key_center", "key_02", "key_13", "comp_center", "c
 BRANCHES_BASELINE = BRANCHES_MONOCD[:4]
 
 
+def branch_names(cfg: Config) -> tuple[str, ...]:
+    """Names of the decoded ``depths`` columns: the host's own branches, then the complementary ones."""
+    from monocd.models.hosts import host_class
+
+    host = host_class(cfg.model.host)
+    if host.name == "monoflex":
+        return BRANCHES_MONOCD if cfg.model.complementary else BRANCHES_BASELINE
+    g = host.num_comp_depths
+    comp_names = BRANCHES_MONOCD[4:] if g == 3 else ("comp_center",) if g == 1 else tuple(f"comp_{i}" for i in range(g))
+    return (*host.branch_names, *(comp_names if cfg.model.complementary else ()))
+
+
+def object_index(cfg: Config, batch: dict, Wo: int) -> torch.Tensor:
+    """``[B, M]`` flat output pixels where the host reads its ground-truth objects (``Host.object_index``
+    when it has one, else the 3D-centre peaks ``center``)."""
+    from monocd.models.hosts import host_class
+
+    host = host_class(cfg.model.host)
+    if hasattr(host, "object_index"):
+        return host.object_index(batch, Wo)
+    return batch["center"][..., 1] * Wo + batch["center"][..., 0]
+
+
 @dataclass
 class BranchRecords:
     """Per ground-truth object (N rows): the decoder read at its target centre."""
@@ -108,7 +131,7 @@ def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dat
     horizons: dict[str, tuple[float, float]] = {}
     frames: dict[str, DetectionRecords] = {}
     parts: list[BranchRecords] = []
-    branches = BRANCHES_MONOCD if cfg.model.complementary else BRANCHES_BASELINE
+    branches = branch_names(cfg)
     for batch in loader:
         batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         outputs = model(batch["image"], batch["edge_indices"], batch["edge_len"])
@@ -123,7 +146,7 @@ def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dat
             frames.update(_detection_records(det, batch))
         if records and batch["mask"].any():
             Wo = outputs["heatmap"].shape[-1]
-            idx = batch["center"][..., 1] * Wo + batch["center"][..., 0]  # [B, M] flat out px
+            idx = object_index(cfg, batch, Wo)  # [B, M] flat out px
             at = decode(outputs, **common, **kwargs, indices=idx, index_cls=batch["cls"])
             m = batch["mask"]
             parts.append(BranchRecords(
@@ -186,7 +209,7 @@ def depth_metrics(rec: BranchRecords | None) -> dict:
         j = rec.branches.index("comp_center")
         out["cs"] = comp.complementarity_score(out["esop_comp_center"], out["comp_center_mae"])
         out["y_glo_mae"] = comp.y_glo_mae(rec.y_glo, rec.y_true)
-    else:  # the baseline: ESOP between the keypoint and the direct depths (paper, Sec. 4.2)
+    elif "key_center" in rec.branches:  # the baseline: ESOP between the keypoint and the direct depths (Sec. 4.2)
         out["cs"] = comp.complementarity_score(out["esop_key_center"], out["key_center_mae"])
     return out
 
@@ -227,6 +250,8 @@ def format_metrics(metrics: dict, title: str = "") -> str:
         keys = [k for k in d if k.endswith("_mae")]
         lines.append("depth MAE (m) at GT centres: " + ", ".join(f"{k[:-4]} {d[k]:.3f}" for k in keys))
         esop = [k for k in d if k.startswith("esop_")]
-        lines.append("ESOP vs direct (%): " + ", ".join(f"{k[5:]} {d[k]:.1f}" for k in esop)
-                     + f"; CS {d['cs']:.2f}" + (f"; y_glo MAE {d['y_glo_mae']:.3f} m" if "y_glo_mae" in d else ""))
+        if esop:  # a host with one depth branch has nothing to compare
+            lines.append("ESOP vs direct (%): " + ", ".join(f"{k[5:]} {d[k]:.1f}" for k in esop)
+                         + (f"; CS {d['cs']:.2f}" if "cs" in d else "")
+                         + (f"; y_glo MAE {d['y_glo_mae']:.3f} m" if "y_glo_mae" in d else ""))
     return "\n".join(x for x in lines if x)

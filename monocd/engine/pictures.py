@@ -44,9 +44,12 @@ def branch_panels(detections: Sequence[KittiObject], branch_depths: np.ndarray, 
                   P2: np.ndarray, image_width: int, *, gt=None, side: int = 260) -> np.ndarray:
     """Bird's-eye views that differ only in the depth used: combined, then each branch (paper Fig. 5)."""
     panels = [_titled(draw_bev(gt, list(detections), size=(side, side), p2=P2, image_width=image_width), "z_soft")]
-    groups = {"z_dir": [0], "z_key (mean of 3)": [1, 2, 3], "z_comp (mean of 3)": [4, 5, 6]}
+    def columns(prefix: str) -> list[int]:
+        return [j for j, n in enumerate(branch_names) if n.startswith(prefix)]
+
+    groups = {"z_dir": columns("direct"), "z_key": columns("key_"), "z_comp": columns("comp_")}
     for name, cols in groups.items():
-        cols = [c for c in cols if c < len(branch_names)]
+        name = f"{name} (mean of {len(cols)})" if len(cols) > 1 else name
         if not cols or not len(detections):
             continue
         z = branch_depths[:, cols].mean(axis=1)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from monocd.errors import MonocdError
 from monocd.models.hosts.base import Host
+from monocd.models.hosts.monocon import MonoConHost
 from monocd.models.hosts.monoflex import MonoFlexHost
 
 
@@ -32,7 +33,7 @@ class _Unavailable:
 HOSTS: dict[str, type] = {
     "monoflex": MonoFlexHost,
     "monodle": _Unavailable("monodle"),  # type: ignore[dict-item]
-    "monocon": _Unavailable("monocon"),  # type: ignore[dict-item]
+    "monocon": MonoConHost,
 }
 
 
@@ -50,4 +51,4 @@ def host_class(name: str) -> type:
     return cls
 
 
-__all__ = ["HOSTS", "Host", "MonoFlexHost", "available_hosts", "host_class"]
+__all__ = ["HOSTS", "Host", "MonoConHost", "MonoFlexHost", "available_hosts", "host_class"]

@@ -714,6 +714,14 @@ class MonoConHost(MonoConHead):
             out.update(self.complementary(features))
         return out
 
+    @staticmethod
+    def object_index(batch: dict[str, Tensor], Wo: int) -> Tensor:
+        """``[B, M]`` flat output pixels of the ground-truth objects: their integer 2D centres (``mc_index``
+        of :func:`encode_targets`)."""
+        if "mc_index" not in batch:
+            raise MonocdError("the MonoCon host reads its objects at batch['mc_index'] (its encode_targets adds it)")
+        return batch["mc_index"]
+
     losses = staticmethod(compute_losses)
     host_objects = staticmethod(host_objects)
     decode = staticmethod(decode)

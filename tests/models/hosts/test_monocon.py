@@ -449,3 +449,33 @@ def test_per_image_encoder_equals_the_batched_one(kitti_root):
     for key in mc.TARGET_KEYS:
         assert torch.allclose(batch[key].to(again[key].dtype), again[key], atol=1e-6), key
     assert float(batch["mc_heatmap"].max()) == 1.0
+
+
+# -- end to end ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("complementary", [True, False])
+def test_monocd_train_with_the_monocon_host(tmp_path, capsys, complementary):
+    from monocd.cli import main
+    from monocd.data.synthetic import generate_dataset
+    from monocd.engine.checkpoint import load_checkpoint
+
+    root = tmp_path / "data"
+    generate_dataset(root, frames=4, seed=2, size=(256, 96), val_fraction=0.5)
+    out = tmp_path / "run"
+    assert main(["train", "configs/tiny_cpu.yaml", "--set", "model.host=monocon", "--set", f"data.root={root}",
+                 "--set", "data.synthetic=false", "--set", f"model.complementary={str(complementary).lower()}",
+                 "--set", "solver.lr_schedule=onecycle", "--set", "solver.grad_clip=35",
+                 "--out", str(out), "--stop-at", "2"]) == 0
+    state = load_checkpoint(out / "last.pth", map_location="cpu")["model"]
+    assert any(k.startswith("heads.heads.kpt_heatmap.") for k in state)
+    assert any(k.startswith("heads.complementary.") for k in state) == complementary
+    capsys.readouterr()
+    assert main(["eval", str(out / "config.yaml"), "--ckpt", str(out / "last.pth"), "--out", str(tmp_path / "ev"),
+                 "--sampling", "recall"]) == 0
+    printed = capsys.readouterr().out
+    depth_line = next(line for line in printed.splitlines() if line.startswith("depth MAE"))
+    assert "direct" in depth_line and ("comp_center" in depth_line) == complementary and "key_" not in depth_line
+    from monocd.data.kitti import read_label
+
+    for f in (tmp_path / "ev").glob("*.txt"):
+        for obj in read_label(f):
+            assert obj.type == "Car" and obj.score is not None and obj.dims[0] == obj.dims[0]
