@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
         }
         (out / f"{path.stem}.json").write_text(json.dumps(record, indent=1))
         if args.viz:
-            from monocd.engine.inference import branch_names
+            from monocd.engine.build import branch_names
             from monocd.engine.pictures import branch_panels, prediction_view
             from monocd.viz import side_by_side
 
