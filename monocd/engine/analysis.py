@@ -297,7 +297,7 @@ def depth_error_sources(cfg: Config, model: torch.nn.Module, device: torch.devic
             continue
         outputs = model(batch["image"], batch["edge_indices"], batch["edge_len"])
         Wo = outputs["heatmap"].shape[-1]
-        idx = batch["center"][..., 1] * Wo + batch["center"][..., 0]  # [B, M]
+        idx = build.object_index(cfg, batch, Wo)  # [B, M] the host's object peaks
         at = decode(outputs, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], **kwargs,
                     indices=idx, index_cls=batch["cls"])
         pad = batch["pad"].float()[:, None, None, :]  # [B, 1, 1, 2]

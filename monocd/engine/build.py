@@ -83,6 +83,15 @@ def branch_names(cfg: Config) -> tuple[str, ...]:
     return tuple(host.branch_names) + (tuple(host.comp_branch_names) if comp else ())
 
 
+def object_index(cfg: Config, batch: dict, Wo: int) -> torch.Tensor:
+    """``[B, M]`` flat output pixels where the host reads its ground-truth objects: ``Host.object_index`` when
+    it has one (MonoCon: its 2D-centre peaks), else the 3D-centre peaks ``center``."""
+    host = host_class(cfg.model.host)
+    if hasattr(host, "object_index"):
+        return host.object_index(batch, Wo)
+    return batch["center"][..., 1] * Wo + batch["center"][..., 0]
+
+
 def host_decode(cfg: Config) -> Callable[..., dict]:
     """The configured host's decoder (``decode(outputs, P2=, pad=, image_size=, **decode_kwargs(cfg))``)."""
     return host_class(cfg.model.host).decode

@@ -123,7 +123,7 @@ def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dat
             frames.update(_detection_records(det, batch))
         if records and batch["mask"].any():
             Wo = outputs["heatmap"].shape[-1]
-            idx = batch["center"][..., 1] * Wo + batch["center"][..., 0]  # [B, M] flat out px
+            idx = build.object_index(cfg, batch, Wo)  # [B, M] flat out px of the host's object peaks
             at = decode(outputs, **common, **kwargs, indices=idx, index_cls=batch["cls"])
             m = batch["mask"]
             parts.append(BranchRecords(
@@ -186,7 +186,7 @@ def depth_metrics(rec: BranchRecords | None) -> dict:
         j = rec.branches.index("comp_center")
         out["cs"] = comp.complementarity_score(out["esop_comp_center"], out["comp_center_mae"])
         out["y_glo_mae"] = comp.y_glo_mae(rec.y_glo, rec.y_true)
-    else:  # the baseline: ESOP between the keypoint and the direct depths (paper, Sec. 4.2)
+    elif "key_center" in rec.branches:  # the baseline: ESOP between the keypoint and the direct depths (Sec. 4.2)
         out["cs"] = comp.complementarity_score(out["esop_key_center"], out["key_center_mae"])
     return out
 
@@ -227,6 +227,8 @@ def format_metrics(metrics: dict, title: str = "") -> str:
         keys = [k for k in d if k.endswith("_mae")]
         lines.append("depth MAE (m) at GT centres: " + ", ".join(f"{k[:-4]} {d[k]:.3f}" for k in keys))
         esop = [k for k in d if k.startswith("esop_")]
-        lines.append("ESOP vs direct (%): " + ", ".join(f"{k[5:]} {d[k]:.1f}" for k in esop)
-                     + f"; CS {d['cs']:.2f}" + (f"; y_glo MAE {d['y_glo_mae']:.3f} m" if "y_glo_mae" in d else ""))
+        if esop:  # a host with one depth branch has nothing to compare
+            lines.append("ESOP vs direct (%): " + ", ".join(f"{k[5:]} {d[k]:.1f}" for k in esop)
+                         + (f"; CS {d['cs']:.2f}" if "cs" in d else "")
+                         + (f"; y_glo MAE {d['y_glo_mae']:.3f} m" if "y_glo_mae" in d else ""))
     return "\n".join(x for x in lines if x)

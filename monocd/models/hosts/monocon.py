@@ -50,6 +50,7 @@ from monocd.models.complementary import (
     ground_height,
     ground_planes,
     horizon_hm_loss,
+    local_ground_height,
     merge_depths,
     out_to_img,
 )
@@ -405,6 +406,7 @@ def compute_losses(
     horizon_fit: str = "ls",
     num_positive_reducer: Callable[[Tensor], Tensor] | None = None,
     num_replicas: int = 1,
+    horizon_only: bool = False,
     comp_loss_sum: bool = False,
     **_unused,
 ) -> dict[str, Tensor]:
@@ -412,7 +414,11 @@ def compute_losses(
 
     ``host_weights`` weigh MonoCon's own terms; ``weights`` (the config's :class:`~monocd.models.losses.
     LossWeights`) only gives the complementary ones (``compensated_depth``, ``horizon_hm``). Other keywords
-    as :func:`monocd.models.losses.compute_losses` (those meaningless here are accepted and ignored).
+    as :func:`monocd.models.losses.compute_losses`: ``y_source`` (``horizon`` | ``fixed`` | ``plane`` |
+    ``local``), ``comp_form``, ``comp_gradient``, ``horizon_only`` (horizon loss, no complementary depth),
+    ``comp_loss_sum`` (the release's summed invalid term). MonoFlex-only ones (``dim_mean``,
+    ``y_glo_doubled_center``, ``zero_if_empty``: the release's MonoCon has no empty-batch guard) are
+    accepted and ignored.
 
     - ``hm_loss``, ``kpt_hm_loss``: penalty-reduced focal loss / number of peaks.
     - ``wh_loss``, ``offset_loss``: L1 averaged over every coordinate of every object.
@@ -494,9 +500,9 @@ def compute_losses(
     per = math.sqrt(2.0) * torch.exp(-s) * (z - z_gt).abs() + s
     losses["depth_loss"] = hw.depth * masked_sum(per, mask) / n_obj
 
-    if complementary:
-        if weights is None:
-            raise ValueError("complementary MonoCon losses need weights (compensated_depth, horizon_hm)")
+    if complementary and weights is None:
+        raise ValueError("complementary MonoCon losses need weights (compensated_depth, horizon_hm)")
+    if complementary and not horizon_only:
         P2 = batch["P2"].to(device=device, dtype=torch.float32)
         pad = batch["pad"].to(device=device, dtype=torch.float32)
         calib_m = Calibration(P2[:, None])
@@ -505,13 +511,16 @@ def compute_losses(
         kp_gt_img = out_to_img(ct_int[..., None, :] + t["mc_keypoints"], pad[:, None, None, :], down_ratio)
         objects = HostObjects(depths=z[..., None], log_sigmas=s[..., None] - LOG_SQRT2, height=dims_pred[..., 0],
                               seg_v=segments(kp_img), groups=COMP_GROUPS, ground_uv=ground_uv(kp_gt_img))
-        with torch.no_grad():
-            _, plane = ground_planes(outputs, Calibration(P2), pad=pad, image_size=batch["image_size"].to(device),
-                                     down_ratio=down_ratio, camera_height=camera_height, y_source=y_source,
-                                     plane=batch.get("ground_plane"), horizon_fit=horizon_fit)
-            if plane is None:
-                raise ValueError("complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')")
-            y_ground = ground_height(plane, calib_m, objects.ground_uv, y_range)  # [B, M]
+        if y_source == "local":
+            y_ground = local_ground_height(objects, calib_m, y_range)  # [B, M], no gradient
+        else:
+            with torch.no_grad():
+                _, plane = ground_planes(outputs, Calibration(P2), pad=pad, image_size=batch["image_size"].to(device),
+                                         down_ratio=down_ratio, camera_height=camera_height, y_source=y_source,
+                                         plane=batch.get("ground_plane"), horizon_fit=horizon_fit)
+                if plane is None:
+                    raise ValueError("complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')")
+                y_ground = ground_height(plane, calib_m, objects.ground_uv, y_range)  # [B, M]
         z_comp = complementary_depths_for(objects, y_ground, calib_m, comp_form, depth_range,
                                           detach_inputs=not comp_gradient)  # [B, M, 3]
         u_comp = read("comp_log_sigma").clamp(*uncertainty_range)
@@ -520,6 +529,7 @@ def compute_losses(
         losses["compensated_depth_loss"] = compensated_depth_loss(
             z_comp, u_comp, z_gt, group_valid=good, group_invalid=bad, n_valid=norm(good.sum()),
             n_invalid=norm(bad.sum()), weight=weights.compensated_depth, sum_invalid=comp_loss_sum)
+    if complementary:
         losses["horizon_hm_loss"] = horizon_hm_loss(outputs["horizon"], gt("horizon_heatmap"),
                                                     weight=weights.horizon_hm, norm=norm)
     return {name: losses[name] for name in LOSS_NAMES if name in losses}
@@ -604,7 +614,9 @@ def decode(
     is the release's ``heat * exp(-s)`` with s its log-std channel); ``uncertainty_as_confidence=False``:
     heat; ``valid`` is ``score >= score_threshold`` (the release thresholds that product at 0.4).
     ``depths`` / ``sigmas``: direct [, 3 complementary] (sigmas on the Laplace scale b); ``keypoints``
-    ``[B, K, 9, 2]`` img px. Without a plane ``y_glo``, ``horizon_line``, ``ground_plane`` are NaN.
+    ``[B, K, 9, 2]`` img px. Without a plane ``y_glo``, ``horizon_line``, ``ground_plane`` are NaN
+    (``y_source='local'``: ``y_glo`` from the direct depth). ``released_semantics`` (MonoCD's released
+    post-processing, MonoFlex host) and ``dim_mean`` are accepted and ignored.
     """
     heat_logits = outputs["heatmap"]
     B, C, Ho, Wo = heat_logits.shape
@@ -649,7 +661,8 @@ def decode(
     if plane_b is not None:
         yg = ground_height(plane_b, calib_k, obj.ground_uv, y_range)
     else:
-        yg = torch.full((B, K), math.nan, device=dev, dtype=dtype)
+        yg = local_ground_height(obj, calib_k, y_range) if y_source == "local" else \
+            torch.full((B, K), math.nan, device=dev, dtype=dtype)
         horizon_line = torch.full((B, 2), math.nan, device=dev, dtype=dtype)
         plane_b = torch.full((B, 4), math.nan, device=dev, dtype=dtype)
     z_comp = u_comp = valid_b = None
@@ -688,6 +701,7 @@ class MonoConHost(MonoConHead):
     num_comp_depths: ClassVar[int] = len(COMP_GROUPS)
     fuses_complementary_stems: ClassVar[bool] = False
     branch_names: ClassVar[tuple[str, ...]] = ("direct",)
+    comp_branch_names: ClassVar[tuple[str, ...]] = ("comp_center", "comp_02", "comp_13")
     target_keys: ClassVar[tuple[str, ...]] = (
         "mask", "cls", "box2d", "center", "keypoints", "offset_3d", "dims", "depth", "alpha", "P2", "pad",
         "image_size", "horizon_heatmap", "ground_plane", *TARGET_KEYS)

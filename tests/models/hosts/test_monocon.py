@@ -479,3 +479,22 @@ def test_monocd_train_with_the_monocon_host(tmp_path, capsys, complementary):
     for f in (tmp_path / "ev").glob("*.txt"):
         for obj in read_label(f):
             assert obj.type == "Car" and obj.score is not None and obj.dims[0] == obj.dims[0]
+
+
+def test_ablation_switches_horizon_only_and_local_y(flat_scene):
+    t = encode(flat_scene)
+    out = _with_comp(_random_outputs(t, seed=7), t, 0.0)
+    kw = dict(complementary=True, weights=LossWeights())
+    full = mc.compute_losses(out, flat_scene, y_source="plane", **kw)
+    control = mc.compute_losses(out, flat_scene, horizon_only=True, **kw)
+    assert "compensated_depth_loss" not in control and torch.equal(control["horizon_hm_loss"], full["horizon_hm_loss"])
+    # "lo.": y from the host's bottom-corner mean at its direct depth: with an exact depth within the
+    # perspective offset of that mean from the bottom centre's projection (< 4 cm here)
+    perfect = _with_comp(perfect_outputs(t), t, 0.0)
+    local = mc.compute_losses(perfect, flat_scene, y_source="local", **kw)
+    assert 0 < float(local["compensated_depth_loss"]) < 0.03
+    det = mc.decode(perfect, P2=flat_scene["P2"], pad=flat_scene["pad"], image_size=flat_scene["image_size"],
+                    complementary=True, y_source="local")
+    v = det["valid"]
+    assert bool(v.any()) and torch.allclose(det["y_glo"][v], torch.full_like(det["y_glo"][v], 1.65), atol=0.04)
+    assert bool(torch.isnan(det["ground_plane"]).all())
