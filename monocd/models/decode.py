@@ -3,8 +3,10 @@
 Everything stays on the network's device and is batched over images and detections: peaks by 3x3
 max-pool, top-K with floor division, the horizon fit of :mod:`monocd.models.horizon_fit`, the ground plane,
 ``y_glo`` at the predicted bottom-centre keypoint, the 1 + 3 (+ 3) branch depths and their uncertainty-
-weighted combination, then location, yaw, dimensions and 2D box. Detections below the score threshold
-are kept in the padded ``[B, K]`` tensors with ``valid = False`` (no data-dependent shapes, no CPU sync).
+weighted combination, then location, yaw, dimensions and 2D box. Peaks are searched only in the real
+image's region of the output map (the padding's heat is zeroed first). Detections below the score
+threshold, and padding cells picked to fill K, are kept in the padded ``[B, K]`` tensors with
+``valid = False`` (no data-dependent shapes, no CPU sync).
 
 The small activation helpers (:func:`decode_dims`, :func:`decode_direct_depth`, :func:`decode_alpha`,
 :func:`branch_depths`) are shared with :mod:`monocd.models.losses`, so training and inference read the
@@ -39,6 +41,7 @@ from monocd.models.complementary import (
     complementary_depths_for,
     ground_height,
     ground_planes,
+    grouped_depths,
     local_ground_height,
     merge_depths,
     out_to_img,
@@ -138,9 +141,7 @@ def compensated_depths(kp_v: Tensor, height: Tensor, y_ground: Tensor, calib: Ca
                        form: str = "eq14") -> Tensor:
     """MonoFlex's 3 complementary depths ``[..., 3]`` (unclamped) from its 10 keypoint rows ``kp_v [..., 10]``;
     see :func:`monocd.models.complementary.complementary_depths_for` for the forms."""
-    segs = HostObjects(depths=height[..., None], log_sigmas=height[..., None], height=height,
-                       seg_v=keypoint_segments(kp_v), groups=MONOFLEX_GROUPS, ground_uv=kp_v[..., :2])
-    return complementary_depths_for(segs, y_ground, calib, form, depth_range=None)
+    return grouped_depths(keypoint_segments(kp_v), height, MONOFLEX_GROUPS, y_ground, calib, form)
 
 
 def branch_depths(
@@ -179,6 +180,19 @@ def keypoint_group_visible(kp_uv: Tensor, image_size: Tensor) -> Tensor:
         seg = [inside[..., b] | inside[..., t] for b, t in pairs]
         groups.append(torch.stack(seg, dim=-1).all(dim=-1))
     return torch.stack(groups, dim=-1)
+
+
+def valid_region_mask(*, pad: Tensor, image_size: Tensor, down_ratio: int, out_size: tuple[int, int]) -> Tensor:
+    """``[B, Ho, Wo]`` bool: the output cells of the real image, for ``pad [B, 2]``, ``image_size [B, 2]`` (W, H)
+    and ``out_size = (Wo, Ho)``; batched :func:`monocd.data.targets.valid_region` (spec §1.4): x from
+    ``ceil(pad_x / r)`` to ``floor((pad_x + W - 1) / r)``, y likewise."""
+    pad_i = pad.round().long()  # [B, 2]
+    lo = -torch.div(-pad_i, down_ratio, rounding_mode="floor")  # [B, 2] ceil
+    hi = torch.div(pad_i + image_size.to(pad_i.device).long() - 1, down_ratio, rounding_mode="floor")  # [B, 2]
+    x = torch.arange(out_size[0], device=pad.device)[None, None, :]  # [1, 1, Wo]
+    y = torch.arange(out_size[1], device=pad.device)[None, :, None]  # [1, Ho, 1]
+    lo, hi = lo[:, :, None, None], hi[:, :, None, None]  # [B, 2, 1, 1]
+    return (x >= lo[:, 0]) & (x <= hi[:, 0]) & (y >= lo[:, 1]) & (y <= hi[:, 1])
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -230,7 +244,8 @@ def decode(
         released_semantics: decode as the release does (spec §6, Appendix B): the horizon fitted to the
             clamped probabilities over the release's columns, ``y_glo`` and the 3D centre with its partial
             use of ``P2``'s translation column, its keypoint-depth denominator ``relu(h) + 1e-3``
-            (:mod:`monocd.geometry.released`). Off: the exact geometry.
+            (:mod:`monocd.geometry.released`), 2D boxes clamped to the padded canvas. Off: the exact
+            geometry, boxes clamped to the image.
     Returns:
         dict of ``[B, K, ...]`` tensors (see the module docstring) plus per image ``horizon_line [B, 2]``
         and ``ground_plane [B, 4]`` (NaN when no plane is available: baseline with ``y_source='horizon'``).
@@ -249,6 +264,10 @@ def decode(
     # -- peaks ---------------------------------------------------------------------------------------------
     heat = sigmoid_clamped(heat_logits.float())
     if indices is None:
+        # peaks only on the real image: the padding's heat is zeroed before the peak search (so it neither
+        # suppresses nor crowds out the image's peaks), and a padding cell picked to fill K is not valid
+        region = valid_region_mask(pad=pad_f, image_size=size, down_ratio=down_ratio, out_size=(Wo, Ho))
+        heat = heat * region[:, None]  # [B, C, Ho, Wo]
         pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
         heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
         K = min(max_detections, C * Ho * Wo)
@@ -265,6 +284,8 @@ def decode(
     xs = pix - ys * Wo
     peak = torch.stack((xs, ys), dim=-1).to(dtype)  # [B, K, 2] out px
     valid = score_heat >= score_threshold
+    if indices is None:
+        valid = valid & region.reshape(B, -1).gather(1, pix)  # [B, K]
 
     def at(key: str) -> Tensor:
         return gather_at(outputs[key].float(), pix)
@@ -321,6 +342,9 @@ def decode(
     box = torch.cat((peak - ltrb[..., :2], peak + ltrb[..., 2:]), dim=-1) * down_ratio
     box = box - pad_f[:, None, :].repeat(1, 1, 2)
     lim_hi = (size.to(dtype) - 1)[:, None, :].repeat(1, 1, 2)  # [B, 1, 4] (W-1, H-1, W-1, H-1)
+    if released_semantics:  # the release clamps to the padded canvas size (spec §6.6, §9.3)
+        canvas = torch.tensor([Wo * down_ratio - 1, Ho * down_ratio - 1], device=size.device, dtype=dtype)
+        lim_hi = canvas.repeat(2).expand(B, 1, 4)
     box2d = torch.minimum(box.clamp(min=0), lim_hi)
 
     return {
