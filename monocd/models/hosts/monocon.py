@@ -22,9 +22,14 @@ The auxiliary heads (``kpt_heatmap``, ``kpt_offset``) run only in training mode,
 them at inference; the other training-only contexts of the paper (wh, 2D offset, corner offsets) are
 also read by the decoder here (2D box, 3D centre).
 
-Targets (:func:`encode_targets`) are derived on the device from the common Batch keys (``box2d``,
-``center``, ``keypoints``, ``offset_3d``, ``dims``, ``depth``, ``alpha``, ``cls``, ``mask``), losses
-(:func:`compute_losses`) and the decoder (:func:`decode`) are pure functions of tensors.
+Targets: :func:`monocon_targets` derives MonoCon's own (``mc_*`` keys, batched torch, any device) from the
+common Batch keys (``box2d``, ``center``, ``keypoints``, ``offset_3d``, ``alpha``, ``cls``, ``mask``);
+:func:`encode_targets` is the per-image encoder the dataset calls (MonoFlex's targets plus these). The
+losses (:func:`compute_losses`), :func:`host_objects` and the decoder (:func:`decode`) are pure functions of
+tensors; :class:`MonoConHost` puts them behind the host contract (:mod:`monocd.models.hosts.base`).
+
+Complementary depth (MonoCD on MonoCon): :func:`segments` / :data:`COMP_GROUPS` / :func:`ground_uv`, see
+:func:`host_objects`. The release's choices we do not follow are listed in ``configs/monocon_kitti.yaml``.
 """
 
 from __future__ import annotations
