@@ -123,7 +123,7 @@ def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dat
             frames.update(_detection_records(det, batch))
         if records and batch["mask"].any():
             Wo = outputs["heatmap"].shape[-1]
-            idx = batch["center"][..., 1] * Wo + batch["center"][..., 0]  # [B, M] flat out px
+            idx = build.object_index(cfg, batch, Wo)  # [B, M] flat out px of the host's object peaks
             at = decode(outputs, **common, **kwargs, indices=idx, index_cls=batch["cls"])
             m = batch["mask"]
             parts.append(BranchRecords(
@@ -227,6 +227,8 @@ def format_metrics(metrics: dict, title: str = "") -> str:
         keys = [k for k in d if k.endswith("_mae")]
         lines.append("depth MAE (m) at GT centres: " + ", ".join(f"{k[:-4]} {d[k]:.3f}" for k in keys))
         esop = [k for k in d if k.startswith("esop_")]
-        lines.append("ESOP vs direct (%): " + ", ".join(f"{k[5:]} {d[k]:.1f}" for k in esop)
-                     + f"; CS {d['cs']:.2f}" + (f"; y_glo MAE {d['y_glo_mae']:.3f} m" if "y_glo_mae" in d else ""))
+        if esop:  # a host with one depth branch has nothing to compare
+            lines.append("ESOP vs direct (%): " + ", ".join(f"{k[5:]} {d[k]:.1f}" for k in esop)
+                         + (f"; CS {d['cs']:.2f}" if "cs" in d else "")
+                         + (f"; y_glo MAE {d['y_glo_mae']:.3f} m" if "y_glo_mae" in d else ""))
     return "\n".join(x for x in lines if x)

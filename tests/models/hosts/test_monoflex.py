@@ -8,20 +8,15 @@ import torch
 
 from monocd.errors import MonocdError
 from monocd.models.detector import MonoCD
-from monocd.models.hosts import HOSTS, Host, MonoFlexHost, host_class
+from monocd.models.hosts import HOSTS, Host, MonoConHost, MonoDLEHost, MonoFlexHost, host_class
 from tests.models.helpers import DIM_MEAN, SCENE_BOXES, SCENE_BOXES_2, make_scene, targets_to_outputs
 
 
-def test_registry_and_unavailable_hosts():
-    assert set(HOSTS) == {"monoflex", "monodle", "monocon"}
+def test_registry_names_every_host():
+    assert HOSTS == {"monoflex": MonoFlexHost, "monodle": MonoDLEHost, "monocon": MonoConHost}
     assert host_class("monoflex") is MonoFlexHost
-    with pytest.raises(MonocdError, match="model.host must be one of"):
+    with pytest.raises(MonocdError, match="model.host must be one of monoflex, monodle, monocon, got 'centernet'"):
         host_class("centernet")
-    for name in ("monodle", "monocon"):
-        if isinstance(HOSTS[name], type):
-            continue  # landed
-        with pytest.raises(MonocdError, match=f"host '{name}' is not available"):
-            MonoCD(host=name, backbone="resnet18", pretrained=False, neck="plain", head_conv=8)
 
 
 def test_monoflex_host_contract():
