@@ -23,6 +23,7 @@ COMMANDS: tuple[str, ...] = (
     "predict",
     "analyze",
     "convert_official",
+    "export",
 )
 
 

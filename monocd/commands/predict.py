@@ -1,4 +1,4 @@
-"""``monocd predict --ckpt CKPT --images PATH|GLOB (--calib FILE | --intrinsics fx,fy,cx,cy) --out DIR``."""
+"""``monocd predict (--ckpt CKPT | --onnx MODEL) --images PATH|GLOB (--calib FILE | --intrinsics fx,fy,cx,cy) --out DIR``."""
 
 from __future__ import annotations
 
@@ -16,7 +16,10 @@ def register(sub) -> None:
                                    "network canvas is padded; a larger one is resized with its intrinsics "
                                    "(each result says which). Writes <name>.txt (KITTI result lines, in the "
                                    "original image's pixels and camera frame) and <name>.json per image.")
-    p.add_argument("--ckpt", required=True, help="checkpoint written by monocd train (holds its config)")
+    net = p.add_mutually_exclusive_group(required=True)
+    net.add_argument("--ckpt", help="checkpoint written by monocd train (holds its config)")
+    net.add_argument("--onnx", help="model written by monocd export, run in onnxruntime (CUDA when onnxruntime "
+                                    "has it, else CPU; --device cpu forces CPU), then the same decode")
     p.add_argument("--images", required=True, nargs="+", help="image files, folders or glob patterns")
     cam = p.add_mutually_exclusive_group(required=True)
     cam.add_argument("--calib", help="KITTI calib file (its P2 is used for every image)")
@@ -25,7 +28,7 @@ def register(sub) -> None:
                    help="camera height above the road in metres (default: the checkpoint's, 1.65 for KITTI)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--viz", action="store_true", help="also write <name>.png: front view + BEV + per-branch BEVs")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default=None, help="cpu (default) | cuda")
     p.set_defaults(func=run)
 
 
@@ -58,7 +61,12 @@ def run(args: argparse.Namespace) -> int:
 
     P2 = read_p2(args.calib) if args.calib else intrinsics_p2(args.intrinsics)
     images = _image_paths(args.images)
-    predictor = Predictor.from_checkpoint(args.ckpt, device=args.device, camera_height=args.camera_height)
+    if args.onnx:
+        from monocd.deploy.onnx_runner import onnx_predictor
+
+        predictor = onnx_predictor(args.onnx, device=args.device, camera_height=args.camera_height)
+    else:
+        predictor = Predictor.from_checkpoint(args.ckpt, device=args.device or "cpu", camera_height=args.camera_height)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for path in images:

@@ -67,6 +67,12 @@ class Predictor:
         model.load_state_dict(model_state_from(ckpt, path))
         return Predictor(cfg, model, device, camera_height)
 
+    def detect(self, image: torch.Tensor, edge_indices: torch.Tensor, edge_len: torch.Tensor,
+               **camera: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Network + decode of a padded batch (``camera``: P2, pad, image_size); the ONNX predictor
+        (:class:`monocd.deploy.onnx_runner.OnnxPredictor`) overrides this."""
+        return decode(self.model(image, edge_indices, edge_len), **camera, **self.kwargs)
+
     @torch.no_grad()
     def __call__(self, image: np.ndarray, P2: np.ndarray) -> Prediction:
         """``image [H, W, 3]`` uint8 RGB, ``P2 [3, 4]`` of that image."""
@@ -85,11 +91,9 @@ class Predictor:
         pad, out_size = canvas_layout((w, h), (Wc, Hc), r)
         edges, edge_len = edge_indices((w, h), pad, r, out_size)
         x = torch.from_numpy(normalize_and_pad(image, (Wc, Hc), pad))[None].to(self.device)
-        outputs = self.model(x, torch.from_numpy(edges)[None].to(self.device),
-                             torch.tensor([edge_len], device=self.device))
-        det = decode(outputs, P2=calib.P.float()[None].to(self.device),
-                     pad=torch.tensor([pad], device=self.device), image_size=torch.tensor([[w, h]], device=self.device),
-                     **self.kwargs)
+        det = self.detect(x, torch.from_numpy(edges)[None].to(self.device), torch.tensor([edge_len], device=self.device),
+                          P2=calib.P.float()[None].to(self.device), pad=torch.tensor([pad], device=self.device),
+                          image_size=torch.tensor([[w, h]], device=self.device))
         if scale != 1.0:
             # back to the original image: 2D boxes scale about pixel centres, 3D is unchanged
             det["box2d"] = (det["box2d"] + 0.5) / torch.tensor([sx, sy, sx, sy], device=self.device) - 0.5

@@ -208,16 +208,86 @@ def ground_planes(
 # ---------------------------------------------------------------------------------------------------------
 # decode
 # ---------------------------------------------------------------------------------------------------------
+def extract_peaks(heat_logits: Tensor, max_detections: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The top ``K = min(max_detections, C Ho Wo)`` heatmap peaks: ``(heat, cls, pix)``, each ``[B, K]``.
+
+    ``heat`` = ``sigmoid`` clamped (:func:`sigmoid_clamped`) at the peak, ``cls`` its class, ``pix`` its flat
+    output pixel ``y * Wo + x``. A peak is a pixel equal to the 3x3 max-pool of its class plane (others are
+    set to 0 before the top-K, whose flat index is split with floor division). Equal values come in
+    increasing flat-index order (the rule of ONNX ``TopK``), so that plateaus (e.g. over the padding) give
+    the same peaks here and in the exported ONNX graph (:mod:`monocd.deploy.export`), whose peak stage this is.
+    """
+    B, C, Ho, Wo = heat_logits.shape
+    heat = sigmoid_clamped(heat_logits.float())  # [B, C, Ho, Wo]
+    pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
+    heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
+    K = min(max_detections, C * Ho * Wo)
+    if torch.onnx.is_in_onnx_export():
+        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # ONNX TopK: ties in increasing index order
+    else:  # the same order (torch.topk leaves ties unordered): a stable descending sort
+        score_heat, flat = heat.reshape(B, -1).sort(dim=1, descending=True, stable=True)
+        score_heat, flat = score_heat[:, :K], flat[:, :K]  # [B, K]
+    cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
+    return score_heat, cls, flat - cls * (Ho * Wo)
+
+
 def decode(
     outputs: dict[str, Tensor],
     *,
+    max_detections: int = 50,
+    indices: Tensor | None = None,
+    index_cls: Tensor | None = None,
+    **kwargs,
+) -> dict[str, Tensor]:
+    """Detections of a batch, padded to ``K = max_detections`` (``docs/interfaces.md``, "Decoded detections").
+
+    Args:
+        outputs: the network output dict (raw maps ``[B, ch, Ho, Wo]``).
+        max_detections: K, the number of heatmap peaks decoded per image.
+        indices, index_cls: ``[B, K]`` flat output pixels (``y * Wo + x``) and their classes: decode at
+            these positions instead of the heatmap peaks (no max-pool, no top-K; the threshold still sets
+            ``valid``).
+        kwargs: those of :func:`decode_at_peaks` (camera, class means, threshold, depth options).
+    Returns:
+        see :func:`decode_at_peaks`.
+
+    This is :func:`extract_peaks` (or the given pixels), then every regression map read at those pixels,
+    then :func:`decode_at_peaks`, which is all that remains for a network exported with its peak stage.
+    """
+    heat_logits = outputs["heatmap"]
+    B, C, Ho, Wo = heat_logits.shape
+    if indices is None:
+        score_heat, cls, pix = extract_peaks(heat_logits, max_detections)
+    else:  # read out at given pixels (e.g. the ground-truth centres, for the per-branch analysis)
+        heat = sigmoid_clamped(heat_logits.float())
+        pix = indices.to(device=heat.device, dtype=torch.long).clamp(0, Ho * Wo - 1)  # [B, K]
+        cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
+        cls = cls.clamp(0, C - 1)
+        score_heat = heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix)  # [B, K]
+    values = {key: gather_at(outputs[key].float(), pix) for key in PEAK_KEYS if key in outputs}
+    return decode_at_peaks(values, heat=score_heat, cls=cls, pix=pix, map_size=(Ho, Wo),
+                           horizon=outputs.get("horizon"), **kwargs)
+
+
+#: The regression maps :func:`decode_at_peaks` reads at the peaks (``comp_log_sigma`` only for MonoCD).
+PEAK_KEYS: tuple[str, ...] = ("box2d", "offset_3d", "keypoints", "keypoint_log_sigma", "dims", "ori_cls",
+                              "ori_offset", "depth", "depth_log_sigma", "comp_log_sigma")
+
+
+def decode_at_peaks(
+    values: dict[str, Tensor],
+    *,
+    heat: Tensor,
+    cls: Tensor,
+    pix: Tensor,
+    map_size: tuple[int, int],
+    horizon: Tensor | None,
     P2: Tensor,
     pad: Tensor,
     image_size: Tensor,
     dim_mean: Tensor,
     complementary: bool,
     down_ratio: int = 4,
-    max_detections: int = 50,
     score_threshold: float = 0.2,
     camera_height: float = 1.65,
     horizon_fit: str = "ls",
@@ -228,14 +298,16 @@ def decode(
     y_source: str = "horizon",
     plane: Tensor | None = None,
     comp_form: str = "eq14",
-    indices: Tensor | None = None,
-    index_cls: Tensor | None = None,
     uncertainty_as_confidence: bool = True,
 ) -> dict[str, Tensor]:
-    """Detections of a batch, padded to ``K = max_detections`` (``docs/interfaces.md``, "Decoded detections").
+    """Detections from the raw regression channels read at K pixels per image (the post-peak decode).
 
     Args:
-        outputs: the network output dict (raw maps ``[B, ch, Ho, Wo]``).
+        values: raw channels at the peaks, ``key -> [B, K, ch]`` for the keys of :data:`PEAK_KEYS`
+            (``docs/interfaces.md``, "Network output"; ``comp_log_sigma`` only with ``complementary``).
+        heat ``[B, K]`` sigmoid-clamped heatmap value, cls ``[B, K]`` class, pix ``[B, K]`` flat output pixel
+            ``y * Wo + x`` (:func:`extract_peaks`); map_size ``(Ho, Wo)`` of the output maps.
+        horizon: the raw horizon map ``[B, 1, Ho, Wo]`` (fitted for ``y_source='horizon'``) or None.
         P2 ``[B, 3, 4]``, pad ``[B, 2]`` (pad_x, pad_y), image_size ``[B, 2]`` (W, H): per image.
         dim_mean: ``[C, 3]`` class mean (h, w, l).
         complementary: MonoCD (7 depths) or the MonoFlex baseline (4 depths).
@@ -243,9 +315,6 @@ def decode(
             of the combination (the release always uses all 7).
         y_source, plane: where the ground plane comes from (``horizon`` | ``fixed`` | ``plane``).
         comp_form: ``eq14`` | ``z_glo`` | ``eq15`` (see :func:`compensated_depths`).
-        indices, index_cls: ``[B, K]`` flat output pixels (``y * Wo + x``) and their classes: decode at
-            these positions instead of the heatmap peaks (no max-pool, no top-K; the threshold still sets
-            ``valid``).
         uncertainty_as_confidence: ``score = heat * (1 - clamp(sigma, 0.01, 1))`` (the release) or, when
             False, ``score = heat``. A model whose combined depth sigma is still >= 1 m everywhere (early in
             training) scores every box 0 with the former.
@@ -255,37 +324,28 @@ def decode(
         ``depths`` / ``sigmas`` ``[B, K, n]`` list every branch: direct, 3 keypoint, [3 complementary];
         ``branch_valid [B, K, n]`` says which took part in the combination; ``keypoints [B, K, 10, 2]`` img px.
     """
-    heat_logits = outputs["heatmap"]
-    B, C, Ho, Wo = heat_logits.shape
+    score_heat = heat.float()
+    B, K = score_heat.shape
+    Ho, Wo = map_size
+    device = score_heat.device
     dtype = torch.float32
-    P2 = P2.to(device=heat_logits.device, dtype=dtype)
-    pad_f = pad.to(device=heat_logits.device, dtype=dtype)
-    size = image_size.to(device=heat_logits.device)
+    P2 = P2.to(device=device, dtype=dtype)
+    pad_f = pad.to(device=device, dtype=dtype)
+    size = image_size.to(device=device)
     calib = Calibration(P2)
     calib_k = Calibration(P2[:, None])  # batch shape [B, 1], broadcasts against [B, K]
+    cls = cls.to(device=device, dtype=torch.long)
+    pix = pix.to(device=device, dtype=torch.long)
 
-    # -- peaks ---------------------------------------------------------------------------------------------
-    heat = sigmoid_clamped(heat_logits.float())
-    if indices is None:
-        pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
-        heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
-        K = min(max_detections, C * Ho * Wo)
-        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # [B, K]
-        cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
-        pix = flat - cls * (Ho * Wo)
-    else:  # read out at given pixels (e.g. the ground-truth centres, for the per-branch analysis)
-        pix = indices.to(device=heat.device, dtype=torch.long).clamp(0, Ho * Wo - 1)  # [B, K]
-        cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
-        cls = cls.clamp(0, C - 1)
-        K = pix.shape[1]
-        score_heat = heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix)  # [B, K]
     ys = torch.div(pix, Wo, rounding_mode="floor")
     xs = pix - ys * Wo
     peak = torch.stack((xs, ys), dim=-1).to(dtype)  # [B, K, 2] out px
     valid = score_heat >= score_threshold
 
     def at(key: str) -> Tensor:
-        return gather_at(outputs[key].float(), pix)
+        if key not in values:
+            raise KeyError(f"decode: no regression values for {key!r} (have {sorted(values)})")
+        return values[key].to(device=device, dtype=dtype)
 
     # -- per-detection regression ----------------------------------------------------------------------------
     dims = decode_dims(at("dims"), cls, dim_mean)  # [B, K, 3] (h, w, l)
@@ -294,8 +354,9 @@ def decode(
     kp_out = peak[..., None, :] + at("keypoints").reshape(B, K, 10, 2)  # [B, K, 10, 2] out px
     kp_img = kp_out * down_ratio - pad_f[:, None, None, :]
 
+    maps = {} if horizon is None else {"horizon": horizon}
     horizon_line, plane_b = ground_planes(
-        outputs, calib, pad=pad_f, image_size=size, down_ratio=down_ratio, camera_height=camera_height,
+        maps, calib, pad=pad_f, image_size=size, down_ratio=down_ratio, camera_height=camera_height,
         y_source=y_source, plane=plane, horizon_fit=horizon_fit, ransac_seed=ransac_seed)
     if plane_b is not None:
         yg = y_glo(plane_b[:, None, :], calib_k, kp_img[..., 8, 0], kp_img[..., 8, 1])
