@@ -14,6 +14,17 @@ matrix products; bilinear sampling is not counted), median latency of each part 
 and of the whole forward for both variants, of decoding (``monocd.models.decode.decode``), the largest
 output difference between the variants, and the machine. On CUDA also fp32 / bf16 / fp16 autocast,
 channels_last and torch.compile of the fast path.
+
+onnxruntime rows (``--onnx``, default on when onnxruntime is installed; ``--no-onnx`` skips them): the
+same weights exported by ``monocd.deploy.export`` on both routes (``ort_native``: ONNX DeformConv,
+``ort_standard``: GridSample), run with ``--ort-threads`` intra-op threads (default: ``--threads``) and
+``--ort-optimization`` (default ``all`` = ORT_ENABLE_ALL), timed in the same interleaved rounds as the
+torch variants. Their graph includes the peak stage (max-pool + top-K + gathers); their decode is
+``decode_at_peaks`` (the torch rows' decode includes the peak stage instead), so ``forward_decode_s`` is
+like for like. ``--plain`` adds the plain-conv-neck profile (``model.neck=plain``: another network, which
+needs its own training; random weights) in torch (fast path) and onnxruntime. ``best_path`` is the fastest
+row computing the released network's numbers (outputs equal to 1e-4); ``best_path_any_profile`` also
+considers the plain-neck rows.
 """
 
 from __future__ import annotations
@@ -62,9 +73,9 @@ def max_difference(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> tu
     return abs_d, rel_d
 
 
-def build(device: torch.device, head_conv: int, seed: int = 0) -> MonoCD:
+def build(device: torch.device, head_conv: int, seed: int = 0, neck: str = "dcn") -> MonoCD:
     torch.manual_seed(seed)
-    model = MonoCD(horizon_profile="released", neck="dcn", head_conv=head_conv, dcn_impl="torchvision")
+    model = MonoCD(horizon_profile="released", neck=neck, head_conv=head_conv, dcn_impl="torchvision")
     with torch.no_grad():
         for name, p in model.named_parameters():
             if "offset_mask" in name:
@@ -137,6 +148,12 @@ def main() -> None:
     parser.add_argument("--head-conv", type=int, default=256)
     parser.add_argument("--canvas", type=int, nargs=2, default=(1280, 384), metavar=("W", "H"))
     parser.add_argument("--json", default=None, help="also write the JSON object to this file")
+    parser.add_argument("--onnx", action=argparse.BooleanOptionalAction, default=None,
+                        help="onnxruntime rows (default: when onnxruntime is installed)")
+    parser.add_argument("--ort-threads", type=int, default=None, help="onnxruntime intra-op threads")
+    parser.add_argument("--ort-optimization", default="all", choices=("disable", "basic", "extended", "all"))
+    parser.add_argument("--plain", action="store_true",
+                        help="also the plain-conv-neck profile (another network) in torch and onnxruntime")
     parser.add_argument("--train-step", type=int, default=0, metavar="N",
                         help="also time N interleaved training steps (forward + backward of a proxy loss, "
                         "batch 1, train mode) per variant")
@@ -168,9 +185,12 @@ def main() -> None:
         if rel_d > 1e-4:
             raise SystemExit(f"fast path differs from the released computation: {abs_d} (relative {rel_d})")
 
-        # Whole forward, the two variants interleaved so that both see the same machine load.
-        fwd = interleaved_times({v: variant_fn(model, v, device, lambda: model(image, ei, el))
-                                 for v in ("released", "fast")}, args.repeat, device)
+        # Whole forward, the variants interleaved so that all see the same machine load.
+        rows: dict[str, Callable[[], object]] = {v: variant_fn(model, v, device, lambda: model(image, ei, el))
+                                                for v in ("released", "fast")}
+        extra = extra_rows(model, x, args, device, canvas, outputs["fast"], result) if want_onnx(args) else {}
+        rows.update({name: row["run"] for name, row in extra.items()})
+        fwd = interleaved_times(rows, args.repeat, device)
         # Parts: backbone (shared), neck per deformable-conv implementation, heads separate vs fused.
         levels = model.backbone(image)
         feats = model.neck(levels)
@@ -192,6 +212,7 @@ def main() -> None:
             r / f for r, f in zip(fwd["released"], fwd["fast"])
         )
         result["forward_times_s"] = fwd
+        set_variant(model, "fast", device)
 
         if decode is not None:
             kwargs = {"P2": x["P2"], "pad": x["pad"], "image_size": x["image_size"],
@@ -201,9 +222,19 @@ def main() -> None:
             for variant in parts:
                 parts[variant]["decode_s"] = t_decode
                 parts[variant]["forward_decode_s"] = parts[variant]["forward_s"] + t_decode
-        result["latency"] = parts
         key = "forward_decode_s" if decode is not None else "forward_s"
+        for v in ("released", "fast"):
+            parts[v]["profile"] = "released weights, DCN neck"
+            parts[v]["runtime"] = ("torch, torchvision DCN, separate stems" if v == "released"
+                                   else f"torch, {fast_impl} DCN, fused stems")
+        for name, row in extra.items():
+            t_row = row["decode_s"] if row["decode_s"] is not None else parts["fast"].get("decode_s", 0.0)
+            parts[name] = {"forward_s": statistics.median(fwd[name]), "decode_s": t_row,
+                           "forward_decode_s": statistics.median(fwd[name]) + t_row, **row["info"]}
+        result["latency"] = parts
         result["speedup_" + key[:-2]] = parts["released"][key] / parts["fast"][key]
+        if extra:
+            best_rows(result, parts, fwd, key)
 
         from torch.utils.flop_counter import FlopCounterMode
 
@@ -221,6 +252,90 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)
+
+
+def want_onnx(args: argparse.Namespace) -> bool:
+    if args.onnx is not None:
+        return bool(args.onnx)
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("onnx", "onnxruntime", "onnxscript"))
+
+
+def extra_rows(model: MonoCD, x: dict, args: argparse.Namespace, device: torch.device, canvas: tuple[int, int],
+               ref: dict[str, torch.Tensor], result: dict) -> dict[str, dict]:
+    """The onnxruntime rows (and with ``--plain`` the plain-neck profile): ``name -> {"run", "decode_s",
+    "info"}``; exports into a temporary folder and records export times and output differences."""
+    import tempfile
+
+    from monocd.deploy.export import export_onnx
+    from monocd.deploy.onnx_runner import OnnxNetwork, decode_onnx_outputs
+    from monocd.models.decode import extract_peaks, gather_at
+
+    if device.type != "cpu":
+        result["onnx_note"] = "onnxruntime rows are CPU-only in this script"
+        return {}
+    threads = args.ort_threads or args.threads
+    image, ei, el = x["image"], x["edge_indices"], x["edge_len"]
+    kwargs = {"P2": x["P2"], "pad": x["pad"], "image_size": x["image_size"],
+              "dim_mean": torch.tensor(CAR_MEAN_HWL, device=device), "complementary": True}
+    set_variant(model, "fast", device)
+    networks: list[tuple[str, str, MonoCD, dict[str, torch.Tensor]]] = [
+        ("ort_native", "native", model, ref), ("ort_standard", "standard", model, ref)]
+    rows: dict[str, dict] = {}
+    if args.plain:
+        plain = build(device, args.head_conv, neck="plain")
+        plain.set_fused_stems(True)
+        plain_ref = plain(image, ei, el)
+        rows["plain_fast"] = {"run": lambda: plain(image, ei, el), "decode_s": None,  # the torch decode
+                              "info": {"profile": "plain-conv neck (another network: its own training)",
+                                       "runtime": "torch, fused stems"}}
+        networks.append(("plain_ort", "native", plain, plain_ref))
+    tmp = tempfile.mkdtemp(prefix="monocd_latency_")
+    result["onnxruntime"] = {"graph_optimization_level": args.ort_optimization, "intra_op_threads": threads,
+                             "inter_op_threads": 1, "batch": 1, "export_s": {}, "max_abs_diff_vs_torch": {},
+                             "peak_index_mismatch": {}}
+    import onnxruntime
+
+    result["onnxruntime"]["version"] = onnxruntime.__version__
+    for name, route, net, net_ref in networks:
+        t0 = time.perf_counter()
+        exp = export_onnx(net, f"{tmp}/{name}.onnx", canvas=canvas, route=route, verify=False)
+        result["onnxruntime"]["export_s"][name] = time.perf_counter() - t0
+        session = OnnxNetwork(exp.path, providers=["CPUExecutionProvider"], threads=threads,
+                              optimization=args.ort_optimization)
+        out = session(image, ei, el)
+        heat, cls, pix = extract_peaks(net_ref["heatmap"], 50)
+        # per-peak values where both picked the same peak (random weights: near-equal heat values may swap
+        # places in the top-K; the parity tests use well-conditioned networks), sorted heat, horizon map
+        same = (out["indices"] == pix)[..., None]  # [1, K, 1]
+        diffs = [(out["scores"] - heat).abs().max().item(),
+                 (out["horizon_map"] - net_ref["horizon"]).abs().max().item()]
+        diffs += [((out[k] - gather_at(net_ref[k].float(), pix)) * same).abs().max().item()
+                  for k in session.peak_keys]
+        result["onnxruntime"]["max_abs_diff_vs_torch"][name] = max(diffs)
+        result["onnxruntime"]["peak_index_mismatch"][name] = int((out["indices"] != pix).sum())
+        t_dec = median_time(lambda out=out, s=session: decode_onnx_outputs(
+            out, peak_keys=s.peak_keys, map_size=s.map_size, **kwargs), max(args.repeat, 5), device)
+        profile = ("released weights, DCN neck" if net is model
+                   else "plain-conv neck (another network: its own training)")
+        ops = ", ".join(o for o in ("DeformConv", "GridSample") if o in exp.ops) or "no deformable op"
+        rows[name] = {"run": lambda s=session: s(image, ei, el), "decode_s": t_dec,
+                      "info": {"profile": profile, "runtime": f"onnxruntime, {route} route ({ops})"}}
+    return rows
+
+
+def best_rows(result: dict, parts: dict, fwd: dict[str, list[float]], key: str) -> None:
+    """``best_path`` among the rows with the released network's numbers, ``best_path_any_profile`` among
+    all; speedups vs ``released`` as the ratio of medians and paired per round."""
+    same = [n for n in parts if n != "released" and not parts[n].get("profile", "").startswith("plain")]
+    for label, names in (("best_path", same), ("best_path_any_profile", [n for n in parts if n != "released"])):
+        best = min(names, key=lambda n: parts[n][key])
+        result[label] = best
+        suffix = "" if label == "best_path" else "_any_profile"
+        result["speedup_best_vs_released" + suffix] = parts["released"][key] / parts[best][key]
+        result["speedup_best_vs_released_paired_forward" + suffix] = statistics.median(
+            r / b for r, b in zip(fwd["released"], fwd[best]))
 
 
 def train_steps(model: MonoCD, image, ei, el, n: int, device: torch.device) -> dict[str, list[float]]:
