@@ -1,5 +1,5 @@
-"""``monocd predict --ckpt CKPT (--images PATH|GLOB | --video FILE | --frames DIR) (--calib FILE | --intrinsics
-fx,fy,cx,cy) --out DIR``."""
+"""``monocd predict (--ckpt CKPT | --onnx MODEL) (--images PATH|GLOB | --video FILE | --frames DIR) (--calib FILE |
+--intrinsics fx,fy,cx,cy) --out DIR``."""
 
 from __future__ import annotations
 
@@ -18,10 +18,12 @@ def register(sub) -> None:
                                    "(each result says which). Writes <name>.txt (KITTI result lines, in the "
                                    "original image's pixels and camera frame) and <name>.json per image; "
                                    "for a clip (--video, --frames) predictions.jsonl and annotated.mp4.")
-    p.add_argument("--ckpt", required=True, help="checkpoint written by monocd train or monocd convert-official "
-                   "(holds its config)")
+    net = p.add_mutually_exclusive_group(required=True)
+    net.add_argument("--ckpt", help="checkpoint written by monocd train or monocd convert-official (holds its config)")
+    net.add_argument("--onnx", help="model written by monocd export, run in onnxruntime (CUDA when onnxruntime "
+                                    "has it, else CPU; --device cpu forces CPU), then the same decode")
     p.add_argument("--config", default=None, help="YAML config to use instead of the checkpoint's (needed for a "
-                   "checkpoint without one)")
+                   "checkpoint without one; not with --onnx, whose model carries its config)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="dotted override of the config, e.g. --set decode.score_threshold=0.3 (repeatable)")
     src = p.add_mutually_exclusive_group(required=True)
@@ -39,7 +41,8 @@ def register(sub) -> None:
     p.add_argument("--fps", type=float, default=None,
                    help="frame rate of annotated.mp4 (default: the video's; 10 for --frames)")
     p.add_argument("--no-video", action="store_true", help="with --video / --frames: only predictions.jsonl")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default=None, help="cpu (default for --ckpt) | cuda; --onnx: CUDA when onnxruntime "
+                   "has it, unless --device cpu")
     p.set_defaults(func=run)
 
 
@@ -70,15 +73,14 @@ def run(args: argparse.Namespace) -> int:
 
     from monocd.data.dataset import read_image
     from monocd.data.kitti import read_p2, write_label
-    from monocd.engine.predictor import Predictor, intrinsics_p2
+    from monocd.engine.predictor import intrinsics_p2
     from monocd.engine.video import picture_of, prediction_record, principal_point_warning
 
     P2 = read_p2(args.calib) if args.calib else intrinsics_p2(args.intrinsics)
     if args.video or args.frames:
         return _run_clip(args, P2)
     images = _image_paths(args.images)
-    predictor = Predictor.from_checkpoint(args.ckpt, device=args.device, camera_height=args.camera_height,
-                                          config=args.config, overrides=args.overrides)
+    predictor = _predictor(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for path in images:
@@ -97,13 +99,26 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_clip(args: argparse.Namespace, P2) -> int:
+def _predictor(args: argparse.Namespace):
+    """The checkpoint's predictor, or the ONNX model's (onnxruntime network, same decode)."""
+    if args.onnx:
+        if args.config or args.overrides:
+            raise MonocdError("--config / --set do not apply to --onnx: the exported model carries its config "
+                              "(export again with the settings you want)")
+        from monocd.deploy.onnx_runner import onnx_predictor
+
+        return onnx_predictor(args.onnx, device=args.device, camera_height=args.camera_height)
     from monocd.engine.predictor import Predictor
+
+    return Predictor.from_checkpoint(args.ckpt, device=args.device or "cpu", camera_height=args.camera_height,
+                                     config=args.config, overrides=args.overrides)
+
+
+def _run_clip(args: argparse.Namespace, P2) -> int:
     from monocd.engine.video import FolderFrames, VideoFrames, predict_clip
 
     frames = VideoFrames(args.video) if args.video else FolderFrames(args.frames)
-    predictor = Predictor.from_checkpoint(args.ckpt, device=args.device, camera_height=args.camera_height,
-                                          config=args.config, overrides=args.overrides)
+    predictor = _predictor(args)
     res = predict_clip(predictor, frames, P2, args.out, fps=args.fps, video=not args.no_video)
     print(f"{frames.path}: {res.frames} frames, {res.objects} objects in {res.seconds:.1f} s -> {res.jsonl}"
           + (f", {res.video}" if res.video else ""))

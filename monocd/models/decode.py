@@ -51,8 +51,8 @@ from monocd.models.terms import HEAT_CLAMP, sigmoid_clamped
 __all__ = [
     "COMP_FORMS", "HEAT_CLAMP", "MONOFLEX_GROUPS", "ORI_BIN_CENTERS", "Y_SOURCES", "branch_depths",
     "clamp_depth", "compensated_depths", "decode", "decode_alpha", "decode_dims", "decode_direct_depth",
-    "gather_at", "ground_planes", "heat_peaks", "keypoint_group_visible", "keypoint_segments", "result_lines",
-    "sigmoid_clamped", "to_kitti_objects",
+    "extract_peaks", "gather_at", "ground_planes", "heat_peaks", "keypoint_group_visible", "keypoint_segments", "result_lines",
+    "sigmoid_clamped", "to_kitti_objects", "valid_region_mask",
 ]
 
 #: Centres of the 4 orientation bins (spec §2.4), in the order of the ``ori_cls`` / ``ori_offset`` channels.
@@ -198,6 +198,36 @@ def valid_region_mask(*, pad: Tensor, image_size: Tensor, down_ratio: int, out_s
 # ---------------------------------------------------------------------------------------------------------
 # decode
 # ---------------------------------------------------------------------------------------------------------
+def extract_peaks(
+    heat_logits: Tensor,  # [B, C, Ho, Wo]
+    max_detections: int,
+    region: Tensor | None = None,  # [B, Ho, Wo] bool
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The top ``K = min(max_detections, C Ho Wo)`` heatmap peaks: ``(heat, cls, pix)``, each ``[B, K]``.
+
+    ``heat`` = ``sigmoid`` clamped (:func:`sigmoid_clamped`) at the peak, ``cls`` its class, ``pix`` its flat
+    output pixel ``y * Wo + x``. ``region`` (:func:`valid_region_mask`) zeroes the heat outside it first. A
+    peak is a pixel equal to the 3x3 max-pool of its class plane (others are set to 0 before the top-K, whose
+    flat index is split with floor division). Equal values come in increasing flat-index order (the rule of
+    ONNX ``TopK``), so that plateaus give the same peaks here and in the exported ONNX graph
+    (:mod:`monocd.deploy.export`), whose peak stage this is.
+    """
+    B, C, Ho, Wo = heat_logits.shape
+    heat = sigmoid_clamped(heat_logits.float())  # [B, C, Ho, Wo]
+    if region is not None:
+        heat = heat * region[:, None].to(heat.dtype)
+    pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
+    heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
+    K = min(max_detections, C * Ho * Wo)
+    if torch.onnx.is_in_onnx_export():
+        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # ONNX TopK: ties in increasing index order
+    else:  # the same order (torch.topk leaves ties unordered): a stable descending sort
+        score_heat, flat = heat.reshape(B, -1).sort(dim=1, descending=True, stable=True)
+        score_heat, flat = score_heat[:, :K], flat[:, :K]  # [B, K]
+    cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
+    return score_heat, cls, flat - cls * (Ho * Wo)
+
+
 def heat_peaks(
     heat_logits: Tensor,  # [B, C, Ho, Wo]
     max_detections: int,
@@ -207,22 +237,14 @@ def heat_peaks(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``(heat [B, K], cls [B, K], pix [B, K], peak [B, K, 2] float (x, y) out px)`` of a class heatmap.
 
-    Peaks by 3x3 max-pool and top-``max_detections`` over classes and pixels (floor division); or, with
-    ``indices``, the heat at those flat pixels ``y * Wo + x`` (classes ``index_cls``, default 0).
-    ``region`` (:func:`valid_region_mask`) zeroes the heat outside it before the peak search.
+    The peaks of :func:`extract_peaks` (inside ``region`` when given); or, with ``indices``, the heat at
+    those flat pixels ``y * Wo + x`` (classes ``index_cls``, default 0; no max-pool, no top-K).
     """
     B, C, Ho, Wo = heat_logits.shape
-    heat = sigmoid_clamped(heat_logits.float())
     if indices is None:
-        if region is not None:
-            heat = heat * region[:, None]  # [B, C, Ho, Wo]
-        pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
-        heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
-        K = min(max_detections, C * Ho * Wo)
-        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # [B, K]
-        cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
-        pix = flat - cls * (Ho * Wo)
+        score_heat, cls, pix = extract_peaks(heat_logits, max_detections, region)
     else:  # read out at given pixels (e.g. the ground-truth centres, for the per-branch analysis)
+        heat = sigmoid_clamped(heat_logits.float())
         pix = indices.to(device=heat.device, dtype=torch.long).clamp(0, Ho * Wo - 1)  # [B, K]
         cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
         cls = cls.clamp(0, C - 1)

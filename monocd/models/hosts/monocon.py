@@ -59,7 +59,7 @@ from monocd.models.complementary import (
     merge_depths,
     out_to_img,
 )
-from monocd.models.decode import decode_direct_depth, gather_at
+from monocd.models.decode import decode_direct_depth, gather_at, heat_peaks, valid_region_mask
 from monocd.models.terms import focal_loss, masked_sum, sigmoid_clamped
 
 NUM_KEYPOINTS = 9  # 8 corners (monocd.geometry.box_corners order) + the projected 3D box centre
@@ -632,22 +632,11 @@ def decode(
     size = image_size.to(device=dev)
     calib_k = Calibration(P2[:, None])
 
-    heat = sigmoid_clamped(heat_logits.float())
-    if indices is None:
-        pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
-        heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
-        K = min(max_detections, C * Ho * Wo)
-        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # [B, K]
-        cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
-        pix = flat - cls * (Ho * Wo)
-    else:
-        pix = indices.to(device=dev, dtype=torch.long).clamp(0, Ho * Wo - 1)
-        cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=dev, dtype=torch.long)
-        cls = cls.clamp(0, C - 1)
-        K = pix.shape[1]
-        score_heat = heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix)
-    ys = torch.div(pix, Wo, rounding_mode="floor")
-    peak = torch.stack((pix - ys * Wo, ys), dim=-1).to(dtype)  # [B, K, 2] out px
+    # peaks only on the real image (the padding's heat zeroed before the search), as the other hosts
+    region = (valid_region_mask(pad=pad_f, image_size=size, down_ratio=down_ratio, out_size=(Wo, Ho))
+              if indices is None else None)  # [B, Ho, Wo]
+    score_heat, cls, pix, peak = heat_peaks(heat_logits, max_detections, indices, index_cls, region=region)
+    K = pix.shape[1]
 
     def at(key: str) -> Tensor:
         return gather_at(outputs[key].float(), pix)
@@ -687,7 +676,8 @@ def decode(
     alpha = bin_to_alpha(at("ori_cls"), at("ori_offset"))
     ry = ry_from_alpha(alpha, c3d[..., 0], c3d[..., 2])
     return {
-        "valid": score >= score_threshold, "cls": cls, "score": score, "heat": score_heat, "box2d": box2d,
+        "valid": (score >= score_threshold) & (True if region is None else region.reshape(B, -1).gather(1, pix)),
+        "cls": cls, "score": score, "heat": score_heat, "box2d": box2d,
         "dims": dims, "location": location, "ry": ry, "alpha": alpha, "depths": depths, "sigmas": sigmas,
         "branch_valid": branch_valid, "depth": depth, "sigma": sigma, "y_glo": yg, "peak": peak,
         "keypoints": kp_img, "horizon_line": horizon_line, "ground_plane": plane_b,
