@@ -1,0 +1,339 @@
+"""Every loss term of ``compute_losses`` against a hand computation (spec §5, DESIGN §3).
+
+The reference below is written out independently in float64 numpy, object by object, from the formulas
+of spec §5 and the docstrings of :mod:`monocd.models.losses` (it calls nothing of ``monocd``): a tiny batch
+with known raw outputs and targets, one plain object, one truncated object with invalid depth groups and
+one empty slot. A changed weight, sign or term of any loss moves its value well past the tolerance.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from monocd.models.losses import LOSS_NAMES, LossWeights, compute_losses
+from tests.models.helpers import DIM_MEAN, encoded_scene, targets_to_outputs
+
+# the weights of spec §5's table, written out (not read from LossWeights)
+W = {"hm_loss": 1.0, "bbox_loss": 1.0, "depth_loss": 1.0, "offset_loss": 0.5, "orien_loss": 1.0,
+     "dims_loss": 1.0, "corner_loss": 0.2, "keypoint_loss": 1.0, "keypoint_depth_loss": 0.2,
+     "trunc_offset_loss": 0.1, "weighted_avg_depth_loss": 0.2, "compensated_depth_loss": 0.1,
+     "horizon_hm_loss": 1.0}
+DOWN = 4
+ZMIN, ZMAX = 0.1, 100.0
+UMIN, UMAX = -10.0, 10.0
+YMIN, YMAX = -2.14, 4.09
+BIN_CENTRES = (0.0, math.pi / 2, math.pi, -math.pi / 2)
+GROUPS = (((8, 9),), ((0, 4), (2, 6)), ((1, 5), (3, 7)))
+CORNERS = ((1, 0, 1), (1, 0, -1), (-1, 0, -1), (-1, 0, 1), (1, -1, 1), (1, -1, -1), (-1, -1, -1), (-1, -1, 1))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the hand computation
+# ------------------------------------------------------------------------------------------------------------
+def sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def focal(logits, target):
+    p = np.clip(sigmoid(logits), 1e-4, 1 - 1e-4)
+    pos = target == 1.0
+    s = -(((1 - p) ** 2 * np.log(p))[pos].sum() + ((1 - target) ** 4 * p ** 2 * np.log(1 - p))[~pos].sum())
+    return s / max(1, int(pos.sum()))
+
+
+def giou_loss(raw, tgt):
+    pl, pt, pr, pb = np.maximum(raw, 0.0)
+    tl, tt, tr, tb = tgt
+    # boxes around the shared point (0, 0): [-l, -t] .. [r, b]
+    iw = min(pr, tr) - max(-pl, -tl)
+    ih = min(pb, tb) - max(-pt, -tt)
+    inter = iw * ih
+    union = (pl + pr) * (pt + pb) + (tl + tr) * (tt + tb) - inter
+    iou = (inter + 1) / (union + 1)
+    enclose = (max(pr, tr) - min(-pl, -tl)) * (max(pb, tb) - min(-pt, -tt)) + 1e-7
+    return 1 - (iou - (enclose - union) / enclose) + np.maximum(-raw, 0.0).sum()
+
+
+def unproject(P, u, v, z):
+    # P[:, :3] @ (x, y, z) + P[:, 3] = w (u, v, 1), solved for (x, y, w)
+    A = np.array([[P[0, 0], P[0, 1], -u], [P[1, 0], P[1, 1], -v], [P[2, 0], P[2, 1], -1.0]])
+    x, y, _ = np.linalg.solve(A, -(P[:, 2] * z + P[:, 3]))
+    return np.array([x, y, z])
+
+
+def ray_plane_y(P, plane, u, v):
+    # P[:, :3] X + P[:, 3] = w (u, v, 1) and n . X + d = 0, solved for (X, w)
+    A = np.zeros((4, 4))
+    A[:3, :3] = P[:, :3]
+    A[:3, 3] = -np.array([u, v, 1.0])
+    A[3, :3] = plane[:3]
+    rhs = np.concatenate([-P[:, 3], [-plane[3]]])
+    return np.linalg.solve(A, rhs)[1]
+
+
+def corners(loc, dims, ry):
+    h, w, l = dims
+    c, s = math.cos(ry), math.sin(ry)
+    R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    local = np.array([[sx * l / 2, sy * h, sz * w / 2] for sx, sy, sz in CORNERS])
+    return local @ R.T + loc
+
+
+def wrap(a):
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def clamp_depth(z):
+    return ZMAX if not np.isfinite(z) else min(max(z, ZMIN), ZMAX)
+
+
+def reference_losses(outputs, batch, dim_mean, *, complementary=True):
+    """All terms by spec §5, one object at a time (float64)."""
+    o = {k: v.detach().double().numpy() for k, v in outputs.items()}
+    g = {k: (v.double().numpy() if v.dtype.is_floating_point else v.numpy())
+         for k, v in batch.items() if isinstance(v, torch.Tensor)}
+    dim_mean = dim_mean.double().numpy()
+    objs = [(b, m) for b, m in zip(*np.nonzero(g["mask"]))]
+    n = len(objs)
+    acc = {k: 0.0 for k in ("bbox", "n_bbox", "depth", "off", "n_off", "trunc", "n_trunc", "cls", "reg", "n_reg",
+                            "dims", "kp", "n_kp", "soft", "corner")}
+    unc = {"key": [0.0, 0, 0.0, 0], "comp": [0.0, 0, 0.0, 0]}  # valid sum, count, invalid sum, count
+
+    for b, m in objs:
+        cx, cy = (int(c) for c in g["center"][b, m])
+
+        def at(key, cx=cx, cy=cy, b=b):
+            return o[key][b, :, cy, cx]
+
+        P, pad = g["P2"][b], g["pad"][b]
+        fy, cyy, ty, tz = P[1, 1], P[1, 2], P[1, 3], P[2, 3]
+        if g["box2d_valid"][b, m]:
+            acc["bbox"] += giou_loss(at("box2d"), g["box2d_ltrb"][b, m])
+            acc["n_bbox"] += 1
+        z_gt = g["depth"][b, m]
+        z_dir = clamp_depth(math.exp(-at("depth")[0]))
+        u_dir = np.clip(at("depth_log_sigma")[0], UMIN, UMAX)
+        acc["depth"] += abs(z_dir - z_gt) * math.exp(-u_dir) + u_dir
+        e = np.abs(at("offset_3d") - g["offset_3d"][b, m]).sum()
+        if g["trunc"][b, m]:
+            acc["trunc"] += math.log(1 + e)
+            acc["n_trunc"] += 1
+        else:
+            acc["off"] += e
+            acc["n_off"] += 1
+        logits, pairs = at("ori_cls").reshape(4, 2), at("ori_offset").reshape(4, 2)
+        for i in range(4):
+            t = int(g["ori_bin"][b, m, i])
+            acc["cls"] += (math.log(np.exp(logits[i]).sum()) - logits[i, t]) / 4
+            if t:
+                s_, c_ = pairs[i] / np.linalg.norm(pairs[i])
+                off_t = g["ori_offset"][b, m, i]
+                acc["reg"] += abs(s_ - math.sin(off_t)) + abs(c_ - math.cos(off_t))
+                acc["n_reg"] += 1
+        dims = np.exp(at("dims")) * dim_mean[int(g["cls"][b, m])]
+        acc["dims"] += np.abs(dims - g["dims"][b, m]).sum()
+        kp = at("keypoints").reshape(10, 2)
+        vis = g["keypoint_vis"][b, m]
+        acc["kp"] += np.abs(kp - g["keypoints"][b, m])[vis].sum()
+        acc["n_kp"] += int(vis.sum())
+
+        H = dims[0]
+        v = (cy + kp[:, 1]) * DOWN - pad[1]  # image rows of the 10 predicted keypoints
+        z_key = [clamp_depth(np.mean([fy * H / (v[bt] - v[tp]) - tz for bt, tp in grp])) for grp in GROUPS]
+        depths, log_sig = [z_dir] + z_key, [u_dir] + list(np.clip(at("keypoint_log_sigma"), UMIN, UMAX))
+        branches = [("key", z_key, log_sig[1:4])]
+        if complementary:
+            bottom = (g["center"][b, m] + g["keypoints"][b, m, 8]) * DOWN - pad  # GT bottom centre, img px
+            y_gnd = min(max(ray_plane_y(P, g["ground_plane"][b], *bottom), YMIN), YMAX)
+            z_comp = []
+            for grp in GROUPS:
+                zs = []
+                for bt, tp in grp:
+                    vm = (v[bt] + v[tp]) / 2
+                    zs.append((fy * (y_gnd - H / 2) + ty - vm * tz) / (vm - cyy))
+                z_comp.append(clamp_depth(np.mean(zs)))
+            u_comp = list(np.clip(at("comp_log_sigma"), UMIN, UMAX))
+            branches.append(("comp", z_comp, u_comp))
+            depths += z_comp
+            log_sig += u_comp
+        for name, zs, us in branches:
+            for j in range(3):
+                err = abs(zs[j] - z_gt) * math.exp(-us[j])
+                if g["depth_valid"][b, m, j]:
+                    unc[name][0] += err + us[j]
+                    unc[name][1] += 1
+                else:  # no +log sigma for invalid groups
+                    unc[name][2] += err
+                    unc[name][3] += 1
+        inv = [math.exp(-u) for u in log_sig]
+        z_soft = sum(w * z for w, z in zip(inv, depths)) / sum(inv)
+        acc["soft"] += abs(z_soft - z_gt)
+
+        uv = (np.array([cx, cy]) + at("offset_3d")) * DOWN - pad
+        centre = unproject(P, uv[0], uv[1], z_soft)
+        k = int(np.argmax(logits[:, 1] - logits[:, 0]))
+        alpha = wrap(math.atan2(pairs[k, 0], pairs[k, 1]) + BIN_CENTRES[k])
+        ry = wrap(alpha + math.atan2(centre[0], centre[2]))
+        pred = corners(centre + np.array([0.0, H / 2, 0.0]), dims, ry)
+        true = corners(g["location"][b, m], g["dims"][b, m], g["ry"][b, m])
+        acc["corner"] += np.abs(pred - true).sum(-1).mean()
+
+    def mean(s, c):
+        return s / max(1, c)
+
+    ref = {
+        "hm_loss": focal(o["heatmap"], g["heatmap"]),
+        "bbox_loss": mean(acc["bbox"], acc["n_bbox"]),
+        "depth_loss": mean(acc["depth"], n),
+        "offset_loss": mean(acc["off"], acc["n_off"]),
+        "orien_loss": mean(acc["cls"], n) + mean(acc["reg"], acc["n_reg"]),
+        "dims_loss": mean(acc["dims"], n),
+        "corner_loss": mean(acc["corner"], n),
+        "keypoint_loss": mean(acc["kp"], acc["n_kp"]),
+        "keypoint_depth_loss": mean(*unc["key"][:2]) + mean(*unc["key"][2:]),
+        "trunc_offset_loss": mean(acc["trunc"], acc["n_trunc"]),
+        "weighted_avg_depth_loss": mean(acc["soft"], n),
+    }
+    if complementary:
+        ref["compensated_depth_loss"] = mean(*unc["comp"][:2]) + mean(*unc["comp"][2:])
+        ref["horizon_hm_loss"] = focal(o["horizon"], g["horizon_heatmap"])
+    return {k: W[k] * v for k, v in ref.items()}, unc
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the tiny batch: B = 1, M = 3 (a plain object, a truncated one, an empty slot), 6 x 4 output maps
+# ------------------------------------------------------------------------------------------------------------
+MEAN = torch.tensor([[1.5, 1.6, 3.9], [1.75, 0.65, 0.85]])
+P2 = torch.tensor([[20.0, 0.0, 10.0, 0.5], [0.0, 21.0, 6.0, -0.1], [0.0, 0.0, 1.0, 0.01]])
+PLANE = torch.tensor([0.02, -0.9995, 0.025, 1.65])
+PLANE[:3] = PLANE[:3] / PLANE[:3].norm()
+
+
+def tiny_case():
+    g = torch.Generator().manual_seed(3)
+
+    def rnd(*shape, scale=1.0):
+        return scale * torch.randn(*shape, generator=g)
+
+    Ho, Wo, M = 4, 6, 3
+    centres = [(2, 2), (5, 1)]
+    heat_t = torch.rand(1, 2, Ho, Wo, generator=g) * 0.9
+    heat_t[0, 0, 2, 2] = heat_t[0, 1, 1, 5] = 1.0
+    hz_t = torch.rand(1, 1, Ho, Wo, generator=g) * 0.9
+    hz_t[0, 0, 1, :] = 1.0
+    kp_gt = torch.zeros(1, M, 10, 2)
+    kp_gt[..., :2] = rnd(1, M, 10, 2, scale=0.3)
+    kp_gt[:, :, 8, 1] += 0.6  # GT bottom centre below the centre (and the horizon)
+    vis = torch.ones(1, M, 10, dtype=torch.bool)
+    vis[0, 1, [0, 4, 1, 5]] = False  # the truncated object's cut-off edges
+    vis[0, 2] = False
+    batch = {
+        "P2": P2[None], "pad": torch.tensor([[2, 2]]), "image_size": torch.tensor([[20, 12]]),
+        "ground_plane": PLANE[None],
+        "heatmap": heat_t, "horizon_heatmap": hz_t,
+        "mask": torch.tensor([[True, True, False]]), "cls": torch.tensor([[0, 1, 0]]),
+        "center": torch.tensor([[centres[0], centres[1], (0, 0)]]),
+        "offset_3d": torch.tensor([[[0.3, -0.2], [2.5, 1.7], [0.0, 0.0]]]),
+        "trunc": torch.tensor([[False, True, False]]),
+        "box2d_ltrb": torch.tensor([[[1.0, 0.8, 1.2, 0.9], [0.5, 0.7, 0.2, 0.6], [0.0, 0.0, 0.0, 0.0]]]),
+        "box2d_valid": torch.tensor([[True, True, False]]),
+        "keypoints": kp_gt, "keypoint_vis": vis,
+        "depth_valid": torch.tensor([[[True, True, False], [True, False, False], [False, False, False]]]),
+        "dims": torch.tensor([[[1.45, 1.7, 4.1], [1.8, 0.6, 0.9], [1.0, 1.0, 1.0]]]),
+        "location": torch.tensor([[[0.4, 1.6, 8.0], [2.5, 1.5, 6.0], [0.0, 1.0, 10.0]]]),
+        "depth": torch.tensor([[8.0, 6.0, 10.0]]),
+        "ry": torch.tensor([[0.4, -2.0, 0.0]]),
+        "ori_bin": torch.tensor([[[True, True, False, False], [False, False, True, True], [False] * 4]]),
+        "ori_offset": torch.tensor([[[0.4, -1.17, 0.0, 0.0], [0.0, 0.0, -0.3, 1.27], [0.0] * 4]]),
+    }
+    # raw outputs: noise everywhere, chosen values at the two centres
+    out = {"heatmap": rnd(1, 2, Ho, Wo, scale=2.0), "horizon": rnd(1, 1, Ho, Wo, scale=2.0)}
+    for key, ch in (("box2d", 4), ("offset_3d", 2), ("keypoints", 20), ("keypoint_log_sigma", 3),
+                    ("dims", 3), ("ori_cls", 8), ("ori_offset", 8), ("depth", 1), ("depth_log_sigma", 1),
+                    ("comp_log_sigma", 3)):
+        out[key] = rnd(1, ch, Ho, Wo, scale=0.3)
+    for m, (x, y) in enumerate(centres):
+        kp = kp_gt[0, m] + rnd(10, 2, scale=0.05)
+        kp[[0, 1, 2, 3, 8], 1] += 0.5  # bottoms 1 out px (4 img px) below the tops
+        kp[[4, 5, 6, 7, 9], 1] -= 0.5
+        out["keypoints"][0, :, y, x] = kp.reshape(20)
+        out["depth"][0, 0, y, x] = -math.log(7.0 + 1.5 * m)
+    out["box2d"][0, :, 2, 2] = torch.tensor([1.1, -0.2, 1.0, 0.7])  # one negative side: the hinge
+    out["comp_log_sigma"][0, :, 1, 5] = torch.tensor([0.2, 12.0, -0.4])  # 12 is clamped to 10
+    out["depth_log_sigma"][0, 0, 2, 2] = -11.0  # clamped to -10
+    return out, batch
+
+
+def losses(out, batch, **kw):
+    kw.setdefault("complementary", True)
+    return compute_losses(out, batch, weights=LossWeights(), dim_mean=MEAN, y_source="plane", **kw)
+
+
+@pytest.fixture(scope="module")
+def case():
+    return tiny_case()
+
+
+def test_the_tiny_batch_is_not_degenerate(case):
+    # every term is exercised away from its minimum and from the clamps it should not hit
+    ref, unc = reference_losses(*case, MEAN)
+    for name in LOSS_NAMES:
+        assert ref[name] > 1e-2, name
+    assert unc["key"][1] == 3 and unc["key"][3] == 3  # 3 valid and 3 invalid depth groups
+    assert unc["comp"][2] > 0
+
+
+@pytest.mark.parametrize("name", LOSS_NAMES)
+def test_each_term_equals_the_hand_computation(case, name):
+    out, batch = case
+    ref, _ = reference_losses(out, batch, MEAN)
+    got = losses(out, batch)
+    assert float(got[name]) == pytest.approx(ref[name], rel=2e-5, abs=1e-6), name
+
+
+def test_baseline_terms_equal_the_hand_computation(case):
+    out, batch = case
+    ref, _ = reference_losses(out, batch, MEAN, complementary=False)
+    got = losses(out, batch, complementary=False)
+    assert set(got) == set(ref)
+    for name, value in ref.items():
+        assert float(got[name]) == pytest.approx(value, rel=2e-5, abs=1e-6), name
+
+
+def test_invalid_groups_push_only_their_sigma(case):
+    # an invalid group: no gradient to its depth's inputs, gradient exp(-u) |z - z*| (negative) to its sigma
+    out, batch = case
+    out = {k: v.clone().requires_grad_(True) for k, v in out.items()}
+    losses(out, batch)["compensated_depth_loss"].backward()
+    grad_u = out["comp_log_sigma"].grad[0, :, 1, 5]  # truncated object: groups 1, 2 invalid
+    ref, unc = reference_losses(out, batch, MEAN)
+    n_bad = unc["comp"][3]
+    assert n_bad == 3
+    # d/du of 0.1 |z - z*| exp(-u) / n_bad is negative for the unclamped invalid sigma; the clamped one is 0
+    assert float(grad_u[1]) == 0.0
+    assert float(grad_u[2]) < 0.0
+    # the valid centre group also carries +u: its gradient is 0.1 (1 - |z - z*| exp(-u)) / n_ok
+    assert float(grad_u[0]) != 0.0
+
+
+def test_invalid_group_path_with_a_truncated_encoded_object():
+    # a car cut by the left border, encoded by the real target encoder: truncated, some groups invalid
+    batch = encoded_scene([[(-8.0, 8.0, 1.5, 1.6, 3.9, 0.3, "Car"), (2.0, 14.0, 1.5, 1.6, 3.9, -1.0, "Car")]])
+    mask = batch["mask"][0]
+    trunc = batch["trunc"][0][mask]
+    assert bool(trunc.any()), "the scene must hold a truncated object"
+    valid = batch["depth_valid"][0][mask]
+    assert not bool(valid[trunc].all()), "the truncated object must have an invalid depth group"
+    out = targets_to_outputs(batch, dim_mean=DIM_MEAN, log_sigma=0.3)
+    g = torch.Generator().manual_seed(5)
+    out = {k: v + 0.05 * torch.randn(v.shape, generator=g) for k, v in out.items()}
+    dm = DIM_MEAN
+    ref, unc = reference_losses(out, batch, dm)
+    assert unc["key"][3] > 0
+    got = compute_losses(out, batch, weights=LossWeights(), dim_mean=dm, complementary=True, y_source="plane")
+    for name in LOSS_NAMES:
+        assert float(got[name]) == pytest.approx(ref[name], rel=1e-4, abs=1e-6), name
