@@ -9,12 +9,14 @@ from hypothesis import strategies as st
 from monocd.geometry import (
     Calibration,
     box_keypoints,
+    complementary_depth,
     complementary_depths,
     depth_ensemble,
     depth_from_height,
     flat_plane,
     ground_point,
     horizon_to_plane,
+    keypoint_depth,
     keypoint_depths,
     plane_to_horizon,
     y_glo,
@@ -159,3 +161,123 @@ def test_flat_plane_horizon_is_the_principal_row():
     k, b = plane_to_horizon(flat_plane(), calib)
     assert float(k) == 0 and float(b) == pytest.approx(float(calib.cy))
     np.testing.assert_allclose(flat_plane(1.7).numpy(), [0, -1, 0, 1.7])
+
+
+# -- hand computations of Eqs. 12-14 ------------------------------------------------------------------------
+def test_y_glo_equals_eq12_closed_form():
+    """Paper Eq. 12 (no translation column): ``y_glo = -h / (A n + C m + B)`` with
+    ``n = fy (u_b - cu) / (fx (v_b - cv))``, ``m = fy / (v_b - cv)``, ``A = F k fx / fy``, ``B = -F``,
+    ``C = F (k cu + b_h - cv) / fy`` and ``F = (1 + (k fx / fy)^2 + ((k cu + b_h - cv) / fy)^2)^(-1/2)``."""
+    fx, fy, cu, cv, h = 720.0, 707.0, 610.0, 175.0, 1.65
+    calib = Calibration.from_intrinsics(fx, fy, cu, cv)
+    for k, b_h in ((0.0, cv), (-0.012, 168.0), (0.02, 190.0)):
+        plane = horizon_to_plane(torch.tensor(k, dtype=torch.float64), torch.tensor(b_h, dtype=torch.float64),
+                                 calib, h)
+        for u_b, v_b in ((300.0, 260.0), (900.0, 320.0), (610.0, 200.0)):
+            F = (1 + (k * fx / fy) ** 2 + ((k * cu + b_h - cv) / fy) ** 2) ** -0.5
+            A, B, C = F * k * fx / fy, -F, F * (k * cu + b_h - cv) / fy
+            n = fy * (u_b - cu) / (fx * (v_b - cv))
+            m = fy / (v_b - cv)
+            expect = -h / (A * n + C * m + B)
+            got = y_glo(plane, calib, torch.tensor(u_b, dtype=torch.float64), torch.tensor(v_b, dtype=torch.float64))
+            assert float(got) == pytest.approx(expect, rel=1e-12), (k, b_h, u_b, v_b)
+    # the flat road at the principal row's horizon: y_glo is the camera height everywhere
+    assert float(y_glo(flat_plane(h), calib, torch.tensor(100.0, dtype=torch.float64),
+                       torch.tensor(300.0, dtype=torch.float64))) == pytest.approx(h, rel=1e-12)
+
+
+@pytest.mark.parametrize("frame", FIXTURE_IDS)
+def test_y_glo_with_the_full_p2_solves_ray_and_plane(frame):
+    # with the translation column: P2[:, :3] X + P2[:, 3] = w (u, v, 1) and n . X + d = 0, a 4x4 system
+    calib, plane = fixture(frame)
+    P, pl = calib.P.numpy(), plane.numpy()
+    for u, v in ((100.0, 250.0), (640.0, 370.0), (1100.0, 200.0)):
+        A = np.zeros((4, 4))
+        A[:3, :3], A[:3, 3], A[3, :3] = P[:, :3], -np.array([u, v, 1.0]), pl[:3]
+        X = np.linalg.solve(A, np.concatenate([-P[:, 3], [-pl[3]]]))
+        t = lambda x: torch.tensor(x, dtype=torch.float64)  # noqa: E731
+        np.testing.assert_allclose(ground_point(plane, calib, t(u), t(v)).numpy(), X[:3], rtol=1e-12, atol=1e-9)
+        assert float(y_glo(plane, calib, t(u), t(v))) == pytest.approx(X[1], rel=1e-12)
+
+
+# A KITTI-like camera with its translation column: Eq. 13 / 14 are written with (ty, tz) below.
+P2_T = torch.tensor([[707.0, 0.0, 604.0, 45.8], [0.0, 707.0, 180.5, -0.35], [0.0, 0.0, 1.0, 0.005]],
+                    dtype=torch.float64)
+FY, CY, TY, TZ = 707.0, 180.5, -0.35, 0.005
+
+
+def eq13(v_b, v_t, H):
+    return FY * H / (v_b - v_t) - TZ
+
+
+def eq14(v_b, v_t, H, y_g):
+    v_m = (v_b + v_t) / 2
+    return (FY * (y_g - H / 2) + TY - v_m * TZ) / (v_m - CY)
+
+
+def _t(x):
+    return torch.tensor(x, dtype=torch.float64)
+
+
+@pytest.mark.parametrize(("v_b", "v_t", "H", "y_g"), [
+    (260.0, 200.0, 1.5, 1.65),   # N = y_glo - H/2 = 0.9 > 0: centre below the camera, rows below cy
+    (150.0, 60.0, 3.6, 1.2),     # N = -0.6 < 0: a tall box whose centre is above the camera, rows above cy
+])
+@pytest.mark.parametrize(("d_b", "d_t"), [(0.0, 0.0), (2.0, 0.0), (-2.0, 0.0), (0.0, 2.0), (0.0, -2.0), (1.5, 1.5)])
+def test_keypoint_and_complementary_depth_values_under_row_noise(v_b, v_t, H, y_g, d_b, d_t):
+    calib = Calibration(P2_T)
+    zk = keypoint_depth(_t(v_b + d_b), _t(v_t + d_t), _t(H), calib)
+    zc = complementary_depth(_t(v_b + d_b), _t(v_t + d_t), _t(H), _t(y_g), calib)
+    assert float(zk) == pytest.approx(eq13(v_b + d_b, v_t + d_t, H), rel=1e-12)
+    assert float(zc) == pytest.approx(eq14(v_b + d_b, v_t + d_t, H, y_g), rel=1e-12)
+    assert float(zc) > 0 and float(zk) > 0
+
+
+def test_sign_of_the_errors_under_row_and_height_noise():
+    """Hand-derived signs (Eq. 13 / 14): z_key = fy H / (v_b - v_t) depends on the segment length only,
+    z_comp = fy N / (v_m - cy) on its midpoint row, with N = y_glo - H/2.
+
+    - a shift of both rows (the same d): z_key is unchanged; z_comp falls for N > 0 and rises for N < 0;
+    - the top row down (v_t + d): z_key rises; z_comp falls for N > 0 (opposite signs, complementary) and
+      rises for N < 0 (the same sign: no complementarity above the camera);
+    - H + dH: z_key rises; z_comp falls for N > 0 and rises for N < 0.
+    """
+    calib = Calibration(P2_T)
+    cases = {"N>0": (260.0, 200.0, 1.5, 1.65), "N<0": (150.0, 60.0, 3.6, 1.2)}
+    sign_n = {"N>0": 1.0, "N<0": -1.0}
+    for name, (v_b, v_t, H, y_g) in cases.items():
+        assert math.copysign(1, y_g - H / 2) == sign_n[name]
+        zk0 = float(keypoint_depth(_t(v_b), _t(v_t), _t(H), calib))
+        zc0 = float(complementary_depth(_t(v_b), _t(v_t), _t(H), _t(y_g), calib))
+        d = 3.0
+        zk = float(keypoint_depth(_t(v_b + d), _t(v_t + d), _t(H), calib))
+        zc = float(complementary_depth(_t(v_b + d), _t(v_t + d), _t(H), _t(y_g), calib))
+        assert zk == pytest.approx(zk0, rel=1e-12)
+        assert math.copysign(1, zc - zc0) == -sign_n[name]
+        zk = float(keypoint_depth(_t(v_b), _t(v_t + d), _t(H), calib))
+        zc = float(complementary_depth(_t(v_b), _t(v_t + d), _t(H), _t(y_g), calib))
+        assert zk > zk0
+        assert math.copysign(1, zc - zc0) == -sign_n[name]
+        zk = float(keypoint_depth(_t(v_b), _t(v_t), _t(H + 0.2), calib))
+        zc = float(complementary_depth(_t(v_b), _t(v_t), _t(H + 0.2), _t(y_g), calib))
+        assert zk > zk0
+        assert math.copysign(1, zc - zc0) == -sign_n[name]
+        # the sizes too, from the derivatives of Eq. 14 (to first order in the small changes)
+        v_m = (v_b + v_t) / 2
+        dz_dH = -FY / 2 / (v_m - CY)
+        assert zc - zc0 == pytest.approx(0.2 * dz_dH, rel=1e-12)  # Eq. 14 is linear in H
+
+
+def test_grouped_depths_average_their_edges_by_hand():
+    # keypoint rows of one box; groups: centre 8-9, corners (0-4, 2-6), (1-5, 3-7)
+    calib = Calibration(P2_T)
+    v = torch.tensor([300.0, 290.0, 305.0, 296.0, 240.0, 236.0, 246.0, 238.0, 298.0, 240.0], dtype=torch.float64)
+    H, y_g = 1.5, 1.7
+    zk = keypoint_depths(v, _t(H), calib)
+    zc = complementary_depths(v, _t(H), _t(y_g), calib)
+    exp_k = [eq13(298.0, 240.0, H), (eq13(300.0, 240.0, H) + eq13(305.0, 246.0, H)) / 2,
+             (eq13(290.0, 236.0, H) + eq13(296.0, 238.0, H)) / 2]
+    exp_c = [eq14(298.0, 240.0, H, y_g), (eq14(300.0, 240.0, H, y_g) + eq14(305.0, 246.0, H, y_g)) / 2,
+             (eq14(290.0, 236.0, H, y_g) + eq14(296.0, 238.0, H, y_g)) / 2]
+    np.testing.assert_allclose(zk.numpy(), exp_k, rtol=1e-12)
+    np.testing.assert_allclose(zc.numpy(), exp_c, rtol=1e-12)
