@@ -107,3 +107,10 @@ def test_batched_shapes():
     assert box_corners(loc, dims, ry).shape == (2, 5, 8, 3)
     assert box_keypoints(loc, dims, ry).shape == (2, 5, 10, 3)
     assert bev_corners(ry, ry, ry + 1, ry + 2, ry).shape == (2, 5, 4, 2)
+
+
+def test_dtype_is_preserved():
+    for dtype in (torch.float16, torch.float64):
+        c = box_corners(torch.tensor([1.0, 1.5, 10.0], dtype=dtype), torch.tensor([1.5, 1.6, 3.9], dtype=dtype),
+                        torch.tensor(0.3, dtype=dtype))
+        assert c.dtype == dtype

@@ -87,3 +87,57 @@ def test_scaled_calibration_maps_pixel_centres():
 def test_rejects_bad_shape():
     with pytest.raises(ValueError, match="3, 4"):
         Calibration(torch.eye(3))
+
+
+# -- a general 3x4 projection (every entry non-zero): the formulas must not rely on KITTI's zeros ----------
+P_GENERAL = torch.tensor([[650.0, 12.0, 610.0, 40.0], [-8.0, 700.0, 175.0, -0.4], [0.002, -0.003, 1.05, 0.006]],
+                         dtype=torch.float64)
+
+
+def test_project_and_unproject_with_a_general_matrix():
+    calib = Calibration(P_GENERAL)
+    pts = torch.tensor([[3.0, 1.2, 25.0], [-6.0, -0.5, 9.0], [10.0, 2.0, 40.0]], dtype=torch.float64)
+    hom = pts.numpy() @ P_GENERAL.numpy()[:, :3].T + P_GENERAL.numpy()[:, 3]  # [N, 3]
+    uv, w = calib.project(pts)
+    np.testing.assert_allclose(uv.numpy(), hom[:, :2] / hom[:, 2:], rtol=1e-13)
+    np.testing.assert_allclose(w.numpy(), hom[:, 2], rtol=1e-13)
+    back = calib.unproject(uv[:, 0], uv[:, 1], pts[:, 2])
+    torch.testing.assert_close(back, pts, rtol=0, atol=1e-9)
+
+
+def test_ray_is_origin_plus_depth_times_direction():
+    calib = Calibration(P_GENERAL)
+    u, v = torch.tensor([100.0, 700.0], dtype=torch.float64), torch.tensor([300.0, 150.0], dtype=torch.float64)
+    origin, direction = calib.ray(u, v)
+    assert torch.allclose(origin[..., 2], torch.zeros(2, dtype=torch.float64))
+    assert torch.allclose(direction[..., 2], torch.ones(2, dtype=torch.float64))
+    for z in (2.0, 17.0):
+        X = origin + z * direction
+        uv, _ = calib.project(X)
+        torch.testing.assert_close(uv, torch.stack((u, v), -1), rtol=0, atol=1e-9)
+
+
+def test_batch_helpers_index_unsqueeze_to_and_scaled():
+    P = P_GENERAL.expand(2, 3, 4).clone()
+    calib = Calibration(P)
+    assert tuple(calib.unsqueeze(0).shape) == (1, 2)
+    assert tuple(calib.unsqueeze(1).shape) == (2, 1)
+    assert tuple(calib.unsqueeze(-1).shape) == (2, 1)
+    assert tuple(calib.unsqueeze(-2).shape) == (1, 2)
+    assert tuple(Calibration(P_GENERAL).unsqueeze(0).P.shape) == (1, 3, 4)
+    assert torch.equal(calib[1].P, P[1])
+    assert calib.to(torch.float32).P.dtype == torch.float32
+    assert calib.to(dtype=torch.float32).P.dtype == torch.float32
+    # scaled with sx != sy: u' = (u + 0.5) sx - 0.5, v' = (v + 0.5) sy - 0.5
+    X = torch.tensor([2.0, 1.0, 20.0], dtype=torch.float64)
+    uv, _ = Calibration(P_GENERAL).project(X)
+    uv2, _ = Calibration(P_GENERAL).scaled(0.5, 0.25).project(X)
+    torch.testing.assert_close(uv2, torch.stack(((uv[0] + 0.5) * 0.5 - 0.5, (uv[1] + 0.5) * 0.25 - 0.5)),
+                               rtol=0, atol=1e-9)
+
+
+def test_from_intrinsics():
+    calib = Calibration.from_intrinsics(700.0, 710.0, 600.0, 180.0)
+    expect = torch.tensor([[700.0, 0, 600.0, 0], [0, 710.0, 180.0, 0], [0, 0, 1, 0]], dtype=torch.float64)
+    assert calib.P.dtype == torch.float64
+    assert torch.equal(calib.P, expect)

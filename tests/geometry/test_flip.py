@@ -61,3 +61,21 @@ def test_flipped_box_projects_onto_mirrored_image(x, y, z, ry):
     a = alpha_from_ry(ryt, loc[0], loc[2])
     af = alpha_from_ry(flip_yaw(ryt), -loc[0], loc[2])
     assert abs(float(wrap_angle(af - flip_yaw(a)))) < 1e-9
+
+
+def test_flips_by_hand_batched_and_dtype_preserving():
+    from monocd.geometry import flip_calibration
+
+    calib, _ = fixture("000000")
+    torch.testing.assert_close(flip_calibration(calib, W).P, calib.flipped(W).P, rtol=0, atol=0)
+    boxes = torch.tensor([[10.0, 20.0, 110.0, 80.0], [500.0, 150.0, 700.0, 300.0]], dtype=torch.float64)
+    expect = torch.tensor([[W - 1 - 110.0, 20.0, W - 1 - 10.0, 80.0], [W - 1 - 700.0, 150.0, W - 1 - 500.0, 300.0]],
+                          dtype=torch.float64)
+    torch.testing.assert_close(flip_box2d(boxes, W), expect, rtol=0, atol=0)
+    for dtype in (torch.float16, torch.float64):
+        loc = torch.tensor([[1.5, 1.6, 20.0]], dtype=dtype)
+        assert flip_location(loc).dtype == dtype
+        assert torch.equal(flip_location(loc), torch.stack((-loc[:, 0], loc[:, 1], loc[:, 2]), -1))
+        plane = torch.tensor([0.01, -0.99, 0.02, 1.65], dtype=dtype)
+        assert flip_plane(plane).dtype == dtype
+        assert torch.equal(flip_plane(plane), plane * torch.tensor([-1, 1, 1, 1], dtype=dtype))

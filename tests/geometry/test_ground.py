@@ -281,3 +281,17 @@ def test_grouped_depths_average_their_edges_by_hand():
              (eq14(290.0, 236.0, H, y_g) + eq14(296.0, 238.0, H, y_g)) / 2]
     np.testing.assert_allclose(zk.numpy(), exp_k, rtol=1e-12)
     np.testing.assert_allclose(zc.numpy(), exp_c, rtol=1e-12)
+
+
+def test_masked_depth_ensemble_per_row_and_dtype():
+    depths = torch.tensor([[10.0, 12.0, 20.0], [5.0, 7.0, 9.0], [30.0, 40.0, 50.0]], dtype=torch.float64)
+    sigmas = torch.tensor([[1.0, 2.0, 4.0], [1.0, 1.0, 2.0], [2.0, 2.0, 1.0]], dtype=torch.float64)
+    mask = torch.tensor([[True, False, True], [False, False, False], [False, True, False]])
+    z, s = depth_ensemble(depths, sigmas, mask)
+    # row 0: branches 0, 2 (weights 1 : 1/4); row 1: no branch -> all three (1 : 1 : 1/2); row 2: branch 1 only
+    expect_z = [(10 + 20 / 4) / 1.25, (5 + 7 + 9 / 2) / 2.5, 40.0]
+    expect_s = [(1 + 1) / 1.25, (1 + 1 + 1) / 2.5, 2.0]
+    np.testing.assert_allclose(z.numpy(), expect_z, rtol=1e-12)
+    np.testing.assert_allclose(s.numpy(), expect_s, rtol=1e-12)
+    assert flat_plane(1.7, dtype=torch.float64).dtype == torch.float64
+    assert flat_plane(1.7, dtype=torch.float32).tolist() == pytest.approx([0.0, -1.0, 0.0, 1.7])
