@@ -1,12 +1,13 @@
 # Two entry points, each doing all set-up on a fresh machine:
 #   make demo   - the main job: synthetic data -> train on CPU -> eval -> analysis -> report folder
 #   make test   - the test suite (plus ruff)
+#   make mutation - mutation testing of the core with its fast tests (slow: not in CI; docs/testing.md)
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint install clean
+.PHONY: test demo lint install clean mutation
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,5 +26,14 @@ test: $(STAMP) lint
 demo: $(STAMP)
 	$(VENV)/bin/monocd demo --out runs/demo
 
+# one module at a time, smallest / most important first; MUTATION_JOBS parallel mutants (default 1)
+MUTATION_JOBS ?= 1
+MUTATION_MODULES := geometry models.losses models.horizon_fit eval.complementarity models.decode eval.iou eval.kitti
+
+mutation: $(STAMP)
+	$(PY) -m pip install -q -e '.[dev,mutation]'
+	for m in $(MUTATION_MODULES); do OMP_NUM_THREADS=1 $(VENV)/bin/mutmut run --max-children $(MUTATION_JOBS) "monocd.$$m.*"; done
+	$(PY) scripts/mutation_report.py --survivors
+
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache mutants

@@ -1,0 +1,96 @@
+"""Per-module table of a mutmut 3 run (``make mutation``; docs/testing.md).
+
+Reads the ``*.meta`` result files mutmut writes under ``mutants/`` and the list of mutants judged
+equivalent (``docs/mutation/equivalent.txt``: one ``name  # reason`` per line), and prints a Markdown table:
+per module the mutants generated, killed (a test failed, or the mutant timed out), survived, without
+covering tests, not yet checked, equivalent, and the kill rate of the non-equivalent checked mutants.
+``--survivors`` lists every survivor (and every mutant without tests) not marked equivalent.
+
+    python scripts/mutation_report.py [--mutants mutants] [--survivors]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+#: The mutated modules (pyproject [tool.mutmut] only_mutate), as table rows: prefix of the file path.
+MODULES = (
+    "monocd/geometry/",
+    "monocd/models/losses.py",
+    "monocd/models/decode.py",
+    "monocd/models/horizon_fit.py",
+    "monocd/eval/kitti.py",
+    "monocd/eval/iou.py",
+    "monocd/eval/complementarity.py",
+)
+KILLED = {1, 3, 36, -24, 24, 152, 255}  # killed by a failing test, or a timeout (mutmut's exit codes)
+SURVIVED = {0}
+NO_TESTS = {5, 33}
+
+
+def read_equivalent(path: Path) -> dict[str, str]:
+    out: dict[str, str] = {}
+    if not path.exists():
+        return out
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        name, _, reason = line.partition("#")
+        if not reason.strip():
+            sys.exit(f"{path}:{n}: expected 'mutant_name  # reason', got {line!r}")
+        out[name.strip()] = reason.strip()
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mutants", default="mutants")
+    ap.add_argument("--equivalent", default="docs/mutation/equivalent.txt")
+    ap.add_argument("--survivors", action="store_true")
+    args = ap.parse_args()
+    root = Path(args.mutants)
+    equivalent = read_equivalent(Path(args.equivalent))
+    rows, open_ = [], []
+    for module in MODULES:
+        metas = sorted(root.glob(module + "*.meta" if module.endswith("/") else module + ".meta"))
+        c: Counter = Counter()
+        for meta in metas:
+            for name, code in json.loads(meta.read_text())["exit_code_by_key"].items():
+                c["total"] += 1
+                if name in equivalent and code not in KILLED:
+                    c["equivalent"] += 1
+                elif code is None:
+                    c["not_checked"] += 1
+                elif code in KILLED:
+                    c["killed"] += 1
+                elif code in SURVIVED:
+                    c["survived"] += 1
+                    open_.append((name, "survived"))
+                elif code in NO_TESTS:
+                    c["no_tests"] += 1
+                    open_.append((name, "no tests"))
+                else:
+                    c["other"] += 1
+                    open_.append((name, f"exit code {code}"))
+        checked = c["killed"] + c["survived"] + c["no_tests"] + c["other"]
+        rate = f"{100.0 * c['killed'] / checked:.1f} %" if checked else "-"
+        rows.append((module, c["total"], c["killed"], c["survived"], c["no_tests"], c["not_checked"],
+                     c["equivalent"], rate))
+    print("| module | mutants | killed | survived | no tests | not checked | equivalent | kill rate (non-equiv.) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print("| " + " | ".join(str(v) for v in r) + " |")
+    if args.survivors:
+        print()
+        for name, why in open_:
+            print(f"{why}: {name}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
