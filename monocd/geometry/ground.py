@@ -137,7 +137,7 @@ def depth_ensemble(depths: Tensor, sigmas: Tensor, mask: Tensor | None = None) -
     """
     inv = sigmas.reciprocal()
     if mask is not None:
-        use = mask & mask.any(dim=-1, keepdim=True) | ~mask.any(dim=-1, keepdim=True)
+        use = mask | ~mask.any(dim=-1, keepdim=True)  # [..., n] the masked branches, or all of an empty row
         inv = torch.where(use, inv, torch.zeros_like(inv))
     w = inv / inv.sum(dim=-1, keepdim=True)
     return (w * depths).sum(-1), (w * sigmas).sum(-1)

@@ -293,5 +293,8 @@ def test_masked_depth_ensemble_per_row_and_dtype():
     expect_s = [(1 + 1) / 1.25, (1 + 1 + 1) / 2.5, 2.0]
     np.testing.assert_allclose(z.numpy(), expect_z, rtol=1e-12)
     np.testing.assert_allclose(s.numpy(), expect_s, rtol=1e-12)
+    # leading batch dimensions: [2, 3, n] rows, the empty-row fallback taken per row
+    z3, _ = depth_ensemble(depths.expand(2, 3, 3), sigmas.expand(2, 3, 3), mask.expand(2, 3, 3))
+    np.testing.assert_allclose(z3.numpy(), np.stack([expect_z, expect_z]), rtol=1e-12)
     assert flat_plane(1.7, dtype=torch.float64).dtype == torch.float64
     assert flat_plane(1.7, dtype=torch.float32).tolist() == pytest.approx([0.0, -1.0, 0.0, 1.7])
