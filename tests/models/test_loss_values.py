@@ -270,7 +270,8 @@ def tiny_case():
 
 def losses(out, batch, **kw):
     kw.setdefault("complementary", True)
-    return compute_losses(out, batch, weights=LossWeights(), dim_mean=MEAN, y_source="plane", **kw)
+    kw.setdefault("y_source", "plane")
+    return compute_losses(out, batch, weights=LossWeights(), dim_mean=MEAN, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -337,3 +338,33 @@ def test_invalid_group_path_with_a_truncated_encoded_object():
     got = compute_losses(out, batch, weights=LossWeights(), dim_mean=dm, complementary=True, y_source="plane")
     for name in LOSS_NAMES:
         assert float(got[name]) == pytest.approx(ref[name], rel=1e-4, abs=1e-6), name
+
+
+def test_a_float64_batch_gives_the_same_float32_terms(case):
+    # every batch tensor is cast to float32 on the way in, whatever its dtype
+    out, batch = case
+    b64 = {k: v.double() if isinstance(v, torch.Tensor) and v.dtype.is_floating_point else v
+           for k, v in batch.items()}
+    ref, got = losses(out, batch), losses(out, b64)
+    for name in LOSS_NAMES:
+        assert got[name].dtype == torch.float32, name
+        assert float(got[name]) == pytest.approx(float(ref[name]), rel=1e-6, abs=1e-7), name
+    ref_h, got_h = losses(out, batch, y_source="horizon"), losses(out, b64, y_source="horizon")
+    assert got_h["compensated_depth_loss"].dtype == torch.float32
+    assert float(got_h["compensated_depth_loss"]) == pytest.approx(float(ref_h["compensated_depth_loss"]), rel=1e-6)
+
+
+def test_training_y_glo_defaults_and_missing_horizon(case):
+    from monocd.models.losses import training_y_glo
+
+    out, batch = case
+    default = training_y_glo(out, batch)
+    explicit = training_y_glo(out, batch, camera_height=1.65, down_ratio=4, y_range=(-2.14, 4.09),
+                              y_source="horizon", horizon_fit="ls")
+    assert default.dtype == torch.float32
+    torch.testing.assert_close(default, explicit, rtol=0, atol=0)
+    no_horizon = {k: v for k, v in out.items() if k != "horizon"}
+    with pytest.raises(ValueError, match=r"complementary losses need outputs\['horizon'\]"):
+        training_y_glo(no_horizon, batch)
+    with pytest.raises(ValueError, match=r"complementary losses need outputs\['horizon'\]"):
+        losses(no_horizon, batch, y_source="horizon")
