@@ -1,9 +1,10 @@
 """Per-module table of a mutmut 3 run (``make mutation``; docs/testing.md).
 
 Reads the ``*.meta`` result files mutmut writes under ``mutants/`` and the list of mutants judged
-equivalent (``docs/mutation/equivalent.txt``: one ``name  # reason`` per line), and prints a Markdown table:
-per module the mutants generated, killed (a test failed, or the mutant timed out), survived, without
-covering tests, not yet checked, equivalent, and the kill rate of the non-equivalent checked mutants.
+equivalent (``docs/mutation/equivalent.txt``: one ``name  # reason`` per line; a reason starting with
+``device:`` marks a device move that a CPU-only run cannot observe), and prints a Markdown table: per module
+the mutants generated, killed (a test failed, or the mutant timed out), survived, without covering tests,
+not yet checked, equivalent, device-only, and the kill rate of the checked mutants that are neither.
 ``--survivors`` lists every survivor (and every mutant without tests) not marked equivalent.
 
     python scripts/mutation_report.py [--mutants mutants] [--survivors]
@@ -63,7 +64,7 @@ def main() -> int:
             for name, code in json.loads(meta.read_text())["exit_code_by_key"].items():
                 c["total"] += 1
                 if name in equivalent and code not in KILLED:
-                    c["equivalent"] += 1
+                    c["device_only" if equivalent[name].startswith("device:") else "equivalent"] += 1
                 elif code is None:
                     c["not_checked"] += 1
                 elif code in KILLED:
@@ -80,9 +81,10 @@ def main() -> int:
         checked = c["killed"] + c["survived"] + c["no_tests"] + c["other"]
         rate = f"{100.0 * c['killed'] / checked:.1f} %" if checked else "-"
         rows.append((module, c["total"], c["killed"], c["survived"], c["no_tests"], c["not_checked"],
-                     c["equivalent"], rate))
-    print("| module | mutants | killed | survived | no tests | not checked | equivalent | kill rate (non-equiv.) |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+                     c["equivalent"], c["device_only"], rate))
+    print("| module | mutants | killed | survived | no tests | not checked | equivalent | device-only "
+          "| kill rate (non-equiv.) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print("| " + " | ".join(str(v) for v in r) + " |")
     if args.survivors:

@@ -368,3 +368,25 @@ def test_training_y_glo_defaults_and_missing_horizon(case):
         training_y_glo(no_horizon, batch)
     with pytest.raises(ValueError, match=r"complementary losses need outputs\['horizon'\]"):
         losses(no_horizon, batch, y_source="horizon")
+
+
+def test_training_y_glo_on_the_horizon_is_clamped_to_the_range_ends(case):
+    # P2 = [I | 0]: the ray through (u, v) is (u, v, 1) z exactly; pad 0, bottom row v = (0 + kp8_y) * 4
+    from monocd.models.losses import training_y_glo
+
+    out, batch = case
+    b = dict(batch)
+    b["P2"] = torch.tensor([[[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0]]])
+    b["pad"] = torch.zeros(1, 2, dtype=torch.long)
+    b["center"] = torch.tensor([[[2, 0], [3, 0], [0, 0]]])
+    kp = batch["keypoints"].clone()
+    kp[0, 0, 8] = torch.tensor([0.0, 0.0])  # v = 0: on the flat road's horizon -> 0 * inf = nan
+    kp[0, 1, 8] = torch.tensor([0.0, 0.25])  # v = 1: on the pitched road's horizon, ray dir y = 1
+    b["keypoints"] = kp
+    s = 2 ** -0.5
+    b["ground_plane"] = torch.tensor([[0.0, -1.0, 0.0, 1.65]])
+    y = training_y_glo(out, b, y_source="plane")
+    assert float(y[0, 0]) == pytest.approx(4.09)  # nan -> the far end of y_range
+    b["ground_plane"] = torch.tensor([[0.0, -s, s, 1.65]])
+    y = training_y_glo(out, b, y_source="plane", y_range=(-2.0, 3.0))
+    assert float(y[0, 1]) == pytest.approx(-2.0)  # -inf -> the low end
