@@ -1,13 +1,14 @@
-# `monocd demo` (= `make demo`): MonoCD trained from scratch on a 2-core CPU in about 6 minutes, on synthetic
-# KITTI-format scenes rendered at 416x128 (a third of KITTI's resolution). The network is reduced so that a
-# CPU can train it (resnet18 features in place of DLA-34, plain-conv neck, narrow heads); the detector, its
-# targets, losses and decoder are the paper's.
+# `monocd demo` (= `make demo`): MonoCD trained from scratch on the CPU in about 2 minutes on a quiet 2-core
+# machine (sized so that `make demo` stays under 10 minutes on a machine 3x slower), on synthetic KITTI-format
+# scenes rendered at 416x128 (a third of KITTI's resolution). The network is reduced so that a CPU can train
+# it (resnet18 features in place of DLA-34, plain-conv neck, narrow heads); the detector, its targets, losses
+# and decoder are the paper's. `monocd demo --long` (configs/demo_cpu_long.yaml) trains longer and better.
 base: monocd_kitti.yaml
 data:
   root: runs/demo/data
   synthetic: true
-  synthetic_frames: 640
-  synthetic_val_fraction: 0.157    # 540 train, 100 val
+  synthetic_frames: 400
+  synthetic_val_fraction: 0.2      # 320 train, 80 val
   synthetic_size: [416, 128]
   synthetic_seed: 2024
   synthetic_classes: [Car]         # car-only scenes: more positives per step
@@ -30,8 +31,8 @@ decode:
 solver:
   lr: 1.0e-3
   batch_size: 4              # more updates in the same time: what a short from-scratch run needs
-  epochs: 3
-  decay_epochs: [2]
+  epochs: 2
+  decay_epochs: []
 eval:
   interval: 0
   sampling: devkit

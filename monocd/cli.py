@@ -22,6 +22,7 @@ COMMANDS: tuple[str, ...] = (
     "eval",
     "predict",
     "analyze",
+    "check_data",
     "convert_official",
 )
 

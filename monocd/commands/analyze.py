@@ -34,17 +34,22 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from monocd.commands.train import config_from_args
+    from monocd.data.check import require_clean_split
     from monocd.engine import analysis, build
-    from monocd.engine.checkpoint import load_checkpoint, model_state_from
+    from monocd.engine.checkpoint import load_checkpoint, load_model_weights
     from monocd.engine.predictor import build_without_pretrained
+    from monocd.paths import check_output
 
     cfg = config_from_args(args)
+    out = check_output(args.out or Path(args.ckpt).parent / "analysis", flag="--out")
     model = build.build_model(build_without_pretrained(cfg))
-    model.load_state_dict(model_state_from(load_checkpoint(args.ckpt), args.ckpt))
+    load_model_weights(model, load_checkpoint(args.ckpt), args.ckpt, cfg=cfg, config_name=args.config)
     device = torch.device(args.device)
-    res = analysis.analyze(cfg, model.to(device), device, split=args.split, metric=args.metric, seed=args.seed,
-                           max_frames=args.max_frames)
-    out = Path(args.out) if args.out else Path(args.ckpt).parent / "analysis"
+    split = args.split or cfg.data.val_split
+    if cfg.data.check:
+        require_clean_split(build.ensure_data(cfg), split, what=split)
+    res = analysis.analyze(cfg, model.to(device), device, split=split, metric=args.metric, seed=args.seed,
+                           max_frames=args.max_frames, log=lambda m: print(m, flush=True))
     out.mkdir(parents=True, exist_ok=True)
     text = analysis.format_markdown(res)
     (out / "analysis.md").write_text(text + "\n")

@@ -58,6 +58,10 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from monocd.paths import check_output
+
+    if args.json:
+        check_output(args.json, flag="--json", kind="file")
     if args.config is not None or args.ckpt is not None:
         if args.config is None or args.ckpt is None:
             raise MonocdError("checkpoint mode needs both CONFIG and --ckpt")
@@ -87,18 +91,22 @@ def run_checkpoint(args: argparse.Namespace) -> int:
     import torch
 
     from monocd.commands.train import config_from_args
+    from monocd.data.check import require_clean_split
     from monocd.engine import build, inference
-    from monocd.engine.checkpoint import load_checkpoint, model_state_from
+    from monocd.engine.checkpoint import load_checkpoint, load_model_weights
     from monocd.engine.predictor import build_without_pretrained
+    from monocd.paths import check_output
 
     cfg = config_from_args(args)
     split = args.split or cfg.data.val_split
+    out = check_output(args.out or Path(args.ckpt).parent / f"eval_{split}", flag="--out")
     model = build.build_model(build_without_pretrained(cfg))
-    model.load_state_dict(model_state_from(load_checkpoint(args.ckpt), args.ckpt))
+    load_model_weights(model, load_checkpoint(args.ckpt), args.ckpt, cfg=cfg, config_name=args.config)
     device = torch.device(args.device)
     model.to(device)
-    out = Path(args.out) if args.out else Path(args.ckpt).parent / f"eval_{split}"
     dataset = build.build_dataset(cfg, split=split, train=False)
+    if cfg.data.check:
+        require_clean_split(dataset.root, split, what=split, known_types=dataset.known_types)
     preds = inference.predict_split(cfg, model, device, dataset, progress=True)
     inference.write_results(preds.detections, out)
     if not dataset.has_labels:

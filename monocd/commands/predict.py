@@ -55,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
     from monocd.data.dataset import read_image
     from monocd.data.kitti import read_p2, write_label
     from monocd.engine.predictor import Predictor, intrinsics_p2
+    from monocd.paths import check_output
 
+    check_output(args.out, flag="--out")
     P2 = read_p2(args.calib) if args.calib else intrinsics_p2(args.intrinsics)
     images = _image_paths(args.images)
     predictor = Predictor.from_checkpoint(args.ckpt, device=args.device, camera_height=args.camera_height)

@@ -63,6 +63,9 @@ def show_frame(root: Path, frame_id: str, out: Path, *, split: str = "training",
 
 
 def run(args: argparse.Namespace) -> int:
+    from monocd.paths import check_output
+
+    check_output(args.out, flag="--out", kind="file")
     w, h = show_frame(args.root, args.id, args.out, split=args.split, keypoints=not args.no_keypoints,
                       max_depth=args.max_depth)
     print(f"wrote {args.out} ({w}x{h})")

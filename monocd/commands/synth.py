@@ -41,6 +41,9 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from monocd.data.synthetic import generate_dataset
+    from monocd.paths import check_output
+
+    check_output(args.out, flag="--out")
 
     size = parse_size(args.size)
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())

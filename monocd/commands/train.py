@@ -35,8 +35,9 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from monocd.engine.trainer import train
+    from monocd.paths import check_output
 
+    out = check_output(args.out or Path("runs") / Path(args.config).stem, flag="--out")
     cfg = config_from_args(args)
-    out = Path(args.out or Path("runs") / Path(args.config).stem)
     train(cfg, out, resume=args.resume, device=args.device, stop_at=args.stop_at)
     return 0

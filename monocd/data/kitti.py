@@ -243,8 +243,12 @@ def write_plane(path: str | Path, plane: Sequence[float]) -> None:
     Path(path).write_text(f"# Matrix\nWIDTH 4\nHEIGHT 1\n{a:.6e} {b:.6e} {c:.6e} {d:.6e}\n")
 
 
-def read_split(path: str | Path) -> list[str]:
-    """Read an ImageSets split file: one frame id per line (e.g. ``000123``)."""
+def read_split(path: str | Path, *, allow_empty: bool = False) -> list[str]:
+    """Read an ImageSets split file: one frame id per line (e.g. ``000123``).
+
+    A file with no frame id is an error (every command would otherwise score or train on nothing) unless
+    ``allow_empty``.
+    """
     path = Path(path)
     try:
         text = path.read_text()
@@ -258,6 +262,8 @@ def read_split(path: str | Path) -> list[str]:
         if len(token.split()) != 1:
             raise FileFormatError(path, i, f"expected one frame id per line, got {token!r}")
         ids.append(token)
+    if not ids and not allow_empty:
+        raise FileFormatError(path, None, "the split file lists no frame ids (expected one id per line)")
     return ids
 
 

@@ -100,17 +100,49 @@ def flip_and_score(preds: inference.SplitPredictions, gt: dict[str, LabelArrays]
     return _ap_value(result.to_json_dict(), metric)
 
 
+#: The decode-time ablations (paper Tables 3 and 4): name -> decode overrides ({} = the model as configured).
+ABLATIONS: dict[str, dict] = {
+    "y: predicted horizon (gl.)": {},
+    "y: fixed camera-height plane (fi.)": {"y_source": "fixed"},
+    "y: ground-truth plane (gt.)": {"y_source": "plane"},
+    "form: Eq. z_glo": {"comp_form": "z_glo"},
+    "form: Eq. 15": {"comp_form": "eq15"},
+    "form: Eq. 14": {},
+}
+
+
+def ablation_variants(cfg: Config) -> dict[str, dict]:
+    """The ``decode_variants`` of :func:`~monocd.engine.inference.predict_split` that :func:`analyze` needs
+    (empty for the baseline): pass them to share one network pass between evaluation and analysis."""
+    if not cfg.model.complementary:
+        return {}
+    return {name: over for name, over in ABLATIONS.items() if over}
+
+
 def analyze(cfg: Config, model: torch.nn.Module, device: torch.device, *, split: str | None = None,
             metric: str = "Car/strict/3d/R40/moderate", seed: int = 0, max_frames: int = 0,
-            ablations: bool = True) -> AnalysisResult:
+            ablations: bool = True, dataset=None, preds: inference.SplitPredictions | None = None,
+            log=None) -> AnalysisResult:
+    """The study on ``split`` (default: the config's val split).
+
+    ``dataset`` / ``preds``: predictions already made on that dataset with ``detection_records=True`` and
+    ``decode_variants=ablation_variants(cfg)`` (the demo shares its evaluation pass); otherwise the network
+    runs once here, decoding every ablation from the same outputs. ``log``: progress messages (flushed).
+    """
+    from monocd.engine.progress import progress_bar
+
+    log = log or (lambda m: None)
     split = split or cfg.data.val_split
-    dataset = build.build_dataset(cfg, split=split, train=False)
-    if max_frames and len(dataset.ids) > max_frames:
-        dataset.ids = dataset.ids[:max_frames]
+    if dataset is None:
+        dataset = build.build_dataset(cfg, split=split, train=False)
+        if max_frames and len(dataset.ids) > max_frames:
+            dataset.ids = dataset.ids[:max_frames]
     gt = inference.read_ground_truth(dataset)
     classes = tuple(cfg.data.classes)
     eval_classes = [c for c in classes if c in ("Car", "Pedestrian", "Cyclist")]
-    preds = inference.predict_split(cfg, model, device, dataset, detection_records=True)
+    if preds is None:
+        preds = inference.predict_split(cfg, model, device, dataset, detection_records=True, progress="analysis",
+                                        decode_variants=ablation_variants(cfg) if ablations else None)
     sampling = cfg.eval.sampling
     ap = evaluate(gt, {f: objects_to_arrays(o) for f, o in preds.detections.items()}, eval_classes,
                   sampling=sampling).to_json_dict()
@@ -125,33 +157,35 @@ def analyze(cfg: Config, model: torch.nn.Module, device: torch.device, *, split:
             robustness = comp.robustness_table(rec.depth, rec.z_true, rec.y_glo, rec.y_true)
 
     branch_names = list(rec.branches if rec is not None else inference.BRANCHES_BASELINE)
-    flip_fraction = {}
-    for j, name in enumerate(branch_names[:4]):  # direct and the 3 keypoint branches (suppl. Table 2)
-        flip_fraction[name] = {f: flip_and_score(preds, gt, classes, [j], f, seed, metric, sampling)
-                             for f in FLIP_FRACTIONS}
-    flip_count = {k: flip_and_score(preds, gt, classes, list(range(k)), 0.5, seed, metric, sampling)
-                  for k in range(0, len(branch_names) + 1)}
+    jobs = [(name, [j], f) for j, name in enumerate(branch_names[:4]) for f in FLIP_FRACTIONS]
+    jobs += [(k, list(range(k)), 0.5) for k in range(0, len(branch_names) + 1)]
+    flip_fraction: dict = {name: {} for name in branch_names[:4]}  # direct + 3 keypoint branches (suppl. T. 2)
+    flip_count: dict = {}
+    log(f"[analysis] flip experiment: {len(jobs)} re-evaluations of {len(dataset.ids)} frames")
+    bar = progress_bar(jobs, desc="flip experiment")
+    try:
+        for key, cols, f in bar:
+            ap_f = flip_and_score(preds, gt, classes, cols, f, seed, metric, sampling)
+            if isinstance(key, str):
+                flip_fraction[key][f] = ap_f
+            else:
+                flip_count[key] = ap_f
+    finally:
+        bar.close()
 
     results_ab: dict = {}
     if ablations and cfg.model.complementary:
-        variants = {
-            "y: predicted horizon (gl.)": {},
-            "y: fixed camera-height plane (fi.)": {"y_source": "fixed"},
-            "y: ground-truth plane (gt.)": {"y_source": "plane"},
-            "form: Eq. z_glo": {"comp_form": "z_glo"},
-            "form: Eq. 15": {"comp_form": "eq15"},
-            "form: Eq. 14": {},
-        }
         cache: dict = {}
-        for name, over in variants.items():
+        for name, over in ABLATIONS.items():
             key = tuple(sorted(over.items()))
             if key not in cache:
-                p = preds if not over else inference.predict_split(cfg, model, device, dataset,
-                                                                   decode_overrides=over)
+                p = preds if not over else preds.variants.get(name) or inference.predict_split(
+                    cfg, model, device, dataset, decode_overrides=over)
                 a = evaluate(gt, {f: objects_to_arrays(o) for f, o in p.detections.items()}, eval_classes,
                              sampling=sampling)
                 cache[key] = {"ap": a.to_json_dict(), "depth": inference.depth_metrics(p.records)}
             results_ab[name] = cache[key]
+        log(f"[analysis] decode-time ablations: {len(cache)} settings scored")
     return AnalysisResult(depth=depth, by_distance=by_distance, robustness=robustness,
                           flip_fraction=flip_fraction, flip_count=flip_count, ablations=results_ab, ap=ap,
                           metric=metric)
@@ -232,6 +266,7 @@ def plot_flip(res: AnalysisResult, path: Path) -> None:
     ax[0].grid(alpha=0.3)
     ax[1].bar([str(k) for k in res.flip_count], list(res.flip_count.values()), color="tab:orange")
     ax[1].set_xlabel("number of flipped branches (50% of objects)")
+    ax[1].set_ylabel(res.metric.replace("/", " ") + " AP")
     ax[1].grid(alpha=0.3, axis="y")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -67,3 +67,64 @@ def model_state_from(ckpt: dict, path: str | Path = "<checkpoint>") -> dict:
     if all(isinstance(v, torch.Tensor) for v in ckpt.values()):
         return ckpt
     raise MonocdError(f"{path}: no model weights found (expected a 'model' entry)")
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _listed(items: list[str], limit: int = 6) -> str:
+    more = f", ... ({len(items) - limit} more)" if len(items) > limit else ""
+    return ", ".join(items[:limit]) + more
+
+
+def load_model_weights(model: torch.nn.Module, ckpt: dict, path: str | Path, *, cfg: Any = None,
+                       config_name: str | None = None) -> None:
+    """Load a checkpoint's weights into ``model``, or say in a few lines why they do not fit.
+
+    The one loader of ``eval``, ``analyze``, ``predict`` and ``train --resume``. On a mismatch the
+    :class:`MonocdError` names the missing / unexpected keys and the differing shapes (a few of each), the
+    network settings (``model.*``, ``data.classes``) where the checkpoint's config and ``cfg`` differ, and the
+    config the checkpoint was trained with (the ``config.yaml`` of its run folder, when there is one).
+    """
+    path = Path(path)
+    state = model_state_from(ckpt, path)
+    own = model.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    shapes = [f"{k} {tuple(state[k].shape)} in the checkpoint vs {tuple(own[k].shape)} here"
+              for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    if not (missing or unexpected or shapes):
+        model.load_state_dict(state)
+        return
+    lines = [f"{path}: the checkpoint's weights do not fit the network of "
+             f"{config_name or 'this config'} ({len(missing)} missing, {len(unexpected)} unexpected, "
+             f"{len(shapes)} differently shaped tensors)"]
+    if missing:
+        lines.append(f"  missing in the checkpoint: {_listed(missing, 4)}")
+    if unexpected:
+        lines.append(f"  not in this network: {_listed(unexpected, 4)}")
+    if shapes:
+        lines.append(f"  shapes differ: {_listed(shapes, 3)}")
+    if cfg is not None and isinstance(ckpt.get("config"), dict):
+        from monocd.engine.config import config_to_dict
+
+        mine, theirs = _flat(config_to_dict(cfg)), _flat(ckpt["config"])
+        keys = [k for k in mine if (k.startswith("model.") or k == "data.classes") and k in theirs
+                and mine[k] != theirs[k] and not k.startswith("model.pretrained")]
+        if keys:
+            lines.append("  network settings that differ (checkpoint vs this config): "
+                         + _listed([f"{k}={theirs[k]!r} vs {mine[k]!r}" for k in keys], 8))
+    run_cfg = path.parent / "config.yaml"
+    if run_cfg.is_file():
+        lines.append(f"  the checkpoint was trained with {run_cfg} (pass that config)")
+    else:
+        lines.append("  pass the config the checkpoint was trained with (its settings are stored in it: "
+                     "`monocd predict --ckpt` reads them)")
+    raise MonocdError("\n".join(lines))

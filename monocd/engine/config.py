@@ -39,6 +39,9 @@ class DataSettings:
     camera_height: float = 1.65
     filters: FilterConfig = field(default_factory=FilterConfig)  # spec §1.2 (released strict filter)
     num_workers: int = 4
+    # check every label / calib / planes file and image header of a split before train / eval / analyze use it
+    # (monocd.data.check); false skips it (huge datasets you have already checked with monocd check-data)
+    check: bool = True
     synthetic: bool = False  # generate the dataset at ``root`` first when it does not exist (demo, tests)
     synthetic_frames: int = 0
     synthetic_size: tuple[int, int] = (1242, 375)

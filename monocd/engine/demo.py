@@ -1,7 +1,12 @@
 """``monocd demo``: the whole product on a CPU with no downloads, in minutes.
 
 synthetic KITTI-format scenes -> the untrained network scored (the reference point) -> training ->
-evaluation -> the complementarity analysis -> a report folder (``report.md``, PNG pictures, JSON).
+one inference pass over val (evaluation, analysis and pictures all read it) -> the complementarity analysis
+-> a report folder (``report.md``, PNG pictures, ``metrics.json``, ``log.txt`` with everything printed).
+
+The run starts with the machine probe (:mod:`monocd.engine.probe`) and quotes it beside its times, so that
+times measured on another machine (or the same one under load) can be compared. ``long=True`` runs the
+longer recipe (``configs/demo_cpu_long.yaml``).
 """
 
 from __future__ import annotations
@@ -15,12 +20,18 @@ import numpy as np
 import torch
 
 from monocd.engine import analysis, build, inference
-from monocd.engine.config import load_config, save_config
+from monocd.engine.config import load_config, replace, save_config
+from monocd.engine.probe import PROBE_NAME, machine_probe
+from monocd.engine.progress import RunLog, say
 from monocd.engine.trainer import seed_everything, train
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "demo_cpu.yaml"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+DEFAULT_CONFIG = CONFIGS / "demo_cpu.yaml"
+LONG_CONFIG = CONFIGS / "demo_cpu_long.yaml"
 HEADLINE = [("bbox", "loose"), ("bev", "loose"), ("3d", "loose"), ("bbox", "strict"), ("bev", "strict"),
             ("3d", "strict")]
+#: The bird's-eye panels of a ``val_*.png`` after its front view, in order (the report describes them).
+PANELS = "z_soft (the combined depth), z_dir, z_key (mean of 3), z_comp (mean of 3)"
 
 
 def _ap_rows(name: str, ap: dict, cls: str = "Car") -> str:
@@ -31,12 +42,20 @@ def _ap_rows(name: str, ap: dict, cls: str = "Car") -> str:
     return f"| {name} | " + " | ".join(vals) + " |"
 
 
+def _captioned(image: np.ndarray, text: str) -> np.ndarray:
+    """``image`` under a black band holding ``text``."""
+    band = np.zeros((22, image.shape[1], 3), dtype=np.uint8)
+    cv2.putText(band, text, (6, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return np.concatenate([band, image], axis=0)
+
+
 def _pictures(cfg, model, device, dataset, preds, out: Path, n: int = 3) -> list[str]:
     from monocd.data.dataset import read_image
     from monocd.data.kitti import read_p2
-    from monocd.engine.pictures import branch_panels, prediction_view
+    from monocd.engine.pictures import branch_panels
     from monocd.geometry import Calibration, horizon_to_plane
-    from monocd.viz import overlay_heatmap, side_by_side
+    from monocd.viz import frame_view, overlay_heatmap, side_by_side
+    from monocd.viz.scene import display_scale
 
     names = []
     ids = dataset.ids[:n]
@@ -53,8 +72,9 @@ def _pictures(cfg, model, device, dataset, preds, out: Path, n: int = 3) -> list
         if k_b is not None and all(np.isfinite(k_b)):
             plane = horizon_to_plane(torch.tensor(k_b[0], dtype=torch.float64), torch.tensor(k_b[1], dtype=torch.float64),
                                      Calibration(torch.as_tensor(P2)), cfg.decode.camera_height).numpy()
-        view = prediction_view(bgr, P2, det, gt=gt, plane=plane, title=f"val {fid}: gt (colour), detections (red), "
-                                                                     "predicted horizon")
+        view = frame_view(bgr, gt, P2, plane=plane, dt=det, keypoints=True, bev=False,
+                          scale=display_scale(bgr.shape[0]),
+                          title=f"val {fid}: gt (colour), detections (red), predicted horizon")
         order = np.argsort(-rec.score) if rec is not None and len(rec.score) else []
         depths = rec.depths[order] if rec is not None and len(order) else np.zeros((0, len(branch_names)))
         panels = branch_panels(sorted(det, key=lambda o: -(o.score or 0)), depths, branch_names, P2, rgb.shape[1],
@@ -74,17 +94,32 @@ def _pictures(cfg, model, device, dataset, preds, out: Path, n: int = 3) -> list
         over = overlay_heatmap(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), heat, pad=pad, down_ratio=cfg.data.down_ratio)
         gt_over = overlay_heatmap(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), sample["horizon_heatmap"][0, 0].numpy(),
                                   pad=pad, down_ratio=cfg.data.down_ratio)
+        k = display_scale(rgb.shape[0])
+        gt_over, over = (cv2.resize(im, (im.shape[1] * k, im.shape[0] * k), interpolation=cv2.INTER_NEAREST)
+                         for im in (gt_over, over))
+        gt_over = _captioned(gt_over, f"val {ids[0]}: horizon heatmap, ground truth")
+        over = _captioned(over, f"val {ids[0]}: horizon heatmap, predicted (sigmoid)")
         cv2.imwrite(str(out / "horizon_heatmap.png"), side_by_side(gt_over, over))
         names.append("horizon_heatmap.png")
     return names
 
 
 def run_demo(out: str | Path = "runs/demo", config: str | Path | None = None, overrides: tuple[str, ...] = (),
-             device: str = "cpu", log=print) -> Path:
+             device: str = "cpu", log=say, long: bool = False, probe: bool = True) -> Path:
+    """The demo into ``out``; returns the report's path. Every message goes to ``log`` and ``out/log.txt``."""
     t0 = time.time()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = load_config(config or DEFAULT_CONFIG, [f"data.root={out / 'data'}", *overrides])
+    (out / "log.txt").unlink(missing_ok=True)
+    log = RunLog(out / "log.txt", echo=log)
+    probe = machine_probe() if probe else float("nan")
+    log(f"[demo] machine probe ({PROBE_NAME}): " + (f"{probe:.3f} s" if probe == probe else "skipped"))
+    config = config or (LONG_CONFIG if long else DEFAULT_CONFIG)
+    cfg = load_config(config, list(overrides))
+    d = cfg.data
+    # one data folder per dataset recipe, so that a short and a long run in one folder never share frames
+    root = out / f"data_{d.synthetic_frames}_{d.synthetic_size[0]}x{d.synthetic_size[1]}_{d.synthetic_seed}"
+    cfg = replace(cfg, data={"root": str(root)})
     dev = torch.device(device)
     timings: dict[str, float] = {}
 
@@ -96,39 +131,47 @@ def run_demo(out: str | Path = "runs/demo", config: str | Path | None = None, ov
     t = time.time()
     seed_everything(cfg.seed)
     untrained = build.build_model(cfg).to(dev)
-    before = inference.evaluate_split(cfg, untrained, dev, split=cfg.data.val_split)
+    before = inference.evaluate_split(cfg, untrained, dev, split=cfg.data.val_split, progress="untrained eval")
     timings["untrained evaluation"] = time.time() - t
     log(f"[demo] untrained network scored on val ({timings['untrained evaluation']:.0f} s)")
+    log.to_file(inference.format_metrics(before, title="untrained network on val"))
 
     t = time.time()
     result = train(cfg, out / "train", device=device, log=log)
     timings["training"] = time.time() - t
     model = result.model
+    log(f"[demo] trained {result.iterations} iterations ({timings['training']:.0f} s)")
 
-    t = time.time()
-    after = inference.evaluate_split(cfg, model, dev, split=cfg.data.val_split, out_dir=out / "results_val")
-    timings["evaluation"] = time.time() - t
-    log(after["table"])
-
-    t = time.time()
-    res = analysis.analyze(cfg, model, dev, metric="Car/loose/bev/R40/moderate")
-    analysis.plot_flip(res, out / "flip.png")
-    timings["analysis"] = time.time() - t
-
+    # one network pass over val: evaluation, the analysis (with its decode-time ablations) and the pictures
     t = time.time()
     dataset = build.build_dataset(cfg, split=cfg.data.val_split, train=False)
-    preds = inference.predict_split(cfg, model, dev, dataset, detection_records=True)
+    preds = inference.predict_split(cfg, model, dev, dataset, detection_records=True, progress="val inference",
+                                    decode_variants=analysis.ablation_variants(cfg))
+    after = inference.score_predictions(cfg, dataset, preds, out_dir=out / "results_val")
+    timings["evaluation"] = time.time() - t
+    log(inference.format_metrics(after, title="trained network (last epoch) on val"))
+
+    t = time.time()
+    res = analysis.analyze(cfg, model, dev, metric="Car/loose/bev/R40/moderate", dataset=dataset, preds=preds,
+                           log=log)
+    analysis.plot_flip(res, out / "flip.png")
+    timings["analysis"] = time.time() - t
+    log(f"[demo] complementarity analysis ({timings['analysis']:.0f} s)")
+
+    t = time.time()
     pictures = _pictures(cfg, model, dev, dataset, preds, out)
     timings["pictures"] = time.time() - t
     timings["total"] = time.time() - t0
 
     save_config(cfg, out / "config.yaml")
-    (out / "metrics.json").write_text(json.dumps({"untrained": before["ap"], "trained": after["ap"],
-                                                  "depth": after["depth"], "seconds": timings}, indent=1))
+    (out / "metrics.json").write_text(json.dumps({
+        "untrained": before["ap"], "trained": after["ap"], "depth": after["depth"], "seconds": timings,
+        "probe": {"name": PROBE_NAME, "seconds": probe}, "iterations": result.iterations}, indent=1))
+    n_train = len(build.build_dataset(cfg, split=cfg.data.train_split, train=True))
     lines = [
         "# monocd demo report", "",
-        f"MonoCD trained from scratch on {len(build.build_dataset(cfg, split=cfg.data.train_split, train=True))} "
-        f"synthetic KITTI-format frames ({cfg.data.synthetic_size[0]}x{cfg.data.synthetic_size[1]}), evaluated on "
+        f"MonoCD trained from scratch on {n_train} synthetic KITTI-format frames "
+        f"({cfg.data.synthetic_size[0]}x{cfg.data.synthetic_size[1]}) for {result.iterations} iterations, evaluated on "
         f"{after['frames']} validation frames with the KITTI evaluator. Network: {cfg.model.backbone} features, "
         f"{cfg.model.neck} neck, head width {cfg.model.head_conv} (a CPU-sized model; the paper's is DLA-34 with "
         f"a deformable neck). Config: `config.yaml`. Last-epoch model (no checkpoint selection).", "",
@@ -144,15 +187,20 @@ def run_demo(out: str | Path = "runs/demo", config: str | Path | None = None, ov
         analysis.format_markdown(res), "",
         "![flip experiment](flip.png)", "",
         "## Pictures", "",
-        "Front view (ground truth in class colours, detections in red, predicted horizon) and bird's-eye views "
-        "that differ only in the depth used: combined, direct, keypoint, complementary (like the paper's Fig. 5).",
+        "Each `val_*.png`: the front view (ground truth in class colours with keypoints, detections in red with "
+        f"their scores, the predicted horizon), then four bird's-eye views that differ only in the depth used: {PANELS} "
+        "(like the paper's Fig. 5).",
         "",
         *[f"![{p}]({p})" for p in pictures], "",
-        "`horizon_heatmap.png`: the ground-truth horizon heatmap (left) and the predicted one (right).", "",
-        "## Time (s)", "", "| step | seconds |", "|---|---|",
+        "`horizon_heatmap.png`: the ground-truth horizon heatmap (left) and the predicted one (right) of the first "
+        "validation frame, both over its image (each panel names the frame).", "",
+        "## Time (s)", "",
+        f"Machine probe ({PROBE_NAME}): {probe:.3f} s; times scale roughly with it.", "",
+        "| step | seconds |", "|---|---|",
         *[f"| {k} | {v:.0f} |" for k, v in timings.items()], "",
-        "Full evaluator tables: see the log; per-frame result files in `results_val/`.",
+        "Full evaluator tables (2D / AOS / BEV / 3D, R40 and R11, both overlaps, untrained and trained): `log.txt`; "
+        "per-frame result files in `results_val/`; the training log in `train/log.txt` and `train/metrics.jsonl`.",
     ]
     (out / "report.md").write_text("\n".join(lines) + "\n")
-    log(f"[demo] done in {timings['total']:.0f} s; report: {out / 'report.md'}")
+    log(f"[demo] done in {timings['total']:.0f} s (machine probe {probe:.3f} s); report: {out / 'report.md'}")
     return out / "report.md"

@@ -80,68 +80,103 @@ class SplitPredictions:
     records: BranchRecords | None
     horizons: dict[str, tuple[float, float]]  # frame id -> predicted (k, b) img px
     frames: dict[str, DetectionRecords] = field(default_factory=dict)
+    # name -> the same network outputs decoded with other decode settings (``decode_variants``)
+    variants: dict[str, SplitPredictions] = field(default_factory=dict)
 
 
 def _shard(n: int) -> list[int]:
     return list(range(distributed.rank(), n, distributed.world_size()))
 
 
-@torch.no_grad()
-def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dataset, *,
-                  batch_size: int = 4, records: bool = True, decode_overrides: dict | None = None,
-                  progress: bool = False, detection_records: bool = False) -> SplitPredictions:
-    """Run ``model`` over ``dataset`` (any :class:`~monocd.data.dataset.KittiDataset`), gathered on rank 0."""
-    was_training = model.training
-    model.eval()
-    kwargs = build.decode_kwargs(cfg)
-    kwargs.update(decode_overrides or {})
-    kwargs["dim_mean"] = kwargs["dim_mean"].to(device)
-    subset = torch.utils.data.Subset(dataset, _shard(len(dataset)))
-    loader = DataLoader(subset, batch_size=batch_size, shuffle=False, num_workers=min(cfg.data.num_workers, 2),
-                        collate_fn=build.collate)
-    if progress and distributed.is_main():
-        from tqdm import tqdm
+class _Collector:
+    """The read-outs of one decode setting, batch by batch."""
 
-        loader = tqdm(loader, desc="inference", dynamic_ncols=True, mininterval=2.0)
-    detections: dict[str, list] = {}
-    horizons: dict[str, tuple[float, float]] = {}
-    frames: dict[str, DetectionRecords] = {}
-    parts: list[BranchRecords] = []
-    branches = BRANCHES_MONOCD if cfg.model.complementary else BRANCHES_BASELINE
-    for batch in loader:
-        batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-        outputs = model(batch["image"], batch["edge_indices"], batch["edge_len"])
+    def __init__(self, kwargs: dict, classes: tuple[str, ...], branches: tuple[str, ...], records: bool,
+                 detection_records: bool) -> None:
+        self.kwargs, self.classes, self.branches = kwargs, classes, branches
+        self.records, self.detection_records = records, detection_records
+        self.detections: dict[str, list] = {}
+        self.horizons: dict[str, tuple[float, float]] = {}
+        self.frames: dict[str, DetectionRecords] = {}
+        self.parts: list[BranchRecords] = []
+
+    def add(self, outputs: dict, batch: dict) -> None:
+        kwargs = self.kwargs
         common = dict(P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"])
         if kwargs.get("y_source") == "plane":
             common["plane"] = batch["ground_plane"]
         det = decode(outputs, **common, **kwargs)
         for b, fid in enumerate(batch["frame_id"]):
-            detections[fid] = to_kitti_objects(det, b, cfg.data.classes)
-            horizons[fid] = tuple(float(v) for v in det["horizon_line"][b].cpu())
-        if detection_records:
-            frames.update(_detection_records(det, batch))
-        if records and batch["mask"].any():
+            self.detections[fid] = to_kitti_objects(det, b, self.classes)
+            self.horizons[fid] = tuple(float(v) for v in det["horizon_line"][b].cpu())
+        if self.detection_records:
+            self.frames.update(_detection_records(det, batch))
+        if self.records and batch["mask"].any():
             Wo = outputs["heatmap"].shape[-1]
             idx = batch["center"][..., 1] * Wo + batch["center"][..., 0]  # [B, M] flat out px
             at = decode(outputs, **common, **kwargs, indices=idx, index_cls=batch["cls"])
             m = batch["mask"]
-            parts.append(BranchRecords(
-                branches=branches,
+            self.parts.append(BranchRecords(
+                branches=self.branches,
                 depths=at["depths"][m].cpu().numpy(), sigmas=at["sigmas"][m].cpu().numpy(),
                 depth=at["depth"][m].cpu().numpy(), z_true=batch["depth"][m].cpu().numpy(),
                 y_glo=at["y_glo"][m].cpu().numpy(), y_true=batch["location"][..., 1][m].cpu().numpy(),
                 frame=[fid for b, fid in enumerate(batch["frame_id"]) for _ in range(int(m[b].sum()))],
             ))
+
+    def gather(self) -> SplitPredictions:
+        """Every rank's read-outs, merged (on every rank)."""
+        gathered = distributed.all_gather_objects((self.detections, self.horizons, self.parts, self.frames))
+        all_det, all_hz, all_parts, all_frames = {}, {}, [], {}
+        for d, h, p, f in gathered:
+            all_det.update(d)
+            all_hz.update(h)
+            all_parts.extend(p)
+            all_frames.update(f)
+        rec = BranchRecords.concat(all_parts) if all_parts else None
+        return SplitPredictions(detections=all_det, records=rec, horizons=all_hz, frames=all_frames)
+
+
+@torch.no_grad()
+def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dataset, *,
+                  batch_size: int = 4, records: bool = True, decode_overrides: dict | None = None,
+                  progress: bool | str = False, detection_records: bool = False,
+                  decode_variants: dict[str, dict] | None = None) -> SplitPredictions:
+    """Run ``model`` over ``dataset`` (any :class:`~monocd.data.dataset.KittiDataset`), gathered on rank 0.
+
+    ``decode_variants``: name -> decode overrides; the same network outputs are decoded once more per entry
+    (one network pass for all of them) into ``result.variants[name]``. ``progress``: show a bar (a string
+    is its label).
+    """
+    was_training = model.training
+    model.eval()
+    base = build.decode_kwargs(cfg)
+    base["dim_mean"] = base["dim_mean"].to(device)
+    branches = BRANCHES_MONOCD if cfg.model.complementary else BRANCHES_BASELINE
+    classes = tuple(cfg.data.classes)
+    main = _Collector({**base, **(decode_overrides or {})}, classes, branches, records, detection_records)
+    others = {name: _Collector({**base, **(decode_overrides or {}), **over}, classes, branches, records,
+                               detection_records) for name, over in (decode_variants or {}).items()}
+    subset = torch.utils.data.Subset(dataset, _shard(len(dataset)))
+    loader = DataLoader(subset, batch_size=batch_size, shuffle=False, num_workers=min(cfg.data.num_workers, 2),
+                        collate_fn=build.collate)
+    if progress and distributed.is_main():
+        from monocd.engine.progress import progress_bar
+
+        loader = progress_bar(loader, desc=progress if isinstance(progress, str) else "inference")
+    try:
+        for batch in loader:
+            batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+            outputs = model(batch["image"], batch["edge_indices"], batch["edge_len"])
+            for c in (main, *others.values()):
+                c.add(outputs, batch)
+    finally:  # end the bar's line before anything else is printed
+        if hasattr(loader, "close"):
+            loader.close()
     model.train(was_training)
-    gathered = distributed.all_gather_objects((detections, horizons, parts, frames))
-    all_det, all_hz, all_parts, all_frames = {}, {}, [], {}
-    for d, h, p, f in gathered:
-        all_det.update(d)
-        all_hz.update(h)
-        all_parts.extend(p)
-        all_frames.update(f)
-    rec = BranchRecords.concat(all_parts) if all_parts else None
-    return SplitPredictions(detections=all_det, records=rec, horizons=all_hz, frames=all_frames)
+    result = main.gather()
+    result.variants = {name: c.gather() for name, c in others.items()}
+    return result
 
 
 def _detection_records(det: dict, batch: dict) -> dict[str, DetectionRecords]:
@@ -191,14 +226,19 @@ def depth_metrics(rec: BranchRecords | None) -> dict:
 
 
 def evaluate_split(cfg: Config, model: torch.nn.Module, device: torch.device, *, split: str,
-                   out_dir: Path | None = None) -> dict:
+                   out_dir: Path | None = None, progress: bool | str = False) -> dict:
     """Inference on ``split`` then the KITTI evaluator and the depth metrics (rank 0 gets the numbers)."""
     dataset = build.build_dataset(cfg, split=split, train=False)
     if cfg.eval.max_frames and len(dataset.ids) > cfg.eval.max_frames:
         dataset.ids = dataset.ids[: cfg.eval.max_frames]
-    preds = predict_split(cfg, model, device, dataset)
+    preds = predict_split(cfg, model, device, dataset, progress=progress)
     if not distributed.is_main():
         return {}
+    return score_predictions(cfg, dataset, preds, out_dir=out_dir)
+
+
+def score_predictions(cfg: Config, dataset, preds: SplitPredictions, *, out_dir: Path | None = None) -> dict:
+    """The KITTI evaluator and the depth metrics of predictions already made on ``dataset``."""
     if out_dir is not None:
         write_results(preds.detections, out_dir)
     gt = read_ground_truth(dataset)

@@ -17,7 +17,7 @@ import torch
 from monocd.data.dataset import normalize_and_pad
 from monocd.data.targets import canvas_layout, edge_indices
 from monocd.engine import build
-from monocd.engine.checkpoint import load_checkpoint, model_state_from
+from monocd.engine.checkpoint import load_checkpoint, load_model_weights
 from monocd.engine.config import Config, config_from_dict
 from monocd.errors import MonocdError
 from monocd.geometry import Calibration, plane_to_horizon
@@ -64,7 +64,7 @@ class Predictor:
             raise MonocdError(f"{path}: the checkpoint has no config (was it written by `monocd train`?)")
         cfg = config_from_dict(ckpt["config"], str(path))
         model = build.build_model(build_without_pretrained(cfg))
-        model.load_state_dict(model_state_from(ckpt, path))
+        load_model_weights(model, ckpt, path, cfg=cfg)
         return Predictor(cfg, model, device, camera_height)
 
     @torch.no_grad()

@@ -27,8 +27,15 @@ import torch
 from torch.utils.data import DataLoader
 
 from monocd.engine import build, distributed
-from monocd.engine.checkpoint import atomic_save, load_checkpoint, rng_state, set_rng_state
+from monocd.engine.checkpoint import (
+    atomic_save,
+    load_checkpoint,
+    load_model_weights,
+    rng_state,
+    set_rng_state,
+)
 from monocd.engine.config import Config, save_config
+from monocd.engine.progress import RunLog, progress_bar, say
 from monocd.engine.sampler import EpochSampler
 from monocd.errors import MonocdError
 
@@ -104,11 +111,16 @@ def _to_device(batch: dict, device: torch.device, channels_last: bool) -> dict:
 
 
 def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str = "auto",
-          stop_at: int | None = None, log: Callable[[str], None] = print, progress: bool = True) -> TrainResult:
-    """Train ``cfg`` into ``out_dir`` (``config.yaml``, ``last.pth``, ``best.pth``, ``metrics.jsonl``, ``tb/``).
+          stop_at: int | None = None, log: Callable[[str], None] = say, progress: bool = True) -> TrainResult:
+    """Train ``cfg`` into ``out_dir`` (``config.yaml``, ``last.pth``, ``best.pth``, ``metrics.jsonl``, ``log.txt``,
+    ``tb/``).
 
-    ``stop_at``: stop after that many iterations in total (writes ``last.pth``); used by tests and time-boxed
-    runs. ``resume``: continue from ``out_dir/last.pth``.
+    ``metrics.jsonl`` gets one JSON line per log interval (``"kind": "train"``: iteration, epoch, lr, the named
+    losses, seconds since the start) and one per evaluation (``"kind": "val"``: the AP table and the depth
+    metrics); ``log.txt`` gets every message the run logs (``log`` is called too). Before the first step the
+    training (and, with periodic evaluation, the validation) split is checked (:mod:`monocd.data.check`)
+    unless ``data.check`` is false. ``stop_at``: stop after that many iterations in total (writes
+    ``last.pth``); used by tests and time-boxed runs. ``resume``: continue from ``out_dir/last.pth``.
     """
     out_dir = Path(out_dir)
     dev = distributed.init_distributed(device)
@@ -122,13 +134,23 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
     if main:
         out_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, out_dir / "config.yaml")
+        log = RunLog(out_dir / "log.txt", echo=log)
+    if cfg.data.check:
+        from monocd.data.check import require_clean_split
+
+        root = build.ensure_data(cfg)
+        require_clean_split(root, cfg.data.train_split, what="training")
+        if cfg.eval.interval:
+            require_clean_split(root, cfg.data.val_split, what="validation")
 
     train_set = build.build_dataset(cfg, split=cfg.data.train_split, train=True)
     sampler = EpochSampler(len(train_set), batch_size=per_rank_batch, seed=cfg.seed, rank=rank, world_size=world)
     iters_per_epoch = sampler.batches_per_epoch()
     if iters_per_epoch == 0:
-        raise MonocdError(f"the training split has {len(train_set)} frames, fewer than one batch "
-                          f"({cfg.solver.batch_size}); lower solver.batch_size")
+        split_file = train_set.root / "ImageSets" / f"{cfg.data.train_split}.txt"
+        raise MonocdError(f"the training split {split_file} has {len(train_set)} frames, fewer than one batch "
+                          f"(solver.batch_size={cfg.solver.batch_size} over {world} process(es)); lower "
+                          "solver.batch_size or list more frames")
     total_iters = iters_per_epoch * cfg.solver.epochs
 
     model = build.build_model(cfg).to(dev)
@@ -150,7 +172,7 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
     iteration, best_score, history, skipped = 0, -math.inf, [], 0
     if resume:
         ckpt = load_checkpoint(out_dir / "last.pth", map_location=dev)
-        model.load_state_dict(ckpt["model"])
+        load_model_weights(model, ckpt, out_dir / "last.pth", cfg=cfg)
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         scaler.load_state_dict(ckpt["scaler"])
@@ -173,97 +195,105 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
 
     bar = None
     if main and progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total_iters if stop_at is None else min(stop_at, total_iters), initial=iteration,
-                   desc="train", dynamic_ncols=True, mininterval=2.0)
-    bad_in_row = 0
-    last: dict[str, float] = {}
-    loss_history: list[float] = []
-    end = total_iters if stop_at is None else min(stop_at, total_iters)
-    t_start = time.time()
-    set_train_mode(net, s.freeze_bn)
-    while iteration < end:
-        epoch, start_batch = divmod(iteration, iters_per_epoch)
-        sampler.set_epoch(epoch, start_batch)
-        if hasattr(train_set, "set_epoch"):
-            train_set.set_epoch(epoch)
-        loader = DataLoader(train_set, batch_size=per_rank_batch, sampler=sampler, drop_last=True,
-                            num_workers=cfg.data.num_workers, collate_fn=build.collate,
-                            pin_memory=dev.type == "cuda", persistent_workers=False)
-        for batch in loader:
-            batch = _to_device(batch, dev, s.channels_last)
-            with _autocast(dev, s.amp):
-                outputs = net(batch["image"], batch["edge_indices"], batch["edge_len"])
-            losses = loss_fn(outputs, batch)
-            total = sum(losses.values())
-            # [loss, finite] averaged over ranks: one sync per step, and every rank skips together
-            stat = torch.stack((total.detach().float(), torch.isfinite(total.detach()).float()))
-            stat = distributed.all_reduce_mean(torch.nan_to_num(stat, nan=0.0, posinf=0.0, neginf=0.0)
-                                               if world > 1 else stat)
-            mean_loss, finite = stat.tolist()
-            loss_history.append(mean_loss)
-            optimizer.zero_grad(set_to_none=True)
-            if finite < 1.0:
-                skipped += 1
-                bad_in_row += 1
-                if main:
-                    log(f"iteration {iteration}: non-finite loss "
-                        f"({', '.join(k for k, v in losses.items() if not torch.isfinite(v))}); step skipped")
-                if bad_in_row >= s.max_bad_steps:
-                    raise MonocdError(f"{bad_in_row} non-finite losses in a row at iteration {iteration}; "
-                                      "stopping (lower solver.lr, or try solver.amp=off)")
-            else:
-                bad_in_row = 0
-                scaler.scale(total).backward()
-                if s.grad_clip > 0:
-                    scaler.unscale_(optimizer)
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), s.grad_clip)
-                scaler.step(optimizer)
-                scaler.update()
-            scheduler.step()
-            iteration += 1
-            if main and (iteration % cfg.log_interval == 0 or iteration == end):
-                last = {k: float(v.detach()) for k, v in losses.items()}
-                last["total"] = mean_loss
-                if writer is not None:
-                    for k, v in last.items():
-                        writer.add_scalar(f"loss/{k}", v, iteration)
-                    writer.add_scalar("lr", optimizer.param_groups[0]["lr"], iteration)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{mean_loss:.3f}", refresh=False)
-            if iteration >= end or iteration % iters_per_epoch == 0:
-                break
-        epoch_done = iteration % iters_per_epoch == 0
-        if epoch_done or iteration >= end:
-            rngs = distributed.all_gather_objects(rng_state())  # collective: every rank
-        if epoch_done:
-            ep = iteration // iters_per_epoch
-            is_last = iteration >= total_iters
-            if cfg.eval.interval and (ep % cfg.eval.interval == 0 or is_last):
-                metrics = build.evaluate_model(cfg, model, dev, split=cfg.data.val_split)
-                if main:
-                    metrics["epoch"], metrics["iteration"] = ep, iteration
-                    history.append(metrics)
-                    score = build.select_score(metrics, cfg.eval.select_metric)
+        bar = progress_bar(total=total_iters if stop_at is None else min(stop_at, total_iters), initial=iteration,
+                           desc="train")
+        if isinstance(log, RunLog):
+            log.bar = bar
+    try:
+        bad_in_row = 0
+        last: dict[str, float] = {}
+        loss_history: list[float] = []
+        end = total_iters if stop_at is None else min(stop_at, total_iters)
+        t_start = time.time()
+        set_train_mode(net, s.freeze_bn)
+        while iteration < end:
+            epoch, start_batch = divmod(iteration, iters_per_epoch)
+            sampler.set_epoch(epoch, start_batch)
+            if hasattr(train_set, "set_epoch"):
+                train_set.set_epoch(epoch)
+            loader = DataLoader(train_set, batch_size=per_rank_batch, sampler=sampler, drop_last=True,
+                                num_workers=cfg.data.num_workers, collate_fn=build.collate,
+                                pin_memory=dev.type == "cuda", persistent_workers=False)
+            for batch in loader:
+                batch = _to_device(batch, dev, s.channels_last)
+                with _autocast(dev, s.amp):
+                    outputs = net(batch["image"], batch["edge_indices"], batch["edge_len"])
+                losses = loss_fn(outputs, batch)
+                total = sum(losses.values())
+                # [loss, finite] averaged over ranks: one sync per step, and every rank skips together
+                stat = torch.stack((total.detach().float(), torch.isfinite(total.detach()).float()))
+                stat = distributed.all_reduce_mean(torch.nan_to_num(stat, nan=0.0, posinf=0.0, neginf=0.0)
+                                                   if world > 1 else stat)
+                mean_loss, finite = stat.tolist()
+                loss_history.append(mean_loss)
+                optimizer.zero_grad(set_to_none=True)
+                if finite < 1.0:
+                    skipped += 1
+                    bad_in_row += 1
+                    if main:
+                        log(f"iteration {iteration}: non-finite loss "
+                            f"({', '.join(k for k, v in losses.items() if not torch.isfinite(v))}); step skipped")
+                    if bad_in_row >= s.max_bad_steps:
+                        raise MonocdError(f"{bad_in_row} non-finite losses in a row at iteration {iteration}; "
+                                          "stopping (lower solver.lr, or try solver.amp=off)")
+                else:
+                    bad_in_row = 0
+                    scaler.scale(total).backward()
+                    if s.grad_clip > 0:
+                        scaler.unscale_(optimizer)
+                        torch.nn.utils.clip_grad_norm_(model.parameters(), s.grad_clip)
+                    scaler.step(optimizer)
+                    scaler.update()
+                scheduler.step()
+                iteration += 1
+                if main and (iteration % cfg.log_interval == 0 or iteration == end):
+                    last = {k: float(v.detach()) for k, v in losses.items()}
+                    last["total"] = mean_loss
                     with (out_dir / "metrics.jsonl").open("a") as f:
-                        f.write(json.dumps(metrics) + "\n")
+                        f.write(json.dumps({"kind": "train", "iteration": iteration, "epoch": iteration / iters_per_epoch,
+                                            "lr": optimizer.param_groups[0]["lr"], "losses": last,
+                                            "seconds": round(time.time() - t_start, 2)}) + "\n")
                     if writer is not None:
-                        build.log_metrics(writer, metrics, iteration)
-                        build.log_images(writer, cfg, model, dev, iteration)
-                    log(build.format_metrics(metrics, title=f"epoch {ep}: last model on val"))
-                    if score > best_score:
-                        best_score = score
-                        save("best.pth", rngs)
-                set_train_mode(net, s.freeze_bn)
-            save("last.pth", rngs)
-        elif iteration >= end:
-            save("last.pth", rngs)
-    if bar is not None:
-        bar.close()
-    if writer is not None:
-        writer.close()
+                        for k, v in last.items():
+                            writer.add_scalar(f"loss/{k}", v, iteration)
+                        writer.add_scalar("lr", optimizer.param_groups[0]["lr"], iteration)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{mean_loss:.3f}", refresh=False)
+                if iteration >= end or iteration % iters_per_epoch == 0:
+                    break
+            epoch_done = iteration % iters_per_epoch == 0
+            if epoch_done or iteration >= end:
+                rngs = distributed.all_gather_objects(rng_state())  # collective: every rank
+            if epoch_done:
+                ep = iteration // iters_per_epoch
+                is_last = iteration >= total_iters
+                if cfg.eval.interval and (ep % cfg.eval.interval == 0 or is_last):
+                    metrics = build.evaluate_model(cfg, model, dev, split=cfg.data.val_split)
+                    if main:
+                        metrics["epoch"], metrics["iteration"] = ep, iteration
+                        history.append(metrics)
+                        score = build.select_score(metrics, cfg.eval.select_metric)
+                        with (out_dir / "metrics.jsonl").open("a") as f:
+                            f.write(json.dumps({"kind": "val", **metrics}) + "\n")
+                        if writer is not None:
+                            build.log_metrics(writer, metrics, iteration)
+                            build.log_images(writer, cfg, model, dev, iteration)
+                        log(build.format_metrics(metrics, title=f"epoch {ep}: last model on val"))
+                        if score > best_score:
+                            best_score = score
+                            save("best.pth", rngs)
+                    set_train_mode(net, s.freeze_bn)
+                save("last.pth", rngs)
+            elif iteration >= end:
+                save("last.pth", rngs)
+    finally:  # the bar's line is ended before any error message (or the summary) is printed
+        if bar is not None:
+            bar.close()
+        if isinstance(log, RunLog):
+            log.bar = None
+        if writer is not None:
+            writer.close()
     distributed.barrier()
     if main:
         log(f"trained {iteration} iterations in {time.time() - t_start:.0f} s; checkpoints in {out_dir}")

@@ -61,13 +61,15 @@ def frame_view(
     z_range: tuple[float, float] = (0.0, 80.0),
     gap: int = 4,
     scale: float = 1.0,
+    bev: bool = True,
 ) -> np.ndarray:
     """Front view (gt boxes, keypoints, the horizon of ``plane`` when given, detections thinner in red)
     beside a square bird's-eye view of side :func:`bev_side`.
 
     ``scale`` enlarges the front view (image resized, ``P2`` and 2D boxes scaled to match), for small images.
     The result is ``max(H', S)`` rows by ``W' + gap + S`` columns for the (scaled) ``H' x W'`` image and BEV
-    side ``S = bev_side(H')``.
+    side ``S = bev_side(H')``. ``bev=False``: the front view alone (``H' x W'``), for callers that draw their
+    own bird's-eye panels.
     """
     if scale != 1.0:
         image, p2, gt, dt = _scaled(image, p2, gt, dt, scale)
@@ -80,6 +82,8 @@ def frame_view(
         (tw, th), _ = cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
         cv2.rectangle(front, (0, 0), (tw + 8, th + 8), (0, 0, 0), -1)
         cv2.putText(front, title, (4, th + 3), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    if not bev:
+        return front
     side = bev_side(image.shape[0])
-    bev = draw_bev(gt, dt, size=(side, side), x_range=x_range, z_range=z_range, p2=p2, image_width=image.shape[1])
-    return side_by_side(front, bev, gap=gap)
+    view = draw_bev(gt, dt, size=(side, side), x_range=x_range, z_range=z_range, p2=p2, image_width=image.shape[1])
+    return side_by_side(front, view, gap=gap)

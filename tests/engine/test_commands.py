@@ -139,3 +139,65 @@ def test_cli_help_lists_every_command(capsys):
     text = capsys.readouterr().out
     for name in ("demo", "synth", "show", "train", "eval", "predict", "analyze", "convert-official"):
         assert name in text
+
+
+def test_a_checkpoint_of_another_config_gets_a_short_message(tiny_root, tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    other = run / "last.pth"
+    write_checkpoint(other, "model.head_conv=8")
+    (run / "config.yaml").write_text("base: tiny_cpu.yaml\n")
+    common = ["--data-root", str(tiny_root), "--set", "data.synthetic=false"]
+    for cmd in (["eval", TINY, "--ckpt", str(other), *common, "--out", str(tmp_path / "e")],
+                ["analyze", TINY, "--ckpt", str(other), *common, "--out", str(tmp_path / "a")]):
+        assert main(cmd) == 2
+        err = capsys.readouterr().err
+        assert "do not fit the network of configs/tiny_cpu.yaml" in err and "shapes differ" in err, err
+        assert "model.head_conv=8 vs 16" in err and f"trained with {run / 'config.yaml'}" in err
+        assert "Traceback" not in err and len(err.splitlines()) <= 8
+    # train --resume into a run folder holding another network's last.pth
+    assert main(["train", TINY, *common, "--out", str(run), "--resume"]) == 2
+    assert "model.head_conv=8 vs 16" in capsys.readouterr().err
+
+
+def test_output_paths_under_a_regular_file_fail_before_any_work(ckpt, tiny_root, tmp_path, capsys):
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("x")
+    under = blocker / "sub"
+    img = KITTI_FIXTURE / "training" / "image_2" / "000000.png"
+    calib = KITTI_FIXTURE / "training" / "calib" / "000000.txt"
+    cmds = {
+        "predict": ["predict", "--ckpt", str(ckpt), "--images", str(img), "--calib", str(calib), "--out", str(under)],
+        "show": ["show", str(KITTI_FIXTURE), "--id", "0", "--out", str(under / "x.png")],
+        "eval": ["eval", TINY, "--ckpt", str(ckpt), "--data-root", str(tiny_root), "--set", "data.synthetic=false",
+                 "--out", str(tmp_path / "res"), "--json", str(under / "ap.json")],
+        "train": ["train", TINY, "--data-root", str(tiny_root), "--out", str(under)],
+        "synth": ["synth", "--out", str(under), "--frames", "2"],
+        "demo": ["demo", "--out", str(blocker)],
+    }
+    for name, cmd in cmds.items():
+        assert main(cmd) == 2, name
+        captured = capsys.readouterr()
+        assert f"{blocker} is a regular file" in captured.err or "exists and is a regular file" in captured.err, name
+        assert captured.out == "", (name, captured.out)  # nothing ran first
+    assert not (tmp_path / "res").exists()
+
+
+def test_train_stops_on_bad_labels_before_the_first_step(tiny_root, tmp_path, capsys):
+    root = tmp_path / "data"
+    shutil.copytree(tiny_root, root)
+    fid = (root / "ImageSets" / "train.txt").read_text().split()[1]
+    label = root / "training" / "label_2" / f"{fid}.txt"
+    lines = label.read_text().splitlines()
+    fields = lines[0].split()
+    fields[8] = "-1.67"  # h
+    label.write_text("\n".join([" ".join(fields), *lines[1:]]) + "\n")
+    rc = main(["train", TINY, "--data-root", str(root), "--set", "data.synthetic=false", "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{label}:1: h: dimension h=-1.67 m must be positive" in err
+    assert not (tmp_path / "r" / "last.pth").exists()
+    # with the check switched off, an empty split is still an error naming the split file
+    (root / "ImageSets" / "train.txt").write_text("\n")
+    rc = main(["train", TINY, "--data-root", str(root), "--set", "data.synthetic=false", "--set", "data.check=false",
+               "--out", str(tmp_path / "r")])
+    assert rc == 2 and "train.txt: the split file lists no frame ids" in capsys.readouterr().err

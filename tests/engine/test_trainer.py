@@ -140,9 +140,17 @@ def test_periodic_evaluation_writes_best_metrics_and_pictures(tiny_root, tmp_pat
     cfg = tiny_cfg(tiny_root, "solver.epochs=2", "eval.interval=1", "decode.score_threshold=0.0",
                    "eval.sampling=recall")
     res = train(cfg, tmp_path / "run", progress=False, log=logs.append, device="cpu")
-    lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    rows = [json.loads(s) for s in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    lines = [r for r in rows if r["kind"] == "val"]
     assert len(lines) == 2 and len(res.history) == 2
-    m = json.loads(lines[-1])
+    # one training line per log interval (log_interval 1: every iteration), with the named losses
+    train_rows = [r for r in rows if r["kind"] == "train"]
+    assert [r["iteration"] for r in train_rows] == list(range(1, res.iterations + 1))
+    assert train_rows[-1]["losses"] == res.last_losses and train_rows[0]["lr"] == cfg.solver.lr
+    # log.txt holds every logged message, the evaluator tables included
+    text = (tmp_path / "run" / "log.txt").read_text()
+    assert all(s in text for s in logs) and "last model on val" in text
+    m = lines[-1]
     assert m["epoch"] == 2 and "Car" in m["ap"] and m["depth"]["objects"] > 0
     assert {"direct_mae", "comp_center_mae", "esop_comp_center", "cs", "y_glo_mae"} <= set(m["depth"])
     assert (tmp_path / "run" / "best.pth").is_file()

@@ -1,0 +1,84 @@
+"""monocd.data.check / `monocd check-data`: every problem of a split at once, each naming file, line, field."""
+
+import shutil
+
+import pytest
+
+from monocd.cli import main
+from monocd.data.check import check_split, image_size
+from monocd.data.kitti import write_plane, write_split
+from monocd.errors import FileFormatError
+from tests.conftest import FIXTURE_IDS, KITTI_FIXTURE
+
+GOOD = "Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57"
+
+
+@pytest.fixture
+def root(tmp_path):
+    dst = tmp_path / "kitti"
+    shutil.copytree(KITTI_FIXTURE / "training", dst / "training")
+    (dst / "ImageSets").mkdir()
+    write_split(dst / "ImageSets" / "train.txt", FIXTURE_IDS)
+    return dst
+
+
+def test_the_real_fixture_frames_are_clean(root):
+    rep = check_split(root, "train")
+    assert rep.ok, rep.format()
+    assert rep.frames == 3 and rep.objects > 0
+    assert image_size(root / "training" / "image_2" / "000001.png") == (1242, 375)
+
+
+def test_every_problem_is_reported_with_file_line_and_field(root):
+    label = root / "training" / "label_2" / "000001.txt"
+    bad = [
+        GOOD.replace(" 1.67 1.87 3.69 ", " -1.67 1.87 3.69 "),  # line 1: h < 0
+        GOOD.replace(" 58.49 ", " -4.00 "),  # line 2: behind the camera
+        GOOD.replace("Car 0.00 0 ", "Car 1.50 5 "),  # line 3: truncation and occlusion out of range
+        GOOD.replace("387.63 181.54 423.81", "430.00 181.54 423.81"),  # line 4: x2 <= x1
+        GOOD.replace("423.81 203.12", "1300.00 203.12"),  # line 5: outside the 1242 px wide image
+        "Car 0.00 0 1.85 387.63",  # line 6: malformed
+        GOOD,  # line 7: fine
+        "DontCare -1 -1 -10 500.00 180.00 520.00 190.00 -1 -1 -1 -1000 -1000 -1000 -10",  # fine (placeholders)
+    ]
+    label.write_text("\n".join(bad) + "\n")
+    (root / "training" / "calib" / "000002.txt").unlink()
+    write_plane(root / "training" / "planes" / "000000.txt", (0.0, -0.5, 0.866, 1.65))  # 60 deg from vertical
+    rep = check_split(root, "train")
+    got = {(p.path.rsplit("/", 1)[-1], p.line, p.field) for p in rep.problems}
+    assert got == {
+        ("000001.txt", 1, "h"), ("000001.txt", 2, "z"), ("000001.txt", 3, "truncated"),
+        ("000001.txt", 3, "occluded"), ("000001.txt", 4, "x2"), ("000001.txt", 5, "x2"), ("000001.txt", 6, None),
+        ("000002.txt", None, None), ("000000.txt", 4, "a b c"),
+    }, rep.format()
+    msgs = {(p.line, p.field): p.message for p in rep.problems if p.path == str(label)}
+    assert "must be positive" in msgs[(1, "h")] and "behind the camera" in msgs[(2, "z")]
+    assert "expected 15 fields" in msgs[(6, None)] and "1242x375" in msgs[(5, "x2")]
+    assert "calibration file not found" in rep.format() and "60 deg from vertical" in rep.format()
+
+
+def test_the_command_lists_everything_and_exits_non_zero(root, capsys):
+    assert main(["check-data", str(root), "--split", "train"]) == 0
+    assert "no problems" in capsys.readouterr().out
+    label = root / "training" / "label_2" / "000000.txt"
+    label.write_text(GOOD.replace(" 1.67 ", " -1.67 ") + "\n" + GOOD.replace(" 58.49 ", " 0.00 ") + "\n")
+    (root / "training" / "image_2" / "000002.png").write_bytes(b"\x89PNG broken")
+    split_file = root / "ImageSets" / "train.txt"
+    assert main(["check-data", str(root), "--split", str(split_file)]) == 1
+    out = capsys.readouterr().out
+    assert f"{label}:1: h: dimension h=-1.67 m must be positive" in out
+    assert f"{label}:2: z: " in out and "000002.png: not a readable image" in out
+    assert "3 problem(s) in 2 file(s)" in out
+
+
+def test_an_empty_split_is_an_error_naming_the_file(root, capsys):
+    empty = root / "ImageSets" / "empty.txt"
+    empty.write_text("\n")
+    with pytest.raises(FileFormatError, match="lists no frame ids"):
+        check_split(root, "empty")
+    assert main(["check-data", str(root), "--split", "empty"]) == 2
+    assert f"{empty}: the split file lists no frame ids" in capsys.readouterr().err
+    # folder-mode eval too
+    assert main(["eval", "--gt-dir", str(root / "training" / "label_2"), "--pred-dir", str(root),
+                 "--split", str(empty)]) == 2
+    assert str(empty) in capsys.readouterr().err
