@@ -51,6 +51,8 @@ def register(sub) -> None:
     p.add_argument("--classes", nargs="+", default=list(CLASSES), metavar="CLASS",
                    help=f"classes to score (default {' '.join(CLASSES)})")
     p.add_argument("--json", default=None, metavar="OUT", help="also write the APs as JSON to OUT")
+    p.add_argument("--no-check", action="store_true",
+                   help="folder mode: do not check the ground-truth label files first (monocd.data.check)")
     p.add_argument("--sampling", choices=("devkit", "recall"), default="devkit",
                    help="curve sampling: devkit (official; needs >= 41 objects per class) or recall "
                         "(right for tiny sets, not comparable with papers)")
@@ -72,6 +74,15 @@ def run(args: argparse.Namespace) -> int:
     from monocd.eval.kitti import evaluate_folders
 
     split = read_split(args.split) if args.split else None
+    if not args.no_check:
+        from monocd.data.check import check_label_files
+
+        gt = Path(args.gt_dir)
+        ids = split if split is not None else sorted(q.stem for q in gt.glob("*.txt"))
+        report = check_label_files([gt / f"{i}.txt" for i in ids], known_types=None)
+        if not report.ok:
+            raise MonocdError("the ground-truth labels have problems (--no-check skips this check):\n"
+                              + report.format(limit=20))
     t0 = time.perf_counter()
     result = evaluate_folders(args.gt_dir, args.pred_dir, split, classes=tuple(args.classes),
                               sampling=args.sampling)
@@ -120,6 +131,7 @@ def run_checkpoint(args: argparse.Namespace) -> int:
     print(result.format_table())
     print(inference.format_metrics({"depth": inference.depth_metrics(preds.records)}))
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(result.to_json() + "\n")
     print(f"result files in {out}")
     return 0

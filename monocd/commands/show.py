@@ -48,6 +48,12 @@ def show_frame(root: Path, frame_id: str, out: Path, *, split: str = "training",
     p2 = read_p2(base / "calib" / f"{fid}.txt")
     label_path = base / "label_2" / f"{fid}.txt"
     labels = read_label(label_path) if label_path.is_file() else []
+    if labels:
+        from monocd.data.check import check_label_files
+
+        report = check_label_files([label_path], sizes=[(image.shape[1], image.shape[0])])
+        if not report.ok:
+            raise MonocdError("the frame's labels are not physically possible:\n" + report.format())
     plane_path = base / "planes" / f"{fid}.txt"
     plane = read_plane(plane_path) if plane_path.is_file() else None
     title = f"{split}/{fid}: {sum(o.type != 'DontCare' for o in labels)} objects" + (

@@ -206,6 +206,16 @@ def _check_label(path: Path, size: tuple[int, int] | None, known_types, report: 
             report.problems.append(Problem(str(path), n, fld, msg))
 
 
+def check_label_files(paths: Sequence[Path], *, sizes: Sequence[tuple[int, int] | None] | None = None,
+                      known_types: Sequence[str] | None = KITTI_TYPES) -> CheckReport:
+    """The label checks of :func:`check_split` on label files alone (``sizes``: each one's image size, for the
+    2D-box bounds; ``None`` skips them)."""
+    report = CheckReport(split_file=f"{len(paths)} label files", frames=len(paths))
+    for i, path in enumerate(paths):
+        _check_label(Path(path), sizes[i] if sizes is not None else None, known_types, report)
+    return report
+
+
 def require_clean_split(root: str | Path, split: str, *, what: str, **kwargs) -> CheckReport:
     """:func:`check_split`, raising :class:`MonocdError` with the first problems when there are any (the
     check ``train`` / ``eval`` / ``analyze`` run before their first step)."""

@@ -112,8 +112,9 @@ def run_demo(out: str | Path = "runs/demo", config: str | Path | None = None, ov
     out.mkdir(parents=True, exist_ok=True)
     (out / "log.txt").unlink(missing_ok=True)
     log = RunLog(out / "log.txt", echo=log)
-    probe = machine_probe() if probe else float("nan")
-    log(f"[demo] machine probe ({PROBE_NAME}): " + (f"{probe:.3f} s" if probe == probe else "skipped"))
+    do_probe = probe
+    probe = machine_probe() if do_probe else float("nan")
+    log(f"[demo] machine probe ({PROBE_NAME}): " + (f"{probe:.3f} s" if do_probe else "skipped"))
     config = config or (LONG_CONFIG if long else DEFAULT_CONFIG)
     cfg = load_config(config, list(overrides))
     d = cfg.data
@@ -162,11 +163,14 @@ def run_demo(out: str | Path = "runs/demo", config: str | Path | None = None, ov
     pictures = _pictures(cfg, model, dev, dataset, preds, out)
     timings["pictures"] = time.time() - t
     timings["total"] = time.time() - t0
+    # the probe again: a machine whose load changed during the run shows it here
+    probe_end = machine_probe() if do_probe else float("nan")
 
     save_config(cfg, out / "config.yaml")
     (out / "metrics.json").write_text(json.dumps({
         "untrained": before["ap"], "trained": after["ap"], "depth": after["depth"], "seconds": timings,
-        "probe": {"name": PROBE_NAME, "seconds": probe}, "iterations": result.iterations}, indent=1))
+        "probe": {"name": PROBE_NAME, "seconds_start": probe, "seconds_end": probe_end},
+        "iterations": result.iterations}, indent=1))
     n_train = len(build.build_dataset(cfg, split=cfg.data.train_split, train=True))
     lines = [
         "# monocd demo report", "",
@@ -195,12 +199,14 @@ def run_demo(out: str | Path = "runs/demo", config: str | Path | None = None, ov
         "`horizon_heatmap.png`: the ground-truth horizon heatmap (left) and the predicted one (right) of the first "
         "validation frame, both over its image (each panel names the frame).", "",
         "## Time (s)", "",
-        f"Machine probe ({PROBE_NAME}): {probe:.3f} s; times scale roughly with it.", "",
+        f"Machine probe ({PROBE_NAME}): {probe:.3f} s at the start, {probe_end:.3f} s at the end (times scale "
+        "roughly with it; a large difference means the machine's load changed during the run).", "",
         "| step | seconds |", "|---|---|",
         *[f"| {k} | {v:.0f} |" for k, v in timings.items()], "",
         "Full evaluator tables (2D / AOS / BEV / 3D, R40 and R11, both overlaps, untrained and trained): `log.txt`; "
         "per-frame result files in `results_val/`; the training log in `train/log.txt` and `train/metrics.jsonl`.",
     ]
     (out / "report.md").write_text("\n".join(lines) + "\n")
-    log(f"[demo] done in {timings['total']:.0f} s (machine probe {probe:.3f} s); report: {out / 'report.md'}")
+    log(f"[demo] done in {timings['total']:.0f} s (machine probe {probe:.3f} s at the start, {probe_end:.3f} s at "
+        f"the end); report: {out / 'report.md'}")
     return out / "report.md"

@@ -47,7 +47,7 @@ def branch_panels(detections: Sequence[KittiObject], branch_depths: np.ndarray, 
     groups = {"z_dir": [0], "z_key (mean of 3)": [1, 2, 3], "z_comp (mean of 3)": [4, 5, 6]}
     for name, cols in groups.items():
         cols = [c for c in cols if c < len(branch_names)]
-        if not cols or not len(detections):
+        if not cols:  # (with no detections the panel still shows the ground truth)
             continue
         z = branch_depths[:, cols].mean(axis=1)
         bev = draw_bev(gt, with_depth(detections, z, P2), size=(side, side), p2=P2, image_width=image_width)

@@ -82,3 +82,13 @@ def test_an_empty_split_is_an_error_naming_the_file(root, capsys):
     assert main(["eval", "--gt-dir", str(root / "training" / "label_2"), "--pred-dir", str(root),
                  "--split", str(empty)]) == 2
     assert str(empty) in capsys.readouterr().err
+
+
+def test_show_and_folder_eval_refuse_a_negative_dimension(root, tmp_path, capsys):
+    label = root / "training" / "label_2" / "000001.txt"
+    label.write_text(GOOD.replace(" 1.67 1.87 ", " -1.67 1.87 ") + "\n")
+    assert main(["show", str(root), "--id", "1", "--out", str(tmp_path / "x.png")]) == 2
+    assert f"{label}:1: h: dimension h=-1.67 m must be positive" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
+    assert main(["eval", "--gt-dir", str(root / "training" / "label_2"), "--pred-dir", str(tmp_path)]) == 2
+    assert f"{label}:1: h: " in capsys.readouterr().err
