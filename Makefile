@@ -1,12 +1,13 @@
 # Two entry points, each doing all set-up on a fresh machine:
 #   make demo   - the main job: synthetic data -> train on CPU -> eval -> analysis -> report folder
+#                 (make demo-long: the longer, better run)
 #   make test   - the test suite (plus ruff)
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint install clean
+.PHONY: test demo demo-long lint install clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,6 +25,9 @@ test: $(STAMP) lint
 
 demo: $(STAMP)
 	$(VENV)/bin/monocd demo --out runs/demo
+
+demo-long: $(STAMP)
+	$(VENV)/bin/monocd demo --long --out runs/demo_long
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -7,8 +7,8 @@ base: monocd_kitti.yaml
 data:
   root: runs/demo/data
   synthetic: true
-  synthetic_frames: 400
-  synthetic_val_fraction: 0.2      # 320 train, 80 val
+  synthetic_frames: 360
+  synthetic_val_fraction: 0.2      # 288 train, 72 val: 2 epochs = 144 iterations at batch 4
   synthetic_size: [416, 128]
   synthetic_seed: 2024
   synthetic_classes: [Car]         # car-only scenes: more positives per step
