@@ -1,0 +1,32 @@
+"""One network pass decoded several ways equals one pass per decode setting."""
+
+import numpy as np
+import torch
+
+from monocd.data.synthetic import generate_dataset
+from monocd.engine import analysis, build, inference
+from monocd.engine.config import load_config
+
+
+def test_decode_variants_equal_separate_passes(tmp_path):
+    root = tmp_path / "data"
+    generate_dataset(root, frames=6, seed=4, size=(256, 96), val_fraction=0.5)
+    cfg = load_config("configs/tiny_cpu.yaml", [f"data.root={root}", "data.synthetic=false",
+                                                "decode.score_threshold=0.0", "decode.max_detections=5"])
+    torch.manual_seed(0)
+    model = build.build_model(cfg).eval()
+    dataset = build.build_dataset(cfg, split="val", train=False)
+    variants = analysis.ablation_variants(cfg)
+    assert set(variants) == {k for k, v in analysis.ABLATIONS.items() if v}
+    shared = inference.predict_split(cfg, model, torch.device("cpu"), dataset, detection_records=True,
+                                     decode_variants=variants)
+    for name, over in variants.items():
+        alone = inference.predict_split(cfg, model, torch.device("cpu"), dataset, decode_overrides=over)
+        got = shared.variants[name]
+        assert set(got.detections) == set(alone.detections) == set(dataset.ids)
+        for fid in dataset.ids:
+            assert [o.to_line() for o in got.detections[fid]] == [o.to_line() for o in alone.detections[fid]], name
+        np.testing.assert_array_equal(got.records.depths, alone.records.depths)
+    # and a variant is really decoded differently (a random network's complementary depths sit at the clamp,
+    # so y is what shows it)
+    assert not np.allclose(shared.variants["y: fixed camera-height plane (fi.)"].records.y_glo, shared.records.y_glo)
