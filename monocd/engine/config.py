@@ -49,7 +49,10 @@ class DataSettings:
     synthetic_val_fraction: float = 0.2
     synthetic_classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")  # the object types rendered
     synthetic_max_objects: int = 12
-    synthetic_tilt_deg: tuple[float, float] = (3.0, 2.0)  # largest road pitch, roll (deg); KITTI's are ~1
+    # scene profile (monocd.data.synthetic.PROFILES): "kitti" (KITTI-like tilt, depths, label offsets, hidden
+    # horizon) or "stress" (the former default: pitch / roll uniform in +-3 / +-2 deg, visible horizon)
+    synthetic_profile: Literal["kitti", "stress"] = "kitti"
+    synthetic_tilt_deg: tuple[float, float] | None = None  # largest road pitch, roll (deg); None: the profile's
 
 
 @dataclass(frozen=True)
@@ -233,6 +236,12 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
     """Load a config file (or the defaults when ``path`` is None) and apply dotted overrides."""
     data = _read_yaml(Path(path).resolve()) if path is not None else {}
     source = str(path) if path is not None else "<defaults>"
+    return config_from_dict(*apply_overrides(data, overrides, source))
+
+
+def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...], source: str = "<dict>") -> tuple[dict, str]:
+    """``data`` (a config as a plain dict, changed in place) with dotted ``key=value`` overrides applied, and
+    the source name that says so (for error messages)."""
     for text in overrides:
         keys, value = parse_override(text)
         node = data
@@ -243,7 +252,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         node[keys[-1]] = value
     if overrides:
         source += " with overrides " + " ".join(overrides)
-    return config_from_dict(data, source)
+    return data, source
 
 
 def config_to_dict(cfg: Any) -> dict:

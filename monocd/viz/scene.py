@@ -61,12 +61,14 @@ def frame_view(
     z_range: tuple[float, float] = (0.0, 80.0),
     gap: int = 4,
     scale: float = 1.0,
+    dt_colour: tuple[int, int, int] | None = (60, 60, 255),
     bev: bool = True,
 ) -> np.ndarray:
     """Front view (gt boxes, keypoints, the horizon of ``plane`` when given, detections thinner in red)
     beside a square bird's-eye view of side :func:`bev_side`.
 
     ``scale`` enlarges the front view (image resized, ``P2`` and 2D boxes scaled to match), for small images.
+    ``dt_colour``: one colour for the detections (default red), or ``None`` for their class colours.
     The result is ``max(H', S)`` rows by ``W' + gap + S`` columns for the (scaled) ``H' x W'`` image and BEV
     side ``S = bev_side(H')``. ``bev=False``: the front view alone (``H' x W'``), for callers that draw their
     own bird's-eye panels.
@@ -76,7 +78,7 @@ def frame_view(
     horizon = horizon_from_plane(plane, p2) if plane is not None else None
     front = draw_front(image, gt, p2, horizon=horizon, keypoints=keypoints)
     if dt is not None:
-        front = draw_front(front, dt, p2, keypoints=False, colour=(60, 60, 255), thickness=1, scores=True,
+        front = draw_front(front, dt, p2, keypoints=False, colour=dt_colour, thickness=1, scores=True,
                            dontcare=False, copy=False)
     if title:
         (tw, th), _ = cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
@@ -85,5 +87,6 @@ def frame_view(
     if not bev:
         return front
     side = bev_side(image.shape[0])
-    view = draw_bev(gt, dt, size=(side, side), x_range=x_range, z_range=z_range, p2=p2, image_width=image.shape[1])
+    view = draw_bev(gt, dt, size=(side, side), x_range=x_range, z_range=z_range, p2=p2, image_width=image.shape[1],
+                    dt_colour=dt_colour)
     return side_by_side(front, view, gap=gap)
