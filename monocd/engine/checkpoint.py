@@ -103,8 +103,8 @@ def load_model_weights(model: torch.nn.Module, ckpt: dict, path: str | Path, *, 
     if not (missing or unexpected or shapes):
         model.load_state_dict(state)
         return
-    lines = [f"{path}: the checkpoint's weights do not fit the network of "
-             f"{config_name or 'this config'} ({len(missing)} missing, {len(unexpected)} unexpected, "
+    lines = [f"{path}: the checkpoint's weights do not fit the network of the config"
+             f"{' ' + config_name if config_name else ''} ({len(missing)} missing, {len(unexpected)} unexpected, "
              f"{len(shapes)} differently shaped tensors)"]
     if missing:
         lines.append(f"  missing in the checkpoint: {_listed(missing, 4)}")
@@ -124,7 +124,9 @@ def load_model_weights(model: torch.nn.Module, ckpt: dict, path: str | Path, *, 
     run_cfg = path.parent / "config.yaml"
     if run_cfg.is_file():
         lines.append(f"  the checkpoint was trained with {run_cfg} (pass that config)")
-    else:
+    elif isinstance(ckpt.get("config"), dict):
         lines.append("  pass the config the checkpoint was trained with (its settings are stored in it: "
-                     "`monocd predict --ckpt` reads them)")
+                     "`monocd predict --ckpt` without --config reads them)")
+    else:
+        lines.append("  pass the config the checkpoint was trained with")
     raise MonocdError("\n".join(lines))

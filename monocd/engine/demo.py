@@ -119,7 +119,8 @@ def run_demo(out: str | Path = "runs/demo", config: str | Path | None = None, ov
     cfg = load_config(config, list(overrides))
     d = cfg.data
     # one data folder per dataset recipe, so that a short and a long run in one folder never share frames
-    root = out / f"data_{d.synthetic_frames}_{d.synthetic_size[0]}x{d.synthetic_size[1]}_{d.synthetic_seed}"
+    root = out / (f"data_{d.synthetic_profile}_{d.synthetic_frames}_{d.synthetic_size[0]}x{d.synthetic_size[1]}"
+                  f"_{d.synthetic_seed}")
     cfg = replace(cfg, data={"root": str(root)})
     dev = torch.device(device)
     timings: dict[str, float] = {}

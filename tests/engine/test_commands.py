@@ -152,7 +152,7 @@ def test_a_checkpoint_of_another_config_gets_a_short_message(tiny_root, tmp_path
                 ["analyze", TINY, "--ckpt", str(other), *common, "--out", str(tmp_path / "a")]):
         assert main(cmd) == 2
         err = capsys.readouterr().err
-        assert "do not fit the network of configs/tiny_cpu.yaml" in err and "shapes differ" in err, err
+        assert "do not fit the network of the config configs/tiny_cpu.yaml" in err and "shapes differ" in err, err
         assert "model.head_conv=8 vs 16" in err and f"trained with {run / 'config.yaml'}" in err
         assert "Traceback" not in err and len(err.splitlines()) <= 8
     # train --resume into a run folder holding another network's last.pth
