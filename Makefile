@@ -1,5 +1,6 @@
 # Two entry points, each doing all set-up on a fresh machine:
 #   make demo   - the main job: synthetic data -> train on CPU -> eval -> analysis -> report folder
+#                 (make demo-long: the longer, better run)
 #   make test   - the test suite (plus ruff), with the deploy extra (ONNX export / onnxruntime parity tests)
 #   make mutation - mutation testing of the core with its fast tests (slow: not in CI; docs/testing.md)
 PYTHON ?= python3
@@ -7,7 +8,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint install clean mutation
+.PHONY: test demo demo-long lint install clean mutation
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,6 +26,9 @@ test: $(STAMP) lint
 
 demo: $(STAMP)
 	$(VENV)/bin/monocd demo --out runs/demo
+
+demo-long: $(STAMP)
+	$(VENV)/bin/monocd demo --long --out runs/demo_long
 
 # one module at a time, smallest / most important first; MUTATION_JOBS parallel mutants (default 1)
 MUTATION_JOBS ?= 1

@@ -51,6 +51,8 @@ def register(sub) -> None:
     p.add_argument("--classes", nargs="+", default=list(CLASSES), metavar="CLASS",
                    help=f"classes to score (default {' '.join(CLASSES)})")
     p.add_argument("--json", default=None, metavar="OUT", help="also write the APs as JSON to OUT")
+    p.add_argument("--no-check", action="store_true",
+                   help="folder mode: do not check the ground-truth label files first (monocd.data.check)")
     p.add_argument("--sampling", choices=("devkit", "recall"), default="devkit",
                    help="curve sampling: devkit (official; needs >= 41 objects per class) or recall "
                         "(right for tiny sets, not comparable with papers)")
@@ -58,6 +60,10 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from monocd.paths import check_output
+
+    if args.json:
+        check_output(args.json, flag="--json", kind="file")
     if args.config is not None or args.ckpt is not None:
         if args.config is None or args.ckpt is None:
             raise MonocdError("checkpoint mode needs both CONFIG and --ckpt")
@@ -68,6 +74,15 @@ def run(args: argparse.Namespace) -> int:
     from monocd.eval.kitti import evaluate_folders
 
     split = read_split(args.split) if args.split else None
+    if not args.no_check:
+        from monocd.data.check import check_label_files
+
+        gt = Path(args.gt_dir)
+        ids = split if split is not None else sorted(q.stem for q in gt.glob("*.txt"))
+        report = check_label_files([gt / f"{i}.txt" for i in ids], known_types=None)
+        if not report.ok:
+            raise MonocdError("the ground-truth labels have problems (--no-check skips this check):\n"
+                              + report.format(limit=20))
     t0 = time.perf_counter()
     result = evaluate_folders(args.gt_dir, args.pred_dir, split, classes=tuple(args.classes),
                               sampling=args.sampling)
@@ -87,18 +102,22 @@ def run_checkpoint(args: argparse.Namespace) -> int:
     import torch
 
     from monocd.commands.train import config_from_args
+    from monocd.data.check import require_clean_split
     from monocd.engine import build, inference
-    from monocd.engine.checkpoint import load_checkpoint, model_state_from
+    from monocd.engine.checkpoint import load_checkpoint, load_model_weights
     from monocd.engine.predictor import build_without_pretrained
+    from monocd.paths import check_output
 
     cfg = config_from_args(args)
     split = args.split or cfg.data.val_split
+    out = check_output(args.out or Path(args.ckpt).parent / f"eval_{split}", flag="--out")
     model = build.build_model(build_without_pretrained(cfg))
-    model.load_state_dict(model_state_from(load_checkpoint(args.ckpt), args.ckpt))
+    load_model_weights(model, load_checkpoint(args.ckpt), args.ckpt, cfg=cfg, config_name=args.config)
     device = torch.device(args.device)
     model.to(device)
-    out = Path(args.out) if args.out else Path(args.ckpt).parent / f"eval_{split}"
     dataset = build.build_dataset(cfg, split=split, train=False)
+    if cfg.data.check:
+        require_clean_split(dataset.root, split, what=split, known_types=dataset.known_types)
     preds = inference.predict_split(cfg, model, device, dataset, progress=True)
     inference.write_results(preds.detections, out)
     if not dataset.has_labels:
@@ -112,6 +131,7 @@ def run_checkpoint(args: argparse.Namespace) -> int:
     print(result.format_table())
     print(inference.format_metrics({"depth": inference.depth_metrics(preds.records)}))
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(result.to_json() + "\n")
     print(f"result files in {out}")
     return 0

@@ -75,7 +75,9 @@ def run(args: argparse.Namespace) -> int:
     from monocd.data.kitti import read_p2, write_label
     from monocd.engine.predictor import intrinsics_p2
     from monocd.engine.video import picture_of, prediction_record, principal_point_warning
+    from monocd.paths import check_output
 
+    check_output(args.out, flag="--out")
     P2 = read_p2(args.calib) if args.calib else intrinsics_p2(args.intrinsics)
     if args.video or args.frames:
         return _run_clip(args, P2)

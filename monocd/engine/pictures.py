@@ -55,7 +55,7 @@ def branch_panels(detections: Sequence[KittiObject], branch_depths: np.ndarray, 
     groups = {"z_dir": columns("direct"), "z_key": columns("key_"), "z_comp": columns("comp_")}
     for name, cols in groups.items():
         name = f"{name} (mean of {len(cols)})" if len(cols) > 1 else name
-        if not cols or not len(detections):
+        if not cols:  # (with no detections the panel still shows the ground truth)
             continue
         z = branch_depths[:, cols].mean(axis=1)
         bev = draw_bev(gt, with_depth(detections, z, P2), **bev_args)

@@ -19,7 +19,7 @@ import torch
 from monocd.data.dataset import normalize_and_pad
 from monocd.data.targets import canvas_layout, edge_indices
 from monocd.engine import build
-from monocd.engine.checkpoint import load_checkpoint, model_state_from
+from monocd.engine.checkpoint import load_checkpoint, load_model_weights
 from monocd.engine.config import Config, apply_overrides, config_from_dict, load_config
 from monocd.errors import MonocdError
 from monocd.geometry import Calibration, plane_to_horizon
@@ -76,11 +76,7 @@ class Predictor:
                               "pass --config YAML (configs/monocd_released.yaml for released weights converted "
                               "by an older `monocd convert-official`)")
         model = build.build_model(build_without_pretrained(cfg))
-        try:
-            model.load_state_dict(model_state_from(ckpt, path))
-        except RuntimeError as err:
-            raise MonocdError(f"{path}: the weights do not fit the network of the config "
-                              f"({str(err).splitlines()[0]})") from None
+        load_model_weights(model, ckpt, path, cfg=cfg, config_name=str(config) if config is not None else None)
         return Predictor(cfg, model, device, camera_height)
 
     def detect(self, image: torch.Tensor, edge_indices: torch.Tensor, edge_len: torch.Tensor,
