@@ -11,7 +11,6 @@ from monocd.models.hosts.monocon import MonoConHost
 from monocd.models.hosts.monodle import MonoDLEHost
 from monocd.models.hosts.monoflex import MonoFlexHost
 
-
 HOSTS: dict[str, type] = {
     "monoflex": MonoFlexHost,
     "monodle": MonoDLEHost,

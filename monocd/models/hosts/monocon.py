@@ -60,7 +60,7 @@ from monocd.models.complementary import (
     out_to_img,
 )
 from monocd.models.decode import decode_direct_depth, gather_at, heat_peaks, valid_region_mask
-from monocd.models.terms import focal_loss, masked_sum, sigmoid_clamped
+from monocd.models.terms import focal_loss, masked_sum
 
 NUM_KEYPOINTS = 9  # 8 corners (monocd.geometry.box_corners order) + the projected 3D box centre
 NUM_BINS = 12
