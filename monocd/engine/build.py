@@ -172,7 +172,8 @@ def converted_config(kwargs: Mapping[str, object], config: str | Path | None = N
 
     ``config`` (default ``configs/monocd_released.yaml``; the built-in defaults with the released horizon
     settings when that file is not installed) gives everything the weights do not fix (canvas, decoding,
-    classes); the network fields come from the weights. A class count other than the weights' is an error.
+    classes); the network fields come from the weights. A class count other than the weights', or a host
+    other than MonoFlex (the release's), is an error.
     """
     if config is not None:
         cfg = load_config(config)
@@ -180,6 +181,10 @@ def converted_config(kwargs: Mapping[str, object], config: str | Path | None = N
         cfg = load_config(RELEASED_CONFIG)
     else:
         cfg = replace(Config(), data={"horizon_source": "planes"}, model={"horizon_profile": "released"})
+    if cfg.model.host != "monoflex":
+        raise MonocdError(f"the MonoCD release's weights are those of the MonoFlex host, but the config "
+                          f"({config or RELEASED_CONFIG.name}) sets model.host={cfg.model.host!r}; the MonoDLE and "
+                          "MonoCon releases' own checkpoints are not converted (train them with `monocd train`)")
     n = int(kwargs["num_classes"])  # type: ignore[call-overload]
     if len(cfg.data.classes) != n:
         raise MonocdError(f"the released weights detect {n} classes but the config "

@@ -64,3 +64,12 @@ def test_checkpoint_without_config_needs_config(tmp_path, capsys):
     # a config whose network differs from the weights is a clear error, not a traceback
     assert main(args + ["--config", "configs/tiny_cpu.yaml", "--set", "model.head_conv=8"]) == 2
     assert "do not fit the network of the config" in capsys.readouterr().err
+
+
+def test_convert_refuses_a_config_of_another_host(tmp_path, capsys):
+    src, dst = tmp_path / "model_moderate_best_soft.pth", tmp_path / "converted.pth"
+    torch.save({"model": official_state(seed=5)}, src)
+    assert main(["convert-official", str(src), str(dst), "--config", "configs/monodle_cd_kitti.yaml"]) == 2
+    err = capsys.readouterr().err
+    assert "weights are those of the MonoFlex host" in err and "model.host='monodle'" in err, err
+    assert not dst.exists()
