@@ -22,6 +22,8 @@ from pathlib import Path
 MODULES = (
     "monocd/geometry/",
     "monocd/models/losses.py",
+    "monocd/models/complementary.py",
+    "monocd/models/terms.py",
     "monocd/models/decode.py",
     "monocd/models/horizon_fit.py",
     "monocd/eval/kitti.py",
