@@ -11,9 +11,9 @@ data:
   synthetic_val_fraction: 0.2      # 288 train, 72 val: 2 epochs = 144 iterations at batch 4
   synthetic_size: [416, 128]
   synthetic_seed: 2024
-  # the former default scenes, draw for draw: the README's demo numbers were measured on them (the kitti
-  # profile, now the generator's default, needs a new measured run before the demo switches to it)
-  synthetic_profile: stress
+  # KITTI-like scenes (the generator's default profile, docs/synthetic.md): road tilt, depth histogram,
+  # label offsets from the plane and a mostly hidden horizon as on KITTI
+  synthetic_profile: kitti
   synthetic_classes: [Car]         # car-only scenes: more positives per step
   synthetic_max_objects: 10
   canvas: [416, 128]

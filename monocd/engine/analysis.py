@@ -222,6 +222,7 @@ def format_markdown(res: AnalysisResult) -> str:
                 L.append(f"| {name} | {_fmt(d[k])} | {_fmt(d.get('esop_' + name))} |")
         L += ["", f"CS = {_fmt(d.get('cs'))}" + (f"; y_glo MAE = {d['y_glo_mae']:.3f} m" if "y_glo_mae" in d else ""),
               ""]
+        L += _readings(depth_readings(d))
     if res.by_distance:
         bins = [b for b in next(iter(res.by_distance.values())) if b != "overall"]
         L += ["### Depth MAE by distance (m)", "", "| branch | " + " | ".join(bins) + " | all |",
@@ -248,6 +249,7 @@ def format_markdown(res: AnalysisResult) -> str:
     L += ["", "| flipped branches (50% of objects) | " + " | ".join(str(k) for k in res.flip_count) + " |",
           "|---" * (len(res.flip_count) + 1) + "|",
           "| AP | " + " | ".join(_fmt(v) for v in res.flip_count.values()) + " |", ""]
+    L += _readings(flip_readings(res.flip_fraction, res.flip_count))
     if res.ablations:
         L += ["### Decode-time ablations (paper Tables 3 and 4)", "",
               f"| setting | {res.metric.replace('/', ' ')} AP | y MAE (m) | z_comp MAE (m) | ESOP (%) | CS |",
@@ -257,7 +259,89 @@ def format_markdown(res: AnalysisResult) -> str:
             L.append(f"| {name} | {_fmt(_ap_value(r['ap'], res.metric))} | {_fmt(dd.get('y_glo_mae'))} | "
                      f"{_fmt(dd.get('comp_center_mae'))} | {_fmt(dd.get('esop_comp_center'))} | {_fmt(dd.get('cs'))} |")
         L.append("")
+        L += _readings(ablation_readings({name: (_ap_value(r["ap"], res.metric), r["depth"].get("comp_center_mae"))
+                                          for name, r in res.ablations.items()}))
     return "\n".join(L)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# readings: one sentence for each result that goes against the paper
+# ---------------------------------------------------------------------------------------------------------
+def _readings(lines: list[str]) -> list[str]:
+    return [f"*Reading:* {line}" for line in lines] + ([""] if lines else [])
+
+
+def _mean(values: list[float]) -> float:
+    vals = [v for v in values if v is not None and not math.isnan(v)]
+    return sum(vals) / len(vals) if vals else math.nan
+
+
+def depth_readings(d: dict) -> list[str]:
+    """Sentences for the depth table where it goes against the paper: the merge (Eq. 2) not better than its
+    best branch; the complementary branches taking the direct depth's opposite sign less often than the
+    keypoint branches (the paper: about 37 % vs well below, §4.2)."""
+    out = []
+    branches = {k[:-4]: v for k, v in d.items() if k.endswith("_mae") and k not in ("combined_mae", "y_glo_mae")}
+    if branches and d.get("combined_mae") is not None:
+        best = min(branches, key=lambda k: branches[k])
+        if d["combined_mae"] >= branches[best]:
+            out.append(f"against the paper: the uncertainty-weighted merge ({d['combined_mae']:.2f} m) is not better "
+                       f"than its best branch ({best}, {branches[best]:.2f} m); the predicted sigmas do not yet rank "
+                       "the branches")
+    comp = _mean([v for k, v in d.items() if k.startswith("esop_comp_")])
+    key = _mean([v for k, v in d.items() if k.startswith("esop_key_")])
+    if not math.isnan(comp) and not math.isnan(key) and comp <= key:
+        out.append(f"against the paper: the complementary branches' errors take the opposite sign to the direct "
+                   f"depth's less often ({comp:.1f} % on average) than the keypoint branches' ({key:.1f} %)")
+    return out
+
+
+def flip_readings(flip_fraction: dict, flip_count: dict) -> list[str]:
+    """Sentences for the flip experiment (paper Fig. 2: flipping more of a branch's errors, or more branches,
+    raises AP) where it does not."""
+    values = [v for row in flip_fraction.values() for v in row.values()] + list(flip_count.values())
+    if values and all(v is not None and v == 0 for v in values):
+        return ["AP is 0 in every setting, so the flip experiment cannot be read at this training length (the "
+                "paper's Fig. 2 shows AP rising with the flipped share)"]
+    out = []
+    for name, row in flip_fraction.items():
+        lo, hi = row.get(min(row)), row.get(max(row))
+        if lo is not None and hi is not None and hi <= lo:
+            out.append(f"against the paper's Fig. 2: flipping all of {name}'s errors does not raise AP "
+                       f"({_fmt(lo)} -> {_fmt(hi)})")
+    counts = sorted(flip_count)
+    if len(counts) > 1 and flip_count[counts[-1]] <= flip_count[counts[0]]:
+        out.append(f"against the paper's Fig. 2: flipping half the objects in all {counts[-1]} branches does not "
+                   f"raise AP ({_fmt(flip_count[counts[0]])} -> {_fmt(flip_count[counts[-1]])})")
+    return out
+
+
+def ablation_readings(rows: dict[str, tuple[float | None, float | None]]) -> list[str]:
+    """Sentences for the decode-time ablations against Tables 3 / 4: the predicted horizon (gl.) should beat
+    the fixed plane (fi.) and Eq. 14 both other forms; judged on AP, or on z_comp MAE where AP is 0."""
+    aps = [a for a, _ in rows.values() if a is not None]
+    by_ap = bool(aps) and any(a > 0 for a in aps)
+
+    def better(a: str, b: str) -> bool | None:  # is row a better than row b?
+        if a not in rows or b not in rows:
+            return None
+        (ap_a, z_a), (ap_b, z_b) = rows[a], rows[b]
+        if by_ap:
+            return ap_a > ap_b
+        if z_a is None or z_b is None:
+            return None
+        return z_a < z_b
+
+    measure = "AP" if by_ap else "z_comp MAE (AP is 0 in every row)"
+    out = []
+    gl, fi = "y: predicted horizon (gl.)", "y: fixed camera-height plane (fi.)"
+    if better(fi, gl):
+        out.append(f"against the paper's Table 3: the fixed camera-height plane beats the predicted horizon on {measure}")
+    eq14 = "form: Eq. 14"
+    for other in ("form: Eq. z_glo", "form: Eq. 15"):
+        if better(other, eq14):
+            out.append(f"against the paper's Table 4: {other[6:]} beats Eq. 14 on {measure}")
+    return out
 
 
 def plot_flip(res: AnalysisResult, path: Path) -> None:
