@@ -317,8 +317,8 @@ def flip_readings(flip_fraction: dict, flip_count: dict) -> list[str]:
 
 
 def ablation_readings(rows: dict[str, tuple[float | None, float | None]]) -> list[str]:
-    """Sentences for the decode-time ablations against Tables 3 / 4: the predicted horizon (gl.) should beat
-    the fixed plane (fi.) and Eq. 14 both other forms; judged on AP, or on z_comp MAE where AP is 0."""
+    """Sentences for the decode-time ablations against Tables 3 / 4 (the paper: gt. > gl. > fi., Eq. 14 above
+    both other forms); judged on AP, or on z_comp MAE where AP is 0."""
     aps = [a for a, _ in rows.values() if a is not None]
     by_ap = bool(aps) and any(a > 0 for a in aps)
 
@@ -337,6 +337,10 @@ def ablation_readings(rows: dict[str, tuple[float | None, float | None]]) -> lis
     gl, fi = "y: predicted horizon (gl.)", "y: fixed camera-height plane (fi.)"
     if better(fi, gl):
         out.append(f"against the paper's Table 3: the fixed camera-height plane beats the predicted horizon on {measure}")
+    gt = "y: ground-truth plane (gt.)"
+    if better(gl, gt):
+        out.append(f"against the paper's Table 3: the predicted horizon beats the ground-truth plane on {measure} "
+                   "(in the paper gt. is the best y source)")
     eq14 = "form: Eq. 14"
     for other in ("form: Eq. z_glo", "form: Eq. 15"):
         if better(other, eq14):

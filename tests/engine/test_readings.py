@@ -36,7 +36,9 @@ def test_ablation_readings_use_ap_or_z_comp_when_ap_is_zero():
     zero_ap = {k: (0.0, z) for k, (_, z) in paper_order.items()}
     assert ablation_readings(zero_ap) == ["against the paper's Table 4: Eq. z_glo beats Eq. 14 on z_comp MAE (AP is 0 "
                                           "in every row)"]
-    against = {**paper_order, fi: (12.0, 9.0), e15: (10.5, 6.0)}
+    against = {**paper_order, fi: (12.0, 9.0), e15: (10.5, 6.0), gt: (9.0, 4.0)}
     assert ablation_readings(against) == [
         "against the paper's Table 3: the fixed camera-height plane beats the predicted horizon on AP",
+        "against the paper's Table 3: the predicted horizon beats the ground-truth plane on AP (in the paper gt. "
+        "is the best y source)",
         "against the paper's Table 4: Eq. 15 beats Eq. 14 on AP"]
