@@ -390,3 +390,53 @@ def test_training_y_glo_on_the_horizon_is_clamped_to_the_range_ends(case):
     b["ground_plane"] = torch.tensor([[0.0, -s, s, 1.65]])
     y = training_y_glo(out, b, y_source="plane", y_range=(-2.0, 3.0))
     assert float(y[0, 1]) == pytest.approx(-2.0)  # -inf -> the low end
+
+
+def test_training_y_glo_uses_the_fit_and_the_bottom_pixels_it_is_given(case):
+    from monocd.geometry import Calibration
+    from monocd.models.complementary import ground_height, ground_planes
+    from monocd.models.losses import training_y_glo
+
+    out, batch = case
+    B, _, Ho, Wo = out["horizon"].shape
+    # a straight horizon at row 1 with one wild column (valid columns 1..5): least squares tilts towards it,
+    # RANSAC ignores it
+    horizon = torch.full((B, 1, Ho, Wo), -8.0)
+    horizon[..., 1, :] = 8.0
+    horizon[..., 1, 3] = -8.0
+    horizon[..., Ho - 1, 3] = 8.0
+    out = {**out, "horizon": horizon}
+    P2 = batch["P2"].float()
+    ys = {}
+    for fit in ("ls", "ransac"):
+        ys[fit] = training_y_glo(out, batch, horizon_fit=fit)
+        _, plane = ground_planes(out, Calibration(P2), pad=batch["pad"].float(), image_size=batch["image_size"],
+                                 down_ratio=4, camera_height=1.65, y_source="horizon", plane=None,
+                                 horizon_fit=fit)
+        kp8 = (batch["center"].float() + batch["keypoints"].float()[..., 8, :]) * 4 - batch["pad"].float()[:, None]
+        torch.testing.assert_close(ys[fit], ground_height(plane, Calibration(P2[:, None]), kp8, (-2.14, 4.09)))
+    assert (ys["ls"] - ys["ransac"]).abs().max() > 1e-3  # the two fits differ here, so the keyword matters
+    # a host's own bottom pixels (bottom_uv), in any float dtype: the same y at the same pixels, float32 out
+    kp8 = (batch["center"].double() + batch["keypoints"].double()[..., 8, :]) * 4 - batch["pad"].double()[:, None]
+    given = training_y_glo(out, batch, bottom_uv=kp8)
+    assert given.dtype == torch.float32
+    torch.testing.assert_close(given, ys["ls"])
+    moved = training_y_glo(out, batch, bottom_uv=kp8 + torch.tensor([0.0, 6.0], dtype=torch.float64))
+    assert (moved - given).abs().max() > 1e-3
+
+
+def test_training_y_glo_error_message_is_exact(case):
+    from monocd.models.losses import training_y_glo
+
+    out, batch = case
+    with pytest.raises(ValueError) as err:
+        training_y_glo({k: v for k, v in out.items() if k != "horizon"}, batch)
+    assert str(err.value) == "complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')"
+
+
+def test_sigmoid_clamped_holds_both_ends():
+    from monocd.models.terms import HEAT_CLAMP, sigmoid_clamped
+
+    got = sigmoid_clamped(torch.tensor([-100.0, 0.0, 100.0]))
+    assert got.tolist() == pytest.approx([HEAT_CLAMP, 0.5, 1 - HEAT_CLAMP], abs=0, rel=1e-7)
+    assert HEAT_CLAMP == 1e-4
