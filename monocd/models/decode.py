@@ -51,7 +51,7 @@ from monocd.models.terms import HEAT_CLAMP, sigmoid_clamped
 __all__ = [
     "COMP_FORMS", "HEAT_CLAMP", "MONOFLEX_GROUPS", "ORI_BIN_CENTERS", "Y_SOURCES", "branch_depths",
     "clamp_depth", "compensated_depths", "decode", "decode_alpha", "decode_dims", "decode_direct_depth",
-    "extract_peaks", "gather_at", "ground_planes", "heat_peaks", "keypoint_group_visible", "keypoint_segments", "result_lines",
+    "extract_peaks", "gather_at", "ground_planes", "heat_peaks", "keypoint_group_visible", "keypoint_segments", "pixel_xy", "result_lines",
     "sigmoid_clamped", "to_kitti_objects", "valid_region_mask",
 ]
 
@@ -198,6 +198,12 @@ def valid_region_mask(*, pad: Tensor, image_size: Tensor, down_ratio: int, out_s
 # ---------------------------------------------------------------------------------------------------------
 # decode
 # ---------------------------------------------------------------------------------------------------------
+def pixel_xy(pix: Tensor, Wo: int) -> Tensor:
+    """``[..., 2]`` float32 (x, y) output px of flat output pixels ``pix = y * Wo + x`` (int64)."""
+    ys = torch.div(pix, Wo, rounding_mode="floor")
+    return torch.stack((pix - ys * Wo, ys), dim=-1).to(torch.float32)
+
+
 def extract_peaks(
     heat_logits: Tensor,  # [B, C, Ho, Wo]
     max_detections: int,
@@ -249,9 +255,7 @@ def heat_peaks(
         cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
         cls = cls.clamp(0, C - 1)
         score_heat = heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix)  # [B, K]
-    ys = torch.div(pix, Wo, rounding_mode="floor")
-    peak = torch.stack((pix - ys * Wo, ys), dim=-1).to(torch.float32)  # [B, K, 2] out px
-    return score_heat, cls, pix, peak
+    return score_heat, cls, pix, pixel_xy(pix, Wo)  # peak [B, K, 2] out px
 
 
 def decode(

@@ -59,7 +59,7 @@ from monocd.models.complementary import (
     merge_depths,
     out_to_img,
 )
-from monocd.models.decode import decode_direct_depth, gather_at, heat_peaks, valid_region_mask
+from monocd.models.decode import decode_direct_depth, gather_at, heat_peaks, pixel_xy, valid_region_mask
 from monocd.models.terms import focal_loss, masked_sum
 
 NUM_KEYPOINTS = 9  # 8 corners (monocd.geometry.box_corners order) + the projected 3D box centre
@@ -564,7 +564,7 @@ def host_objects(
     bottom-face centre up to perspective; on a flat road exactly the same height)."""
     Wo = outputs["heatmap"].shape[-1]
     pix = index.to(torch.long)
-    peak = torch.stack((pix % Wo, torch.div(pix, Wo, rounding_mode="floor")), dim=-1).float()  # [B, N, 2]
+    peak = pixel_xy(pix, Wo)  # [B, N, 2] out px
 
     def at(key: str) -> Tensor:
         return gather_at(outputs[key].float(), pix)

@@ -82,7 +82,7 @@ from monocd.models.complementary import (
     merge_depths,
     out_to_img,
 )
-from monocd.models.decode import decode_direct_depth, gather_at, heat_peaks, valid_region_mask
+from monocd.models.decode import decode_direct_depth, gather_at, heat_peaks, pixel_xy, valid_region_mask
 from monocd.models.losses import LossWeights, training_y_glo
 from monocd.models.terms import focal_loss, masked_sum
 
@@ -420,7 +420,7 @@ def monodle_host_objects(
         raise ValueError("MonoDLEHost.host_objects needs P2 for the bottom-centre point")
     Wo = outputs["heatmap"].shape[-1]
     pix = index.to(torch.long)
-    peak = torch.stack((pix % Wo, torch.div(pix, Wo, rounding_mode="floor")), dim=-1).float()  # [B, N, 2]
+    peak = pixel_xy(pix, Wo)  # [B, N, 2] out px
 
     def at(key: str) -> Tensor:
         return gather_at(outputs[key].float(), pix)

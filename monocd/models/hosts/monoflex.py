@@ -27,6 +27,7 @@ from monocd.models.decode import (
     gather_at,
     keypoint_group_visible,
     monoflex_objects,
+    pixel_xy,
 )
 from monocd.models.heads import MonoFlexHead
 from monocd.models.losses import compute_losses
@@ -82,7 +83,7 @@ class MonoFlexHost(MonoFlexHead):
             raise ValueError("MonoFlexHost.host_objects needs P2 for the keypoint depths")
         Wo = outputs["heatmap"].shape[-1]
         pix = index.to(torch.long)
-        peak = torch.stack((pix % Wo, torch.div(pix, Wo, rounding_mode="floor")), dim=-1).float()  # [B, N, 2]
+        peak = pixel_xy(pix, Wo)  # [B, N, 2] out px
 
         def at(key: str) -> Tensor:
             return gather_at(outputs[key].float(), pix)
