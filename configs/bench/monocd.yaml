@@ -1,7 +1,7 @@
-# The synthetic complementary-depth benchmark (benchmarks/complementary.py): MonoCD, `paper` profile.
-# CPU-sized (the whole benchmark, 2 models x 2 seeds: 97.6 min measured on a 2-core CPU, docs/complementary.md):
-# 416x128 synthetic car scenes, resnet18 features, plain neck, narrow heads. The baseline config differs only
-# in model.complementary.
+# The synthetic complementary-depth benchmarks (benchmarks/complementary.py, benchmarks/table2.py): MonoCD,
+# `paper` profile, CPU-sized: 416x128 synthetic car scenes, resnet18 features, plain neck, narrow heads. The
+# benchmarks size the training length to their time budget with a probe (solver.epochs below is only a default).
+# The baseline config differs only in model.complementary.
 base: ../monocd_kitti.yaml
 data:
   root: runs/bench/data
@@ -12,9 +12,7 @@ data:
   synthetic_seed: 2024
   synthetic_classes: [Car]
   synthetic_max_objects: 10
-  # pinned: docs/complementary.md was measured on the former default scenes (pitch / roll uniform +-3 / +-2 deg,
-  # visible horizon); issue #12's new run will use the kitti profile
-  synthetic_profile: stress
+  synthetic_profile: kitti   # KITTI-like roads, mostly hidden horizon (docs/synthetic.md); `stress` = the old scenes
   canvas: [416, 128]
   classes: [Car]
   filters: {min_box_height: 8, max_depth: 65}   # KITTI's 25 px filter, scaled to the 1/3-size images

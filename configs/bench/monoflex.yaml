@@ -2,5 +2,3 @@
 base: monocd.yaml
 model:
   complementary: false
-data:
-  synthetic_profile: stress   # pinned as in monocd.yaml (docs/complementary.md's scenes)

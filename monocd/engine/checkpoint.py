@@ -116,3 +116,56 @@ def load_model_weights(model: torch.nn.Module, ckpt: dict, path: str | Path, *, 
     else:
         lines.append("  pass the config the checkpoint was trained with")
     raise MonocdError("\n".join(lines))
+
+
+def warm_start_weights(model: torch.nn.Module, ckpt: dict, path: str | Path, *,
+                       source_stems: dict[str, tuple[str, ...]] | None = None) -> list[str]:
+    """Start a fine-tuning from a checkpoint of a smaller network (``solver.init_weights``).
+
+    Every tensor of the checkpoint must exist in ``model``: with the same shape it is copied; a fused stem
+    (:class:`~monocd.models.heads.FusedStems`, whose output channels are blocks of ``width`` per branch name)
+    that differs in size is copied block by block by branch name, ``source_stems[prefix]`` giving the
+    checkpoint's branch order for the stem at ``prefix`` (``"heads.stems"``). Tensors of ``model`` the
+    checkpoint lacks (the MonoFlex baseline -> MonoCD: the horizon head, the complementary depths' sigma head
+    and its stem block) keep their fresh initialisation. Anything else that does not fit is an error naming it.
+
+    Returns the names of ``model``'s state tensors (or ``name[block]`` stem blocks) left at their initialisation.
+    """
+    from monocd.models.heads import FusedStems
+
+    path = Path(path)
+    state = model_state_from(ckpt, path)
+    own = model.state_dict()
+    stems = {name: m for name, m in model.named_modules() if isinstance(m, FusedStems)}
+    unexpected = [k for k in state if k not in own]
+    fresh = [k for k in own if k not in state]
+    new = {}
+    bad = []
+    for k, v in state.items():
+        if k not in own:
+            continue
+        if tuple(v.shape) == tuple(own[k].shape):
+            new[k] = v
+            continue
+        prefix, _, leaf = k.rpartition(".")
+        prefix = prefix.rsplit(".", 1)[0] if prefix.endswith((".conv", ".bn")) else prefix
+        stem = stems.get(prefix)
+        names = (source_stems or {}).get(prefix)
+        if stem is None or names is None or v.shape[0] != len(names) * stem.width \
+                or tuple(v.shape[1:]) != tuple(own[k].shape[1:]):
+            bad.append(f"{k} {tuple(v.shape)} in the checkpoint vs {tuple(own[k].shape)} here")
+            continue
+        out = own[k].clone()
+        for i, name in enumerate(names):
+            if name not in stem.names:
+                bad.append(f"{k}: the checkpoint's stem block {name!r} is not a branch of this network")
+                break
+            out[stem.index(name)] = v[i * stem.width:(i + 1) * stem.width]
+        new[k] = out
+        fresh += [f"{k}[{name}]" for name in stem.names if name not in names]
+    if unexpected or bad:
+        raise MonocdError(f"{path}: cannot start from these weights: "
+                          + "; ".join(filter(None, [unexpected and "not in this network: " + _listed(unexpected, 4),
+                                                    bad and "do not fit: " + _listed(bad, 3)])))
+    model.load_state_dict({**own, **new})
+    return sorted(set(fresh))

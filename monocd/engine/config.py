@@ -136,6 +136,10 @@ class SolverSettings:
     sync_bn: bool = False
     freeze_bn: bool = False  # keep BatchNorm statistics fixed (small per-GPU batches; exact DDP tests on CPU)
     max_bad_steps: int = 10  # non-finite losses in a row before training stops
+    # fine-tune from these weights (a `monocd train` checkpoint, possibly of a smaller network: the MonoFlex
+    # baseline -> MonoCD); what the checkpoint lacks keeps its fresh initialisation and is logged; optimizer
+    # and schedule start fresh (checkpoint.warm_start_weights). Ignored when resuming.
+    init_weights: str | None = None
 
 
 @dataclass(frozen=True)

@@ -33,11 +33,13 @@ from monocd.engine.checkpoint import (
     load_model_weights,
     rng_state,
     set_rng_state,
+    warm_start_weights,
 )
-from monocd.engine.config import Config, SolverSettings, save_config
+from monocd.engine.config import Config, SolverSettings, replace, save_config
 from monocd.engine.progress import RunLog, progress_bar, say
 from monocd.engine.sampler import EpochSampler
 from monocd.errors import MonocdError
+from monocd.models.heads import FusedStems
 
 
 @dataclass
@@ -147,6 +149,22 @@ def _to_device(batch: dict, device: torch.device, channels_last: bool) -> dict:
     return out
 
 
+def warm_start(model: torch.nn.Module, path: Path, device: torch.device) -> list[str]:
+    """``solver.init_weights``: load a checkpoint of a possibly smaller network (see
+    :func:`~monocd.engine.checkpoint.warm_start_weights`); the checkpoint's fused-stem branch order comes from
+    the network its stored config builds."""
+    from monocd.engine.config import config_from_dict
+
+    ckpt = load_checkpoint(path, map_location=device)
+    source_stems = {}
+    if isinstance(ckpt.get("config"), dict):
+        src = config_from_dict(ckpt["config"], str(path))
+        src = replace(src, model={"pretrained": False, "pretrained_path": None})
+        source_stems = {name: m.names for name, m in build.build_model(src).named_modules()
+                        if isinstance(m, FusedStems)}
+    return warm_start_weights(model, ckpt, path, source_stems=source_stems)
+
+
 def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str = "auto",
           stop_at: int | None = None, log: Callable[[str], None] = say, progress: bool = True) -> TrainResult:
     """Train ``cfg`` into ``out_dir`` (``config.yaml``, ``last.pth``, ``best.pth``, ``metrics.jsonl``, ``log.txt``,
@@ -206,6 +224,11 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
     loss_fn = build.build_loss(cfg, reducer=distributed.all_reduce_sum if world > 1 else None, num_replicas=world)
 
     iteration, best_score, history, skipped = 0, -math.inf, [], 0
+    if s.init_weights and not resume:
+        fresh = warm_start(model, Path(s.init_weights), dev)
+        if main:
+            log(f"started from the weights of {s.init_weights}; {len(fresh)} tensors of this network are not in "
+                f"it and keep their initialisation: {', '.join(fresh) if fresh else 'none'}")
     if resume:
         ckpt = load_checkpoint(out_dir / "last.pth", map_location=dev)
         load_model_weights(model, ckpt, out_dir / "last.pth", cfg=cfg)

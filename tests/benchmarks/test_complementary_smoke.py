@@ -1,4 +1,5 @@
-"""The synthetic complementary-depth benchmark at tiny sizes: every section, finite numbers."""
+"""The powered complementarity experiment and the synthetic Table 2 at tiny sizes: every section, the geometry
+path exact, the pairing intact, finite intervals."""
 
 import json
 import math
@@ -6,45 +7,66 @@ import math
 from tests.benchmarks.helpers import load_benchmark
 
 
-def test_smoke_run_produces_every_section(tmp_path):
+def finite_interval(c: dict) -> bool:
+    return all(math.isfinite(c[k]) for k in ("estimate", "low", "high")) and c["low"] <= c["estimate"] <= c["high"]
+
+
+def test_powered_experiment_smoke(tmp_path):
     bench = load_benchmark("complementary")
     out = tmp_path / "complementary.md"
     assert bench.main(["--smoke", "--seeds", "2", "--work", str(tmp_path / "work"), "--out", str(out)]) == 0
     text = out.read_text()
-    for section in ("## AP|R40, Car", "## Depth at the ground-truth centres", "## Combined-depth MAE by distance",
-                    "## Robustness", "## Decode-time ablations", "## Flip experiment",
-                    "## Where the keypoint and complementary depth errors come from", "KITTI-like road tilt",
-                    "## Reading"):
+    for section in ("## Protocol", "## The arms", "## Paired differences against the baseline",
+                    "## What the complementary depths add over the control", "## Inside each model",
+                    "## Verdicts", "## Reading"):
         assert section in text, section
-    data = json.loads(out.with_suffix(".json").read_text())
-    assert set(data["models"]) == {"MonoFlex baseline", "MonoCD (paper)"}
-    for runs in data["models"].values():
-        assert len(runs) == 2
-        for r in runs:
-            assert math.isfinite(r["depth"]["combined_mae"]) and math.isfinite(r["depth"]["cs"])
-            assert all(math.isfinite(v) for v in r["flip_count"].values())
-            diag = r["diagnostics"]
-            # with every input of Eq. 13 / Eq. 14 replaced by its ground truth, both depths are exact
-            exact = diag["error_sources"]["depth"]["all true"]
-            assert exact["key_center"]["mae"] < 1e-3 and exact["comp_center"]["mae"] < 1e-3
-            assert math.isfinite(diag["error_sources"]["depth"]["predicted"]["key_center"]["mae"])
-            assert math.isfinite(diag["kitti_tilt"]["depth"]["combined_mae"])
-    mono = data["models"]["MonoCD (paper)"][0]
-    assert math.isfinite(mono["depth"]["y_glo_mae"]) and len(mono["ablations"]) == 6
-    assert (tmp_path / "complementary_flip.png").is_file()
+    r = json.loads(out.with_suffix(".json").read_text())
+    names = ["MonoFlex baseline", "baseline + horizon head (control)", "MonoCD (paper)"]
+    assert list(r["arms"]) == names and list(r["paired"]) == names[1:]
+    assert list(r["paired_vs_control"]) == ["MonoCD (paper)"]
+    # the warm start ran its chunk and checked the rule on valcheck; the arms continued from it
+    assert r["warm_start"]["iterations"] == 2 and len(r["warm_start"]["history"]) == 1
+    assert r["dataset"]["valcheck_frames"] == 100 and r["dataset"]["valtest_frames"] == 17
+    for name in names:
+        assert r["arms"][name]["seeds"] == 2
+    for c in (*r["paired"].values(), *r["paired_vs_control"].values()):
+        for k in ("mae_m", "share_5pct", "share_10pct", "BEV_AP@0.5", "3D_AP@0.5"):
+            assert finite_interval(c[k]), k
+        assert c["mae_m"]["seeds"] == 2 and c["mae_m"]["n"] == r["dataset"]["valtest_cars"]
+    w = r["within"]["MonoCD (paper)"]
+    assert w["merge check"] < 1e-4  # Eq. 2 recomputed from the records' depths and sigmas = the decoded merge
+    assert 0 <= w["esop comp_center vs key_center"]["estimate"] <= 100
+    # with every input of Eq. 13 / Eq. 14 replaced by its ground truth, both depths are exact
+    for e in r["models"]["MonoCD (paper)"]:
+        exact = e["diagnostics"]["error_sources"]["depth"]["all true"]
+        assert exact["key_center"]["mae"] < 1e-3 and exact["comp_center"]["mae"] < 1e-3
+    # the report can be rewritten from the JSON alone
+    again = tmp_path / "again.md"
+    assert bench.main(["--from-json", str(out.with_suffix(".json")), "--out", str(again)]) == 0
+    assert again.read_text() == text
+
+    # Table 2: MonoDLE and MonoCon trained here, the MonoFlex rows taken from the run above
+    table2 = load_benchmark("table2")
+    out = tmp_path / "table2.md"
+    assert table2.main(["--smoke", "--seeds", "1", "--hosts", "MonoDLE", "MonoCon", "--work", str(tmp_path / "w"),
+                        "--out", str(out), "--monoflex-from", str(tmp_path / "complementary.json")]) == 0
+    r2 = json.loads(out.with_suffix(".json").read_text())
+    assert list(r2["hosts"]) == ["MonoDLE", "MonoFlex", "MonoCon"]
+    flex = r2["hosts"]["MonoFlex"]
+    # the same paired comparison as the experiment's MonoCD - baseline (same scores, same bootstrap seed)
+    assert flex["paired"]["MonoFlex + complementary"]["mae_m"] == r["paired"]["MonoCD (paper)"]["mae_m"]
+    assert not flex["warm_start"]["vacuous"]
+    check_table2(r2, out.read_text())
 
 
-def test_ablation_and_diagnose_extend_a_finished_run(tmp_path):
-    bench = load_benchmark("complementary")
-    out, work = tmp_path / "complementary.md", str(tmp_path / "work")
-    common = ["--smoke", "--work", work, "--out", str(out)]
-    assert bench.main([*common, "--seeds", "1"]) == 0
-    assert bench.main([*common, "--seeds", "1", "--ablation"]) == 0
-    data = json.loads(out.with_suffix(".json").read_text())
-    name = next(iter(bench.ABLATION))
-    assert list(data["models"]) == ["MonoFlex baseline", "MonoCD (paper)", name]
-    assert "ablation_command" in data and name in out.read_text()
-    assert bench.main([*common, "--diagnose"]) == 0
-    cached = json.loads((tmp_path / "work" / "monocd_nograd_seed0" / "diagnostics.json").read_text())
-    assert cached["error_sources"]["depth"]["all true"]["comp_center"]["mae"] < 1e-3
-    assert "Val cars whose box centre" in out.read_text()
+def check_table2(r: dict, text: str) -> None:
+    for host, h in r["hosts"].items():
+        assert list(h["arms"]) == [host, f"{host} + complementary"]
+        assert list(h["paired"]) == [f"{host} + complementary"]  # + complementary minus the host
+        c = h["paired"][f"{host} + complementary"]
+        assert all(finite_interval(c[k]) for k in ("mae_m", "share_5pct", "BEV_AP@0.5"))
+        assert h["warm_start"]["vacuous"] == (host != "MonoFlex")  # one depth branch: no merge rule to check
+        assert h["within"]["merge check"] < 1e-4
+        # inside the + complementary model the merge gain is the paired difference against its direct depth
+        assert finite_interval(h["within"]["merge all vs host branches"]["mae_m"])
+    assert "## + complementary − host" in text and "MonoFlex rows: the baseline and MonoCD arms" in text

@@ -1,0 +1,119 @@
+"""The paired protocol of the complementarity experiments (benchmarks/protocol.py) on constructed cases."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from monocd.data.kitti import KittiObject, objects_to_arrays
+from tests.benchmarks.helpers import load_benchmark
+
+P = load_benchmark("protocol")
+
+
+def car(x: float, z: float, score: float | None = None) -> KittiObject:
+    """A moderate-difficulty car (box 40 px high, unoccluded) at lateral ``x``, depth ``z``."""
+    return KittiObject("Car", 0.0, 0, 0.0, (100 + 60 * x, 150, 160 + 60 * x, 190), (1.5, 1.6, 3.9), (x, 1.6, z), 0.0,
+                       score)
+
+
+def scene(n_frames: int = 30):
+    gt = {f"{i:06d}": objects_to_arrays([car(-3, 10 + i), car(3, 20 + i)]) for i in range(n_frames)}
+    perfect = {f: objects_to_arrays([car(-3, 10 + i, 0.9), car(3, 20 + i, 0.8)])
+               for i, f in enumerate(sorted(gt))}
+    return gt, perfect
+
+
+def scores(detections: dict, depths: np.ndarray, sigmas: np.ndarray, z: np.ndarray,
+           branches=("direct", "key_center")) -> "P.Scores":
+    merged, _ = P.depth_ensemble(torch.as_tensor(depths), torch.as_tensor(sigmas))
+    return P.Scores(branches=tuple(branches), z_true=z, depth=merged.numpy(), depths=depths, sigmas=sigmas,
+                    frame=[f"{i:06d}" for i in range(len(z))], detections=detections, ap={}, depth_metrics={})
+
+
+def test_paired_ap_interval_of_a_perfect_and_an_empty_detector_is_exactly_100():
+    gt, perfect = scene()
+    a = [scores(perfect, np.ones((2, 2)), np.ones((2, 2)), np.ones(2))] * 2
+    b = [scores({}, np.ones((2, 2)), np.ones((2, 2)), np.ones(2))] * 2
+    for key in ("BEV AP@0.5", "3D AP@0.5"):
+        c = P.paired_ap_ci(gt, a, b, key, n_boot=10, sampling="recall")
+        # every resample of the frames keeps a perfect detector at 100 and an empty one at 0
+        assert (c["estimate"], c["low"], c["high"]) == (100.0, 100.0, 100.0)
+        same = P.paired_ap_ci(gt, a, a, key, n_boot=10, sampling="recall")
+        assert (same["estimate"], same["low"], same["high"]) == (0.0, 0.0, 0.0)
+    assert c["frames"] == 30 and c["seeds"] == 2
+
+
+def test_paired_ap_interval_counts_each_drawn_seed():
+    """Seed 0 of arm a detects every car, seed 1 none: the estimate is the seeds' mean, (100 + 0) / 2, and each
+    replicate's value is 100 x the share of drawn seeds that are seed 0 (0, 50 or 100 with two seeds)."""
+    gt, perfect = scene()
+    a = [scores(perfect, np.ones((2, 2)), np.ones((2, 2)), np.ones(2)), scores({}, np.ones((2, 2)),
+                                                                                np.ones((2, 2)), np.ones(2))]
+    b = [scores({}, np.ones((2, 2)), np.ones((2, 2)), np.ones(2))] * 2
+    c = P.paired_ap_ci(gt, a, b, "BEV AP@0.5", n_boot=40, sampling="recall", seed=3)
+    assert c["estimate"] == 50.0
+    assert c["low"] == 0.0 and c["high"] == 100.0
+
+
+def test_merge_rule_of_the_warm_start():
+    z = np.array([10.0, 20.0, 30.0, 40.0])
+    # direct errs +2 everywhere, keypoint -2: with equal sigmas the merge is exact, better than both
+    depths = np.stack([z + 2, z - 2], axis=1)
+    ok, maes = P.merge_beats_branches(scores({}, depths, np.ones((4, 2)), z))
+    assert ok and maes == {"merged": 0.0, "direct": 2.0, "key_center": 2.0}
+    # the keypoint branch exact and trusted 3x more: merge = z + 2 / 4 -> MAE 0.5, worse than key_center (0)
+    depths = np.stack([z + 2, z], axis=1)
+    ok, maes = P.merge_beats_branches(scores({}, depths, np.array([[3.0, 1.0]] * 4), z))
+    assert not ok and maes["merged"] == pytest.approx(0.5) and maes["key_center"] == 0.0
+    # one branch: nothing to beat, never "met"
+    one = dataclasses.replace(scores({}, depths[:, :1], np.ones((4, 1)), z, branches=("direct",)))
+    assert P.merge_beats_branches(one) == (False, {"merged": 2.0, "direct": 2.0})
+
+
+def test_within_model_esop_correlation_and_merge_gain_by_hand():
+    z = np.array([10.0, 20.0, 30.0, 40.0])
+    e_key = np.array([1.0, -1.0, 2.0, -2.0])
+    e_comp = np.array([-1.0, -1.0, -2.0, 2.0])  # opposite sign on 3 of 4 cars
+    depths = np.stack([z + 4, z + e_key, z + e_comp], axis=1)
+    sig = np.array([[4.0, 1.0, 1.0]] * 4)
+    s = scores({}, depths, sig, z, branches=("direct", "key_center", "comp_center"))
+    w = P.within_model([s, s], n_boot=50)
+    assert w["esop comp_center vs key_center"]["estimate"] == 75.0
+    # e_comp's mean is -0.5: centred [-0.5, -0.5, -1.5, 2.5]; sum of products -8, squares 10 and 9
+    expect = -8 / math.sqrt(90)
+    assert w["corr comp_center vs key_center"]["estimate"] == pytest.approx(expect)
+    # host = direct + key_center (weights 1/4, 1): z + (4/4 + e_key) / (5/4); all three adds comp (weight 1)
+    host = z + (1.0 + e_key) / 1.25
+    every = z + (1.0 + e_key + e_comp) / 2.25
+    gain = np.abs(every - z).mean() - np.abs(host - z).mean()
+    assert w["merge all vs host branches"]["mae_m"]["estimate"] == pytest.approx(gain)
+    assert w["merge check"] < 1e-12
+
+
+def test_compare_arms_refuses_unpaired_objects():
+    z = np.array([10.0, 20.0])
+    a = scores({}, np.stack([z, z], 1), np.ones((2, 2)), z)
+    b = dataclasses.replace(a, frame=["000009", "000001"])
+    with pytest.raises(SystemExit, match="pairing broken"):
+        P.compare_arms({}, {"a": [a], "b": [b]}, n_boot=10, n_boot_ap=2, sampling="recall")
+
+
+def test_plan_splits_the_budget_by_the_probe():
+    # 1000 s, 12 % reserve, scoring 10 s x (3 arms x 2 seeds + 4) = 100 s -> 780 s of training;
+    # warm 35 % = 273 s at 0.5 s/it -> 546; arms 507 s / 2 seeds over 0.5 + 1 + 1 s per iteration -> 101
+    p = P.plan(1000.0, {"warm": 0.5, "a": 0.5, "b": 1.0, "c": 1.0}, 10.0, 3, 2)
+    assert p["warm_iterations"] == 546 and p["fine_iterations"] == 101 and p["expected_s"] == 880.0
+    with pytest.raises(SystemExit, match="no time to train"):
+        P.plan(100.0, {"warm": 0.5, "a": 0.5}, 20.0, 1, 1)
+
+
+def test_verdict_reads_the_interval():
+    assert P.verdict({"estimate": -1, "low": -2, "high": -0.1}, "lower").startswith("better")
+    assert P.verdict({"estimate": -1, "low": -2, "high": -0.1}, "higher").startswith("WORSE")
+    assert P.verdict({"estimate": 0.2, "low": -0.1, "high": 0.5}, "higher") == "no detectable difference"
+    assert P.ci_text({"estimate": 1.234, "low": -0.5, "high": 2.0}, 1) == "+1.2 [-0.5, +2.0]"
+    assert P.ci_text({"estimate": 35.04, "low": 30, "high": 40}, 1, signed=False) == "35.0 [30.0, 40.0]"
+    assert not math.isnan(P.CHECK_FRAMES)
