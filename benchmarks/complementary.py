@@ -58,8 +58,12 @@ def run(args: argparse.Namespace) -> dict:
 
     # probe: seconds per iteration of each network, and of scoring one model
     arms = [BASELINE, CONTROL, MONOCD]
+    probe_file = work / "probe.json"  # a restarted run keeps its first probe (and so its plan)
     if args.smoke:
         rates, eval_s = {"warm": 1.0, MONOCD.name: 1.0}, 0.0
+    elif probe_file.is_file():
+        saved = json.loads(probe_file.read_text())
+        rates, eval_s, t0 = saved["rates"], saved["eval_s"], saved["t0"]
     else:
         rates = {"warm": P.probe(base_cfg, work / "probe" / "base", args.device),
                  MONOCD.name: P.probe(P.arm_config(MONOCD, ROOT, common), work / "probe" / "monocd", args.device)}
@@ -67,6 +71,7 @@ def run(args: argparse.Namespace) -> dict:
         P.score(base_cfg, build.build_model(base_cfg), args.device, split="valcheck")
         eval_s = (time.time() - t) * (len(build.build_dataset(base_cfg, split="valtest", train=False).ids)
                                       / P.CHECK_FRAMES)
+        probe_file.write_text(json.dumps({"rates": rates, "eval_s": eval_s, "t0": t0}))
     rates[BASELINE.name] = rates["warm"]
     rates[CONTROL.name] = rates[MONOCD.name]
     budget = args.budget_min * 60 - (time.time() - t0)
@@ -107,7 +112,7 @@ def run(args: argparse.Namespace) -> dict:
             seed = 2000 + k
             stem = arm.name.split(" (")[0].replace(" ", "_").replace(",", "").replace("+", "plus")
             out = work / f"{stem}_seed{k}"
-            cfg, model = P.fine_tune(arm, ROOT, common, init, out, warm["iterations"] + fine_n, seed, epochs,
+            cfg, model = P.fine_tune(arm, ROOT, common, init, out, fine_n, seed, epochs,
                                      args.device)
             s = P.score(cfg, model, args.device)
             P.save_scores(s, out / "scores.pkl")

@@ -53,18 +53,24 @@ def run(args: argparse.Namespace) -> dict:
     train_frames = len(build.build_dataset(first, split=first.data.train_split, train=True))
     ipe = train_frames // first.solver.batch_size
 
-    rates, cfgs = {}, {}
-    for host in hosts:
-        for arm in arms(host):
-            cfgs[arm.name] = P.arm_config(arm, ROOT, common)
-            rates[arm.name] = 1.0 if args.smoke else P.probe(cfgs[arm.name], work / "probe" / arm.name, args.device)
-    t = time.time()
-    if args.smoke:
-        eval_s = 0.0
+    probe_file = work / "probe.json"  # a restarted run keeps its first probe (and so its plan)
+    if probe_file.is_file() and not args.smoke:
+        saved = json.loads(probe_file.read_text())
+        rates, eval_s, t0 = saved["rates"], saved["eval_s"], saved["t0"]
     else:
-        P.score(first, build.build_model(first), args.device, split="valcheck")
-        eval_s = (time.time() - t) * (len(build.build_dataset(first, split="valtest", train=False).ids)
-                                      / P.CHECK_FRAMES)
+        rates = {}
+        for host in hosts:
+            for arm in arms(host):
+                rates[arm.name] = 1.0 if args.smoke else P.probe(P.arm_config(arm, ROOT, common),
+                                                                 work / "probe" / arm.name, args.device)
+        t = time.time()
+        if args.smoke:
+            eval_s = 0.0
+        else:
+            P.score(first, build.build_model(first), args.device, split="valcheck")
+            eval_s = (time.time() - t) * (len(build.build_dataset(first, split="valtest", train=False).ids)
+                                          / P.CHECK_FRAMES)
+            probe_file.write_text(json.dumps({"rates": rates, "eval_s": eval_s, "t0": t0}))
     budget = args.budget_min * 60 - (time.time() - t0)
     plans = {}
     if args.smoke:
@@ -101,7 +107,7 @@ def run(args: argparse.Namespace) -> dict:
             scores[arm.name] = []
             for k in range(args.seeds):
                 out = work / f"{stem}_{tag}_seed{k}"
-                cfg, model = P.fine_tune(arm, ROOT, common, warm["checkpoint"], out, warm["iterations"] + fine_n,
+                cfg, model = P.fine_tune(arm, ROOT, common, warm["checkpoint"], out, fine_n,
                                          2000 + k, epochs, args.device)
                 s = P.score(cfg, model, args.device)
                 P.save_scores(s, out / "scores.pkl")

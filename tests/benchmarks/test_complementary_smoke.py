@@ -29,6 +29,11 @@ def test_powered_experiment_smoke(tmp_path):
     assert r["dataset"]["valcheck_frames"] == 100 and r["dataset"]["valtest_frames"] == 17
     for name in names:
         assert r["arms"][name]["seeds"] == 2
+    # each arm is fine-tuned for fine_iterations from the warm start (not warm + fine)
+    for stem in ("MonoFlex_baseline", "baseline_plus_horizon_head", "MonoCD"):
+        lines = (tmp_path / "work" / f"{stem}_seed1" / "metrics.jsonl").read_text().splitlines()
+        assert json.loads(lines[-1])["iteration"] == r["fine_iterations"] == 2
+        assert "started from the weights of" in (tmp_path / "work" / f"{stem}_seed1" / "log.txt").read_text()
     for c in (*r["paired"].values(), *r["paired_vs_control"].values()):
         for k in ("mae_m", "share_5pct", "share_10pct", "BEV_AP@0.5", "3D_AP@0.5"):
             assert finite_interval(c[k]), k
