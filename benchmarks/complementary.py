@@ -90,6 +90,8 @@ def run(args: argparse.Namespace) -> dict:
             with_variants = plan_v["fine_iterations"] >= 0.75 * plan["fine_iterations"]
         if with_variants:
             plan = plan_v
+    if args.plan:  # a fixed plan (to repeat a run, or continue one whose probe is gone)
+        plan["warm_iterations"], plan["fine_iterations"] = args.plan
     if with_variants:
         arms += list(VARIANTS)
     warm_n, fine_n = plan["warm_iterations"], plan["fine_iterations"]
@@ -252,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--budget-min", type=float, default=80.0, help="the whole command's time budget (minutes)")
     p.add_argument("--variants", action=argparse.BooleanOptionalAction, default=None,
                    help="train the Table 3 / 4 variants too (default: when the probe says they fit)")
+    p.add_argument("--plan", type=lambda t: tuple(int(v) for v in t.split(",")), default=None, metavar="WARM,FINE",
+                   help="use these warm-start and per-arm iterations instead of the probe's plan")
     p.add_argument("--ap-boot", type=int, default=300, help="bootstrap replicates of the AP intervals")
     p.add_argument("--work", default="runs/bench_kitti", help="folder for data and runs")
     p.add_argument("--out", default="docs/complementary.md", help="the Markdown report")
