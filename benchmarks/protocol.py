@@ -154,17 +154,27 @@ def merge_beats_branches(s: Scores) -> tuple[bool, dict]:
 def warm_start(cfg: Config, out: Path, *, planned: int, chunk: int, cap: int, device: str, log=say) -> dict:
     """Train the shared baseline ``cfg`` into ``out`` in chunks until :func:`merge_beats_branches` holds at or
     after ``planned`` iterations (checked after every chunk from ``planned // 2`` on), or ``cap`` is reached."""
-    history = []
+    saved = out / "warm_history.json"  # the checks so far, kept across restarts of the benchmark
+    history = json.loads(saved.read_text()) if saved.is_file() else []
+    done = _trained_to(out)
     it = 0
     met = False
     model = None
     while it < cap:
         it = min(cap, it + chunk)
+        if it < done:  # passed before a restart (its check, if any, is in the saved history)
+            h = next((h for h in history if h["iterations"] == it), None)
+            if h and it >= planned and (h["met"] or len(h["mae"]) == 2):
+                met = h["met"]
+                break
+            continue
         model = train_to(cfg, out, it, device, log)
         if it < planned // 2:
             continue
         ok, maes = merge_beats_branches(score(cfg, model, device, split="valcheck"))
-        history.append({"iterations": it, "met": ok, "mae": maes})
+        history = [h for h in history if h["iterations"] != it] + [{"iterations": it, "met": ok, "mae": maes}]
+        out.mkdir(parents=True, exist_ok=True)
+        saved.write_text(json.dumps(history))
         log(f"  warm start at {it}: merge {maes['merged']:.3f} m vs best branch "
             f"{min(v for k, v in maes.items() if k != 'merged'):.3f} m -> {'met' if ok else 'not met'}")
         single = len(maes) == 2

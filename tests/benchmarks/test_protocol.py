@@ -117,3 +117,27 @@ def test_verdict_reads_the_interval():
     assert P.ci_text({"estimate": 1.234, "low": -0.5, "high": 2.0}, 1) == "+1.2 [-0.5, +2.0]"
     assert P.ci_text({"estimate": 35.04, "low": 30, "high": 40}, 1, signed=False) == "35.0 [30.0, 40.0]"
     assert not math.isnan(P.CHECK_FRAMES)
+
+
+def test_warm_start_continues_a_restarted_run(tmp_path, monkeypatch):
+    """A run killed at iteration 625 (an epoch-end save inside the chunk to 757), with the checks at 378 and 567
+    saved: the restart trains only the chunks after 625 (756, 945: multiples of the chunk), checks each, keeps the saved checks, stops when met."""
+    import json
+
+    out = tmp_path / "warm"
+    out.mkdir()
+    (out / "warm_history.json").write_text(json.dumps(
+        [{"iterations": 378, "met": False, "mae": {"merged": 3.0, "direct": 2.4}},
+         {"iterations": 567, "met": False, "mae": {"merged": 3.0, "direct": 2.8}}]))
+    calls = []
+    monkeypatch.setattr(P, "_trained_to", lambda o: 625)
+    monkeypatch.setattr(P, "train_to", lambda cfg, o, it, device, log: calls.append(it) or it)
+    met_at = {756: (False, {"merged": 2.9, "direct": 2.5, "key_center": 2.6}),
+              945: (True, {"merged": 2.2, "direct": 2.5, "key_center": 2.6})}
+    monkeypatch.setattr(P, "score", lambda cfg, model, device, split: (split, model))
+    monkeypatch.setattr(P, "merge_beats_branches", lambda s: met_at[s[1]])
+    w = P.warm_start(None, out, planned=757, chunk=189, cap=1135, device="cpu", log=P.quiet)
+    assert calls == [756, 945]  # 189, 378, 567 were passed before the restart
+    assert w["iterations"] == 945 and w["criterion_met"] and not w["vacuous"]
+    assert [h["iterations"] for h in w["history"]] == [378, 567, 756, 945]
+    assert json.loads((out / "warm_history.json").read_text()) == w["history"]
