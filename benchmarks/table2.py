@@ -73,13 +73,17 @@ def run(args: argparse.Namespace) -> dict:
             probe_file.write_text(json.dumps({"rates": rates, "eval_s": eval_s, "t0": t0}))
     budget = args.budget_min * 60 - (time.time() - t0)
     plans = {}
-    if args.smoke:
+    if probe_file.is_file() and "plans" in json.loads(probe_file.read_text()) and not args.smoke:
+        plans = json.loads(probe_file.read_text())["plans"]  # a restarted run keeps its first plan
+    elif args.smoke:
         plans = {h: {"warm_iterations": 2, "fine_iterations": 2} for h in hosts}
     else:  # the budget split evenly over the hosts, each sized by its own networks' probe
         for host in hosts:
             a, b = arms(host)
             plans[host] = P.plan(budget / len(hosts), {"warm": rates[a.name], a.name: rates[a.name],
                                                          b.name: rates[b.name]}, eval_s, 2, args.seeds)
+    if not args.smoke:
+        probe_file.write_text(json.dumps({"rates": rates, "eval_s": eval_s, "t0": t0, "plans": plans}))
     print(json.dumps({"probe_s_per_iteration": {k: round(v, 3) for k, v in rates.items()},
                       "scoring_s": round(eval_s, 1), "plans": plans, "seeds": args.seeds,
                       "expected_min": round((budget * 0.88 + time.time() - t0) / 60, 1)}), flush=True)
