@@ -138,16 +138,17 @@ See the module docstring of `monocd/eval/oracle.py` for the first-order algebra 
   correlation towards 0, and Eq. 14's error grows as z / N: where the centre is less than 0.3 m below the camera Eq. 14 is useless (errors of tens
   of metres) and the merge must give it no weight.
 - **With the measured error sizes** the complementary depth still helps an oracle-sigma merge wherever
-  N > 0.3 m. Over all cars Eq. 2 with oracle sigmas removes about a quarter of the keypoint depth's MAE on
-  `kitti` roads, but only a few % on `stress` roads, where a quarter of the cars have N < 0.3 m and their
-  Eq. 14 errors of tens of metres leak into the merge. This is the yardstick for a trained model's 7-vs-4
-  branch gain (docs/complementary.md measured 0.06-0.08 m, about 3 %, on `stress`). Near and above N = 0
+  N > 0.3 m. Over all cars Eq. 2 with oracle sigmas removes about a third of the keypoint depth's MAE (the
+  "measured" rows, "all": 36 % on `kitti`, 31 % on `stress`, where a quarter of the cars have N < 0.3 m and
+  there the merge loses, their Eq. 14 errors of tens of metres leaking into it). This is the yardstick for a
+  trained model's 7-vs-4 branch gain (`docs/complementary.md`, "Inside each model"). Near and above N = 0
   even the oracle merge loses: its linearised sigmas are wrong where Eq. 14 is far from linear.
 - **Label offsets** (the `kitti` profile's N(0, 5 cm) bottoms off the plane) alone already give Eq. 14 about
   1.5 m MAE (the "none" rows of `kitti`; Eq. 13 stays exact): the floor of any y_glo read off a plane.
 - The oracle assumes independent, normal, constant-size errors. The trained models' errors are none of these
-  (their keypoint depth MAE is 2.5-2.9 m on the `stress` val set, smaller than this oracle's with the
-  measured pixel errors): read the signs, the bins and the relative gains, not the absolute MAEs."""
+  (their keypoint depth MAE is about 2.2 m on the `kitti` valtest set, far smaller than this oracle's with the
+  measured pixel errors: their row errors are smaller on near cars and correlated): read the signs, the bins
+  and the relative gains, not the absolute MAEs."""
 
 
 def main(argv: list[str] | None = None) -> int:
