@@ -113,8 +113,12 @@ def run(args: argparse.Namespace) -> dict:
                 out = work / f"{stem}_{tag}_seed{k}"
                 cfg, model = P.fine_tune(arm, ROOT, common, warm["checkpoint"], out, fine_n,
                                          2000 + k, epochs, args.device)
-                s = P.score(cfg, model, args.device)
-                P.save_scores(s, out / "scores.pkl")
+                cached = out / "scores.pkl"  # scored by an earlier start of the run, after its last training
+                if cached.is_file() and cached.stat().st_mtime >= (out / "last.pth").stat().st_mtime:
+                    s = P.load_scores(cached)
+                else:
+                    s = P.score(cfg, model, args.device)
+                    P.save_scores(s, cached)
                 scores[arm.name].append(s)
         results["hosts"][host] = {
             "warm_start": warm, "fine_iterations": fine_n,
