@@ -249,20 +249,11 @@ def report(r: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--seeds", type=int, default=2)
-    p.add_argument("--budget-min", type=float, default=80.0, help="the whole command's time budget (minutes)")
+    P.add_common_arguments(p, work="runs/bench_kitti", out="docs/complementary.md")
     p.add_argument("--variants", action=argparse.BooleanOptionalAction, default=None,
                    help="train the Table 3 / 4 variants too (default: when the probe says they fit)")
     p.add_argument("--plan", type=lambda t: tuple(int(v) for v in t.split(",")), default=None, metavar="WARM,FINE",
                    help="use these warm-start and per-arm iterations instead of the probe's plan")
-    p.add_argument("--ap-boot", type=int, default=300, help="bootstrap replicates of the AP intervals")
-    p.add_argument("--work", default="runs/bench_kitti", help="folder for data and runs")
-    p.add_argument("--out", default="docs/complementary.md", help="the Markdown report")
-    p.add_argument("--json", default=None, help="every number as JSON (default: next to --out)")
-    p.add_argument("--smoke", action="store_true", help="tiny sizes and a few steps (CI)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--from-json", default=None, help="only rewrite the report from a saved results JSON")
     args = p.parse_args(argv)
     results = json.loads(Path(args.from_json).read_text()) if args.from_json else run(args)
     out = Path(args.out)

@@ -367,3 +367,17 @@ def plan(budget_s: float, rates: dict[str, float], eval_s: float, arms: int, see
     arm_rates = [v for k, v in rates.items() if k != "warm"]
     fine = int(per_arm_s / sum(arm_rates))
     return {"warm_iterations": warm, "fine_iterations": fine, "expected_s": budget_s * (1 - reserve)}
+
+
+def add_common_arguments(p, *, work: str, out: str) -> None:
+    """The command-line options both experiment scripts share (``--work`` / ``--out``: their defaults)."""
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--budget-min", type=float, default=80.0, help="the whole command's time budget (minutes)")
+    p.add_argument("--ap-boot", type=int, default=300, help="bootstrap replicates of the AP intervals")
+    p.add_argument("--work", default=work, help="folder for data and runs")
+    p.add_argument("--out", default=out, help="the Markdown report")
+    p.add_argument("--json", default=None, help="every number as JSON (default: next to --out)")
+    p.add_argument("--smoke", action="store_true", help="tiny sizes and a few steps (CI)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--from-json", default=None, help="only rewrite the report from a saved results JSON")

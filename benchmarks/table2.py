@@ -198,17 +198,8 @@ def report(r: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--seeds", type=int, default=2)
+    P.add_common_arguments(p, work="runs/bench_table2", out="docs/table2.md")
     p.add_argument("--hosts", nargs="+", default=list(HOSTS), choices=list(HOSTS))
-    p.add_argument("--budget-min", type=float, default=80.0, help="the whole command's time budget (minutes)")
-    p.add_argument("--ap-boot", type=int, default=300, help="bootstrap replicates of the AP intervals")
-    p.add_argument("--work", default="runs/bench_table2", help="folder for data and runs")
-    p.add_argument("--out", default="docs/table2.md")
-    p.add_argument("--json", default=None)
-    p.add_argument("--smoke", action="store_true")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--from-json", default=None)
     p.add_argument("--monoflex-from", default=None, metavar="JSON",
                    help="take the MonoFlex rows from a finished benchmarks/complementary.py run (its JSON) instead "
                         "of training them (leave MonoFlex out of --hosts)")
