@@ -27,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -36,12 +38,14 @@ from machine import machine_info  # noqa: E402
 
 from monocd.engine import analysis, build, inference  # noqa: E402
 
-BASELINE = P.Arm("MonoFlex baseline", "configs/bench/monoflex.yaml")
-CONTROL = P.Arm("baseline + horizon head (control)", "configs/bench/monocd.yaml", ("model.horizon_only=true",))
-MONOCD = P.Arm("MonoCD (paper)", "configs/bench/monocd.yaml")
+BASELINE = P.Arm("MonoFlex baseline", "configs/bench/monoflex.yaml", stem="MonoFlex_baseline")
+CONTROL = P.Arm("baseline + horizon head (control)", "configs/bench/monocd.yaml", ("model.horizon_only=true",),
+                stem="baseline_plus_horizon_head")
+MONOCD = P.Arm("MonoCD (paper)", "configs/bench/monocd.yaml", stem="MonoCD")
 VARIANTS = (P.Arm("MonoCD, y from fixed camera height (Table 3 fi.)", "configs/bench/monocd.yaml",
-                  ("model.y_source=fixed",)),
-            P.Arm("MonoCD, z_glo form (Table 4)", "configs/bench/monocd.yaml", ("model.comp_form=z_glo",)))
+                  ("model.y_source=fixed",), stem="MonoCD_y_fixed"),
+            P.Arm("MonoCD, z_glo form (Table 4)", "configs/bench/monocd.yaml", ("model.comp_form=z_glo",),
+                  stem="MonoCD_z_glo"))
 SMOKE = ["data.synthetic_frames=130", "data.synthetic_size=[256,96]", "data.canvas=[256,96]",
          "solver.batch_size=2", "model.head_conv=8", "decode.score_threshold=0.05", "eval.sampling=recall",
          "data.num_workers=0", "data.synthetic_val_fraction=0.9"]
@@ -112,8 +116,7 @@ def run(args: argparse.Namespace) -> dict:
         scores[arm.name] = []
         for k in range(args.seeds):
             seed = 2000 + k
-            stem = arm.name.split(" (")[0].replace(" ", "_").replace(",", "").replace("+", "plus")
-            out = work / f"{stem}_seed{k}"
+            out = work / f"{arm.stem}_seed{k}"
             cfg, model = P.fine_tune(arm, ROOT, common, init, out, fine_n, seed, epochs,
                                      args.device)
             s = P.score(cfg, model, args.device)
@@ -121,8 +124,6 @@ def run(args: argparse.Namespace) -> dict:
             scores[arm.name].append(s)
             if arm is MONOCD:  # the input errors the oracle study (benchmarks/oracle.py) is read against
                 val = build.build_dataset(cfg, split="valtest", train=False)
-                import torch
-
                 error_sources.setdefault(arm.name, []).append(
                     analysis.depth_error_sources(cfg, model, torch.device(args.device), val))
     gt = inference.read_ground_truth(build.build_dataset(base_cfg, split="valtest", train=False))
@@ -257,12 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     results = json.loads(Path(args.from_json).read_text()) if args.from_json else run(args)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    text = report(results)
-    reading = out.with_suffix(".reading.md")
-    if reading.is_file():  # the human-written interpretation, kept across reruns
-        text = text.replace("READING_PLACEHOLDER", reading.read_text().strip())
-    out.write_text(text)
+    P.write_report(out, report(results))
     if not args.from_json:
         P.write_json(Path(args.json) if args.json else out.with_suffix(".json"), results)
     print(json.dumps({"seconds": results["seconds"], "report": str(out),

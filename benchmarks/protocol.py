@@ -61,6 +61,7 @@ class Arm:
     name: str
     config: str  # a YAML under the repo
     overrides: tuple[str, ...] = ()
+    stem: str = ""  # its run folders: <work>/<stem>_seed<k>
 
 
 @dataclass
@@ -381,3 +382,13 @@ def add_common_arguments(p, *, work: str, out: str) -> None:
     p.add_argument("--smoke", action="store_true", help="tiny sizes and a few steps (CI)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--from-json", default=None, help="only rewrite the report from a saved results JSON")
+
+
+def write_report(out: Path, text: str) -> None:
+    """Write a Markdown report, with the human-written reading (``<out>.reading.md``, kept across reruns) in
+    place of its ``READING_PLACEHOLDER``."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    reading = out.with_suffix(".reading.md")
+    if reading.is_file():
+        text = text.replace("READING_PLACEHOLDER", reading.read_text().strip())
+    out.write_text(text)

@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+import complementary  # noqa: E402  (benchmarks/complementary.py: the experiment's arms)
 import protocol as P  # noqa: E402  (benchmarks/protocol.py)
-from complementary import SMOKE  # noqa: E402  (benchmarks/complementary.py)
 from machine import machine_info  # noqa: E402
 
 from monocd.engine import build, inference  # noqa: E402
@@ -46,7 +46,7 @@ def arms(host: str) -> tuple[P.Arm, P.Arm]:
 def run(args: argparse.Namespace) -> dict:
     t0 = time.time()
     work = Path(args.work)
-    common = [f"data.root={work / 'data'}", *(SMOKE if args.smoke else []), *args.overrides]
+    common = [f"data.root={work / 'data'}", *(complementary.SMOKE if args.smoke else []), *args.overrides]
     hosts = args.hosts
     first = P.arm_config(arms(hosts[0])[0], ROOT, common)
     P.prepare_data(first)
@@ -140,10 +140,10 @@ def monoflex_from(path: Path, *, n_boot: int, n_boot_ap: int, smoke: bool = Fals
     MonoCD arms there; the ground truth is that run's ``valtest`` split."""
     r = json.loads(path.read_text())
     work = Path(r.get("work", "runs/bench_kitti"))
-    cfg = P.arm_config(arms("MonoFlex")[0], ROOT, [f"data.root={work / 'data'}", *(SMOKE if smoke else [])])
+    cfg = P.arm_config(arms("MonoFlex")[0], ROOT, [f"data.root={work / 'data'}", *(complementary.SMOKE if smoke else [])])
     gt = inference.read_ground_truth(build.build_dataset(cfg, split="valtest", train=False))
-    scores = {name: [P.load_scores(work / f"{stem}_seed{k}" / "scores.pkl") for k in range(r["seeds"])]
-              for name, stem in (("MonoFlex", "MonoFlex_baseline"), ("MonoFlex + complementary", "MonoCD"))}
+    scores = {name: [P.load_scores(work / f"{arm.stem}_seed{k}" / "scores.pkl") for k in range(r["seeds"])]
+              for name, arm in (("MonoFlex", complementary.BASELINE), ("MonoFlex + complementary", complementary.MONOCD))}
     return {"warm_start": r["warm_start"], "fine_iterations": r["fine_iterations"], "from": str(path),
             "arms": {name: P.summary(runs) for name, runs in scores.items()},
             "paired": P.compare_arms(gt, scores, n_boot=n_boot, n_boot_ap=n_boot_ap, sampling=cfg.eval.sampling),
@@ -211,12 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         results["hosts"] = {h: results["hosts"][h] for h in HOSTS if h in results["hosts"]}
         results["monoflex_command"] = " ".join(["python", *sys.argv])
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    text = report(results)
-    reading = out.with_suffix(".reading.md")
-    if reading.is_file():
-        text = text.replace("READING_PLACEHOLDER", reading.read_text().strip())
-    out.write_text(text)
+    P.write_report(out, report(results))
     if not args.from_json or args.monoflex_from:
         P.write_json(Path(args.json) if args.json else out.with_suffix(".json"), results)
     print(json.dumps({"seconds": results["seconds"], "report": str(out),
