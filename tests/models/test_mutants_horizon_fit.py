@@ -326,3 +326,22 @@ def test_fit_horizon_float64_pad_gives_float32_line():
     assert k.dtype == b_h.dtype == torch.float32
     torch.testing.assert_close(k, torch.zeros(1), atol=1e-6, rtol=0)
     torch.testing.assert_close(b_h, torch.tensor([17.0]), atol=1e-4, rtol=0)
+
+
+def test_ransac_zero_threshold_keeps_a_single_exact_inlier():
+    """kills fit_line_ransac__mutmut_175 (degenerate hypotheses scored +1 instead of -1) and 190 (the
+    fallback taken when the best score is 1 instead of 0). With ``inlier_threshold=0`` only points at an
+    orthogonal distance of exactly 0 in float32 count; for these three points (found by search) the 8
+    hypotheses of seed 2 keep at most one exact inlier each (float32 rounding leaves each pair's own
+    points off their line by ~1e-6), and some draws repeat a point (a degenerate hypothesis). The best
+    usable hypothesis scores 1 and its one inlier is point 2, so the fit is TLS on that point alone:
+    centroid = the point, s_uv = s_uu - s_vv = 0, theta = atan2(0, 0) / 2 = 0, k = 0, b = v_2. The
+    mutants let a degenerate hypothesis win (every point at distance 0 of its null line) or fall back:
+    both fit all three points (k = 2.04 in float64 TLS)."""
+    u = torch.tensor([[51.85218048095703, 69.76676177978516, 80.00113677978516]])
+    v = torch.tensor([[16.10294532775879, 28.226858139038086, 68.16085815429688]])
+    w = torch.ones(1, 3)
+    k, b = fit_line_ransac(u, v, w, num_hypotheses=8, inlier_threshold=0.0, seed=2)
+    assert float(k) == 0.0 and float(b) == float(v[0, 2])
+    k_all, _ = tls64(u[0].tolist(), v[0].tolist(), [1.0, 1.0, 1.0])
+    assert abs(k_all - 2.04) < 0.01
