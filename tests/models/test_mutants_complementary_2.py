@@ -21,6 +21,7 @@ from monocd.models.complementary import (
     HostObjects,
     clamp_depth,
     complementary_depths_for,
+    ground_height,
     ground_planes,
     grouped_depths,
     merge_depths,
@@ -141,3 +142,20 @@ def test_merge_without_comp_sigmas_says_what_it_needs() -> None:
     """kills x_merge_depths__mutmut_4, 5, 6 (the error message)."""
     with pytest.raises(ValueError, match=r"^merge_depths: comp_depths need comp_log_sigmas$"):
         merge_depths(torch.ones(1, 2), torch.zeros(1, 2), torch.ones(1, 1))
+
+
+def test_ground_heights_keep_infinity_on_an_open_ended_range():
+    """kills ground_height__mutmut_14 / 15 / 18 / 19 (posinf / neginf None or dropped: +-inf becomes
+    +-float max). On the 45-degree plane -y + z + d = 0 the ray through row v = cy + fy has direction (., 1, 1) (dy = (v - cy) / fy = 1
+    exactly), parallel to the plane (n . dir = -1 + 1 = 0), so Eq. 12's t = -(n . o + d) / 0 is -inf for
+    d = 1.65 and +inf for d = -1.65, and so is y. These go to the range's far ends:
+    (-2.14, 4.09) on the default range, +-inf themselves on (-inf, inf)."""
+    P = KITTI_P2[None].to(torch.float64)
+    calib = Calibration(P[:, None])
+    cy, fy = float(P[0, 1, 2]), float(P[0, 1, 1])
+    uv = torch.tensor([[[600.0, cy + fy]]], dtype=torch.float64)
+    planes = torch.tensor([[0.0, -1.0, 1.0, 1.65], [0.0, -1.0, 1.0, -1.65]], dtype=torch.float64)
+    open_range = (-math.inf, math.inf)
+    for plane, end, default_end in ((planes[:1], -math.inf, -2.14), (planes[1:], math.inf, 4.09)):
+        assert ground_height(plane, calib, uv, y_range=open_range).item() == end
+        assert ground_height(plane, calib, uv).item() == default_end
