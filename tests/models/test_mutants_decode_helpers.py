@@ -123,6 +123,18 @@ def test_branch_depths_with_complementary_depths_by_hand():
                                out[:, :3], rtol=0, atol=0)
 
 
+
+def test_branch_depths_concatenates_on_the_last_dim_of_a_batch():
+    """kills x_branch_depths__mutmut_35 (cat on dim +1, the same as -1 only for 2-D inputs): the decoder's
+    ``[B, M, 10]`` rows give ``[B, M, 6]``, the hand-computed rows of the test above for B = 1."""
+    kp_v, h, yg, calib = tensors()
+    lo, hi = 0.1, 35.0
+    out = branch_depths(kp_v[None], h[None], calib, y_ground=yg[None], depth_range=(lo, hi))
+    expected = [[clamp(z, lo, hi) for z in grouped(keypoint_depth, KP_V[n], HEIGHT[n], Y_GLO[n])
+                 + grouped(eq14, KP_V[n], HEIGHT[n], Y_GLO[n])] for n in range(2)]
+    assert out.shape == (1, 2, 6)
+    torch.testing.assert_close(out, torch.tensor([expected], dtype=torch.float64), rtol=1e-12, atol=0)
+
 @pytest.mark.parametrize("form, fn", [("z_glo", z_glo), ("eq15", eq15)])
 def test_branch_depths_passes_comp_form(form, fn):
     """kills x_branch_depths__mutmut_25, 30: ``comp_form`` reaches the complementary depths."""
