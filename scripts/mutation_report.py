@@ -7,7 +7,13 @@ the mutants generated, killed (a test failed, or the mutant timed out), survived
 not yet checked, equivalent, device-only, and the kill rate of the checked mutants that are neither.
 ``--survivors`` lists every survivor (and every mutant without tests) not marked equivalent.
 
+``--logs`` reads the final listings of ``mutmut run`` instead (its last lines, one ``<emoji> <mutant>``
+per mutant), in the order given: a later log's result for a mutant replaces an earlier one. That is how a
+module's run and the re-run of its survivors by name (after tests were added for them) combine into one
+figure; ``docs/mutation/logs/`` holds the logs behind docs/testing.md's table.
+
     python scripts/mutation_report.py [--mutants mutants] [--survivors]
+    python scripts/mutation_report.py --logs LOG [LOG ...] [--survivors]
 """
 
 from __future__ import annotations
@@ -33,6 +39,23 @@ MODULES = (
 KILLED = {1, 3, 36, -24, 24, 152, 255}  # killed by a failing test, or a timeout (mutmut's exit codes)
 SURVIVED = {0}
 NO_TESTS = {5, 33}
+#: mutmut 3's result symbols in its final listing -> an exit code of the classes above
+LOG_CODES = {"🎉": 1, "⏰": -24, "🙁": 0, "🫥": 33, "🤔": 2, "🔇": 34, "🧙": 37}
+
+
+def read_logs(paths: list[Path]) -> dict[str, dict[str, int]]:
+    """``{source file: {mutant: exit code}}`` from mutmut listings; later files override earlier ones."""
+    out: dict[str, dict[str, int]] = {}
+    for path in paths:
+        for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+            symbol, _, name = line.strip().partition(" ")
+            if symbol not in LOG_CODES or "__mutmut_" not in name:
+                continue
+            module = name.split("__mutmut_")[0].rsplit(".x", 1)[0]
+            if not module.startswith("monocd.") or not name.rsplit(".", 1)[-1].startswith("x"):
+                sys.exit(f"{path}:{n}: expected '<symbol> monocd.<module>.x_<function>__mutmut_<n>', got {line!r}")
+            out.setdefault(module.replace(".", "/") + ".py", {})[name] = LOG_CODES[symbol]
+    return out
 
 
 def read_equivalent(path: Path) -> dict[str, str]:
@@ -55,15 +78,21 @@ def main() -> int:
     ap.add_argument("--mutants", default="mutants")
     ap.add_argument("--equivalent", default="docs/mutation/equivalent.txt")
     ap.add_argument("--survivors", action="store_true")
+    ap.add_argument("--logs", nargs="+", type=Path, help="final listings of mutmut run, oldest first")
     args = ap.parse_args()
     root = Path(args.mutants)
+    if args.logs:
+        results = read_logs(args.logs)
+    else:
+        results = {str(meta.relative_to(root))[: -len(".meta")]: json.loads(meta.read_text())["exit_code_by_key"]
+                   for meta in root.rglob("*.meta")}
     equivalent = read_equivalent(Path(args.equivalent))
     rows, open_ = [], []
     for module in MODULES:
-        metas = sorted(root.glob(module + "*.meta" if module.endswith("/") else module + ".meta"))
+        files = sorted(f for f in results if (f.startswith(module) if module.endswith("/") else f == module))
         c: Counter = Counter()
-        for meta in metas:
-            for name, code in json.loads(meta.read_text())["exit_code_by_key"].items():
+        for f in files:
+            for name, code in results[f].items():
                 c["total"] += 1
                 if name in equivalent and code not in KILLED:
                     c["device_only" if equivalent[name].startswith("device:") else "equivalent"] += 1
