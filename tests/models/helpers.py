@@ -34,6 +34,14 @@ KITTI_P2 = torch.tensor([[7.070493e02, 0.0, 6.040814e02, 4.575831e01],
                          [0.0, 0.0, 1.0, 4.981016e-03]])
 
 
+def eq14_by_hand(v_b: float, v_t: float, H: float, y_glo: float, P2: Tensor = KITTI_P2) -> float:
+    """Paper Eq. 14 written out in Python floats (the tests' hand value): at the segment's midpoint row
+    ``v_m = (v_b + v_t) / 2``, ``z = (fy (y_glo - H/2) + ty - v_m tz) / (v_m - cy)``."""
+    fy, cy, ty, tz = float(P2[1, 1]), float(P2[1, 2]), float(P2[1, 3]), float(P2[2, 3])
+    v_m = (v_b + v_t) / 2
+    return (fy * (y_glo - H / 2) + ty - v_m * tz) / (v_m - cy)
+
+
 def tilted_plane(a: float = 0.012, c: float = 0.025, d: float = 1.65) -> Tensor:
     """A unit-normal road plane ``[4]`` with b < 0, slightly rolled (a) and pitched (c)."""
     n = torch.tensor([a, -1.0, c])

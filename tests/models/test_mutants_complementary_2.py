@@ -26,16 +26,11 @@ from monocd.models.complementary import (
     grouped_depths,
     merge_depths,
 )
-from tests.models.helpers import KITTI_P2
+from tests.models.helpers import KITTI_P2, eq14_by_hand
 
 P2 = KITTI_P2.to(torch.float64)
 FX, CX = float(P2[0, 0]), float(P2[0, 2])
 FY, CY, TY, TZ = float(P2[1, 1]), float(P2[1, 2]), float(P2[1, 3]), float(P2[2, 3])
-
-
-def eq14(v_b: float, v_t: float, H: float, y: float) -> float:
-    v_m = (v_b + v_t) / 2
-    return (FY * (y - H / 2) + TY - v_m * TZ) / (v_m - CY)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -110,7 +105,8 @@ def test_grouped_depths_default_to_eq14() -> None:
     seg_v = torch.tensor([SEGS], dtype=torch.float64)  # [1, 3, 2]
     z = grouped_depths(seg_v, torch.tensor([1.5], dtype=torch.float64), ((0,), (1, 2)),
                        torch.tensor([1.7], dtype=torch.float64), Calibration(P2))
-    expected = [eq14(*SEGS[0], 1.5, 1.7), (eq14(*SEGS[1], 1.5, 1.7) + eq14(*SEGS[2], 1.5, 1.7)) / 2]
+    expected = [eq14_by_hand(*SEGS[0], 1.5, 1.7),
+                (eq14_by_hand(*SEGS[1], 1.5, 1.7) + eq14_by_hand(*SEGS[2], 1.5, 1.7)) / 2]
     assert z[0].tolist() == pytest.approx(expected, rel=1e-12)
 
 
@@ -130,7 +126,7 @@ def test_complementary_depths_keep_their_gradient_by_default() -> None:
     obj = HostObjects(depths=torch.ones(1, 1, dtype=torch.float64), log_sigmas=torch.zeros(1, 1, dtype=torch.float64),
                       height=h, seg_v=seg, groups=((0,),), ground_uv=torch.zeros(1, 2, dtype=torch.float64))
     z = complementary_depths_for(obj, torch.tensor([y], dtype=torch.float64), Calibration(P2))
-    assert float(z.detach()[0, 0]) == pytest.approx(eq14(v_b, v_t, H, y), rel=1e-12)
+    assert float(z.detach()[0, 0]) == pytest.approx(eq14_by_hand(v_b, v_t, H, y), rel=1e-12)
     z.sum().backward()
     v_m = (v_b + v_t) / 2
     dz_dv = -(FY * (y - H / 2) + TY - CY * TZ) / (v_m - CY) ** 2 / 2

@@ -28,7 +28,7 @@ from monocd.models.decode import (
     result_lines,
     to_kitti_objects,
 )
-from tests.models.helpers import KITTI_P2
+from tests.models.helpers import KITTI_P2, eq14_by_hand
 
 P2 = KITTI_P2.to(torch.float64)
 FY, CY, TY, TZ = (float(P2[1, 1]), float(P2[1, 2]), float(P2[1, 3]), float(P2[2, 3]))
@@ -46,9 +46,7 @@ def keypoint_depth(vb: float, vt: float, h: float, yg: float) -> float:
     return FY * h / (vb - vt) - TZ
 
 
-def eq14(vb: float, vt: float, h: float, yg: float) -> float:
-    vm = (vb + vt) / 2
-    return (FY * (yg - h / 2) + TY - vm * TZ) / (vm - CY)
+eq14 = eq14_by_hand
 
 
 def z_glo(vb: float, vt: float, h: float, yg: float) -> float:
