@@ -54,8 +54,8 @@ def run(args: argparse.Namespace) -> dict:
     ipe = train_frames // first.solver.batch_size
 
     probe_file = work / "probe.json"  # a restarted run keeps its first probe (and so its plan)
-    if probe_file.is_file() and not args.smoke:
-        saved = json.loads(probe_file.read_text())
+    saved = json.loads(probe_file.read_text()) if probe_file.is_file() and not args.smoke else {}
+    if saved:
         rates, eval_s, t0 = saved["rates"], saved["eval_s"], saved["t0"]
     else:
         rates = {}
@@ -70,11 +70,10 @@ def run(args: argparse.Namespace) -> dict:
             P.score(first, build.build_model(first), args.device, split="valcheck")
             eval_s = (time.time() - t) * (len(build.build_dataset(first, split="valtest", train=False).ids)
                                           / P.CHECK_FRAMES)
-            probe_file.write_text(json.dumps({"rates": rates, "eval_s": eval_s, "t0": t0}))
     budget = args.budget_min * 60 - (time.time() - t0)
     plans = {}
-    if probe_file.is_file() and "plans" in json.loads(probe_file.read_text()) and not args.smoke:
-        plans = json.loads(probe_file.read_text())["plans"]  # a restarted run keeps its first plan
+    if "plans" in saved:
+        plans = saved["plans"]  # a restarted run keeps its first plan
     elif args.smoke:
         plans = {h: {"warm_iterations": 2, "fine_iterations": 2} for h in hosts}
     else:  # the budget split evenly over the hosts, each sized by its own networks' probe
