@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> dict:
     results = {"command": " ".join(["python", *sys.argv]) if not args.smoke else "smoke",
                "machine": machine_info(args.device), "probe": {"s_per_iteration": rates, "scoring_s": eval_s,
                                                                 "budget_min": args.budget_min},
-               "seeds": args.seeds, "hosts": {}}
+               "seeds": args.seeds, "warm_init": args.warm_init, "hosts": {}}
     gt = inference.read_ground_truth(build.build_dataset(first, split="valtest", train=False))
     n_boot = 200 if args.smoke else 2000
     n_boot_ap = 20 if args.smoke else args.ap_boot
@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> dict:
         cap = warm_n + 2 * chunk if not args.smoke else warm_n
         epochs = math.ceil((cap + fine_n) / ipe) + 1
         print(f"[table2] {host}: warm start {warm_n} iterations, arms {fine_n}", flush=True)
-        warm_cfg = P.arm_config(plain, ROOT, common, [f"solver.epochs={epochs}", "seed=1000"])
+        init = [f"solver.init_weights={args.warm_init}", "solver.init_only=[backbone,neck]"] if args.warm_init else []
+        warm_cfg = P.arm_config(plain, ROOT, common, [f"solver.epochs={epochs}", "seed=1000", *init])
         stem = host.lower()
         warm = P.warm_start(warm_cfg, work / f"{stem}_warm", planned=warm_n, chunk=chunk, cap=cap,
                             device=args.device)
@@ -158,7 +159,9 @@ def report(r: dict) -> str:
             f"`{r['monoflex_command']}`.  "] if "monoflex_command" in r and "MonoFlex" in r["hosts"] else []),
          "Probe at the start (s per training iteration): "
          + ", ".join(f"{k}: {v:.2f}" for k, v in r["probe"]["s_per_iteration"].items()) + ".", "",
-         "Per host: one warm-started host baseline, then the host and the host + complementary fine-tuned from it "
+         "Per host: one warm-started host baseline"
+         + (f" (its backbone and neck started from `{r['warm_init']}`, the heads fresh)" if r.get("warm_init") else "")
+         + ", then the host and the host + complementary fine-tuned from it "
          f"with the same {r['seeds']} seeds (same data order). Numbers on the `valtest` frames; AP|R40 Car; "
          "differences are host + complementary minus host, paired, bootstrap 95 % intervals over seeds and "
          "objects (depth) or frames (AP). AP@0.7 is out of reach at this size.", "",
@@ -199,6 +202,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     P.add_common_arguments(p, work="runs/bench_table2", out="docs/table2.md")
     p.add_argument("--hosts", nargs="+", default=list(HOSTS), choices=list(HOSTS))
+    p.add_argument("--warm-init", default=None, metavar="CKPT",
+                   help="start each host's warm start from the backbone and neck of this checkpoint (e.g. the "
+                        "MonoFlex warm start of benchmarks/complementary.py: runs/bench_kitti/warm/last.pth); the "
+                        "host's heads start fresh")
     p.add_argument("--monoflex-from", default=None, metavar="JSON",
                    help="take the MonoFlex rows from a finished benchmarks/complementary.py run (its JSON) instead "
                         "of training them (leave MonoFlex out of --hosts)")

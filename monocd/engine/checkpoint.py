@@ -119,7 +119,8 @@ def load_model_weights(model: torch.nn.Module, ckpt: dict, path: str | Path, *, 
 
 
 def warm_start_weights(model: torch.nn.Module, ckpt: dict, path: str | Path, *,
-                       source_stems: dict[str, tuple[str, ...]] | None = None) -> list[str]:
+                       source_stems: dict[str, tuple[str, ...]] | None = None,
+                       only: tuple[str, ...] = ()) -> list[str]:
     """Start a fine-tuning from a checkpoint of a smaller network (``solver.init_weights``).
 
     Every tensor of the checkpoint must exist in ``model``: with the same shape it is copied; a fused stem
@@ -128,6 +129,8 @@ def warm_start_weights(model: torch.nn.Module, ckpt: dict, path: str | Path, *,
     checkpoint's branch order for the stem at ``prefix`` (``"heads.stems"``). Tensors of ``model`` the
     checkpoint lacks (the MonoFlex baseline -> MonoCD: the horizon head, the complementary depths' sigma head
     and its stem block) keep their fresh initialisation. Anything else that does not fit is an error naming it.
+    ``only`` (module prefixes, e.g. ``("backbone", "neck")``: another host's features) restricts the copy to the
+    checkpoint's tensors under them; each prefix must match at least one tensor (a typo is an error).
 
     Returns the names of ``model``'s state tensors (or ``name[block]`` stem blocks) left at their initialisation.
     """
@@ -135,6 +138,15 @@ def warm_start_weights(model: torch.nn.Module, ckpt: dict, path: str | Path, *,
 
     path = Path(path)
     state = model_state_from(ckpt, path)
+    if only:
+        def under(k: str, prefix: str) -> bool:
+            return k == prefix or k.startswith(prefix + ".")
+
+        missing = [p for p in only if not any(under(k, p) for k in state)]
+        if missing:
+            raise MonocdError(f"{path}: solver.init_only names {_listed(missing, 4)}, which the checkpoint has no "
+                              f"tensors under (its top-level modules: {', '.join(sorted({k.split('.')[0] for k in state}))})")
+        state = {k: v for k, v in state.items() if any(under(k, p) for p in only)}
     own = model.state_dict()
     stems = {name: m for name, m in model.named_modules() if isinstance(m, FusedStems)}
     unexpected = [k for k in state if k not in own]

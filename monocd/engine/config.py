@@ -140,6 +140,9 @@ class SolverSettings:
     # baseline -> MonoCD); what the checkpoint lacks keeps its fresh initialisation and is logged; optimizer
     # and schedule start fresh (checkpoint.warm_start_weights). Ignored when resuming.
     init_weights: str | None = None
+    # copy only the checkpoint's tensors under these module prefixes (e.g. [backbone, neck]: another host's
+    # trained features); its other tensors are left out and counted in the log. Empty: every tensor.
+    init_only: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -149,7 +149,7 @@ def _to_device(batch: dict, device: torch.device, channels_last: bool) -> dict:
     return out
 
 
-def warm_start(model: torch.nn.Module, path: Path, device: torch.device) -> list[str]:
+def warm_start(model: torch.nn.Module, path: Path, device: torch.device, only: tuple[str, ...] = ()) -> list[str]:
     """``solver.init_weights``: load a checkpoint of a possibly smaller network (see
     :func:`~monocd.engine.checkpoint.warm_start_weights`); the checkpoint's fused-stem branch order comes from
     the network its stored config builds."""
@@ -162,7 +162,7 @@ def warm_start(model: torch.nn.Module, path: Path, device: torch.device) -> list
         src = replace(src, model={"pretrained": False, "pretrained_path": None})
         source_stems = {name: m.names for name, m in build.build_model(src).named_modules()
                         if isinstance(m, FusedStems)}
-    return warm_start_weights(model, ckpt, path, source_stems=source_stems)
+    return warm_start_weights(model, ckpt, path, source_stems=source_stems, only=tuple(only))
 
 
 def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str = "auto",
@@ -225,9 +225,10 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
 
     iteration, best_score, history, skipped = 0, -math.inf, [], 0
     if s.init_weights and not resume:
-        fresh = warm_start(model, Path(s.init_weights), dev)
+        fresh = warm_start(model, Path(s.init_weights), dev, s.init_only)
         if main:
-            log(f"started from the weights of {s.init_weights}; {len(fresh)} tensors of this network are not in "
+            scope = f" (only {', '.join(s.init_only)})" if s.init_only else ""
+            log(f"started from the weights of {s.init_weights}{scope}; {len(fresh)} tensors of this network are not in "
                 f"it and keep their initialisation: {', '.join(fresh) if fresh else 'none'}")
     if resume:
         ckpt = load_checkpoint(out_dir / "last.pth", map_location=dev)

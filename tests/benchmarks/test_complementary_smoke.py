@@ -54,8 +54,15 @@ def test_powered_experiment_smoke(tmp_path):
     table2 = load_benchmark("table2")
     out = tmp_path / "table2.md"
     assert table2.main(["--smoke", "--seeds", "1", "--hosts", "MonoDLE", "MonoCon", "--work", str(tmp_path / "w"),
-                        "--out", str(out), "--monoflex-from", str(tmp_path / "complementary.json")]) == 0
+                        "--out", str(out), "--monoflex-from", str(tmp_path / "complementary.json"),
+                        "--warm-init", str(tmp_path / "work" / "warm" / "last.pth")]) == 0
     r2 = json.loads(out.with_suffix(".json").read_text())
+    # each host's warm start began from the MonoFlex warm start's backbone and neck, its heads fresh
+    for stem in ("monodle", "monocon"):
+        log = (tmp_path / "w" / f"{stem}_warm" / "log.txt").read_text()
+        assert f"started from the weights of {tmp_path / 'work' / 'warm' / 'last.pth'} (only backbone, neck)" in log
+    assert r2["warm_init"] == str(tmp_path / "work" / "warm" / "last.pth")
+    assert "its backbone and neck started from" in out.read_text()
     assert list(r2["hosts"]) == ["MonoDLE", "MonoFlex", "MonoCon"]
     flex = r2["hosts"]["MonoFlex"]
     # the same paired comparison as the experiment's MonoCD - baseline (same scores, same bootstrap seed)

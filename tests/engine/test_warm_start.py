@@ -228,3 +228,37 @@ def test_resume_ignores_init_weights(baseline_run, tmp_path):
     text = (out / "log.txt").read_text()
     assert "started from the weights of" not in text
     assert f"resumed from {out / 'last.pth'} at iteration 1" in text
+
+
+DLE = "configs/bench/monodle.yaml"
+
+
+def test_init_only_copies_the_named_modules_of_another_host(nets):
+    """MonoFlex weights -> a MonoDLE network: only the backbone and neck (same modules in every host) are
+    copied; the heads keep this network's fresh initialisation; without ``only`` the MonoFlex heads do not fit."""
+    base, _, base_state = nets
+    dle = _model(DLE)
+    before = _copy(dle)
+    ckpt = {"model": base_state}
+    with pytest.raises(MonocdError, match="not in this network"):
+        warm_start_weights(_model(DLE), ckpt, "flex.pth")
+    fresh = warm_start_weights(dle, ckpt, "flex.pth", only=("backbone", "neck"))
+    state = dle.state_dict()
+    copied = [k for k in base_state if k.startswith(("backbone.", "neck."))]
+    assert len(copied) == 240
+    for k in copied:
+        assert torch.equal(state[k], base_state[k]), k
+    heads = [k for k in state if k.startswith("heads.")]
+    assert heads and fresh == sorted(heads)
+    for k in heads:
+        assert torch.equal(state[k], before[k]), k
+
+
+def test_init_only_names_a_prefix_the_checkpoint_lacks(nets):
+    _, _, base_state = nets
+    with pytest.raises(MonocdError, match=re.escape("flex.pth: solver.init_only names backbon, which the checkpoint "
+                                                    "has no tensors under (its top-level modules: backbone, heads, neck)")):
+        warm_start_weights(_model(DLE), {"model": base_state}, "flex.pth", only=("backbon", "neck"))
+    # a prefix matches whole module names only ("neck" is not "ne")
+    with pytest.raises(MonocdError, match="names ne,"):
+        warm_start_weights(_model(DLE), {"model": base_state}, "flex.pth", only=("ne",))
