@@ -35,7 +35,11 @@ def register(sub) -> None:
                    help="float16 weights and activations (inputs/outputs stay float32; for GPU runtimes)")
     p.add_argument("--max-detections", type=int, default=None,
                    help="K peaks per image (default: the config's decode.max_detections)")
-    p.add_argument("--raw-maps", action="store_true", help="also output every raw map whole (<key>_map)")
+    p.add_argument("--raw-maps", action="store_true",
+                   help="also output every raw map whole (<key>_map; computes every head densely)")
+    p.add_argument("--dense-heads", action="store_true",
+                   help="compute every head over the whole map (default for MonoFlex / MonoCD: the per-object "
+                        "heads at the K peaks only, the same outputs with fewer FLOPs)")
     p.add_argument("--no-verify", action="store_true",
                    help="skip running the model in onnxruntime against torch after the export")
     p.set_defaults(func=run)
@@ -75,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
     result = export_onnx(
         network, args.out, canvas=tuple(cfg.data.canvas), down_ratio=cfg.data.down_ratio, max_detections=k,
         route=args.route, opset=args.opset, dynamic=args.dynamic, fp16=args.fp16, raw_maps=args.raw_maps,
+        sparse_heads=not args.dense_heads,
         metadata={"monocd.config": json.dumps(config_to_dict(cfg)), "monocd.checkpoint": str(args.ckpt)},
         verify=not args.no_verify,
     )
@@ -83,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"  inputs:  {', '.join(result.inputs)}")
     print(f"  outputs: {', '.join(result.outputs)}")
     print(f"  ops:     {', '.join(result.ops)}")
+    print(f"  heads:   {'per-object heads at the K peaks only' if result.sparse_heads else 'every head dense'}")
     if result.max_abs_diff:
         worst = max(result.max_abs_diff, key=result.max_abs_diff.get)
         print(f"  onnxruntime vs torch on a random input: largest difference {result.max_abs_diff[worst]:.2e} "

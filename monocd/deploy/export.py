@@ -4,7 +4,11 @@ The exported graph is :class:`PeakGraph`: the network (whatever :func:`monocd.en
 returns: a module whose forward gives a dict of raw maps, ``docs/interfaces.md`` "Network output"), then
 the peak extraction of the decoder (:func:`monocd.models.decode.extract_peaks`: sigmoid, 3x3 max-pool
 NMS, top-K over the class heatmap, searched only on the real image's cells), then every other raw map
-read at the K peaks. What is left to do on the host is per-detection arithmetic (the host's decoder read at
+read at the K peaks. With a host whose heads can compute their per-object outputs at given pixels
+(``maps_at``: MonoFlex, hence MonoCD), the graph computes only the maps the peak search and the horizon fit
+need over the whole image (``dense_maps``: the class heatmap and the horizon) and every other head at the K
+peaks alone (``sparse_heads``, the default): the same outputs with about 80 fewer GFLOPs of head stems at
+1280x384; ``raw_maps`` or ``sparse_heads=False`` computes every head densely. What is left to do on the host is per-detection arithmetic (the host's decoder read at
 those pixels, :func:`monocd.deploy.onnx_runner.decode_onnx_outputs`, or its C++ equivalent described in
 ``docs/interfaces.md`` "ONNX model") plus the horizon fit over the whole ``horizon_map``. The graph is
 generic over hosts: every per-pixel map the network returns is read at the peaks.
@@ -68,8 +72,14 @@ class PeakGraph(nn.Module):
     """
 
     def __init__(self, network: nn.Module, *, max_detections: int, peak_keys: tuple[str, ...],
-                 map_keys: tuple[str, ...], takes_edges: bool = True, down_ratio: int = 4) -> None:
+                 map_keys: tuple[str, ...], takes_edges: bool = True, down_ratio: int = 4,
+                 sparse_heads: bool = False) -> None:
         super().__init__()
+        if sparse_heads and not supports_sparse_heads(network):
+            raise MonocdError("export: sparse heads need a network whose heads have dense_maps / maps_at (MonoFlex)")
+        if sparse_heads and not set(map_keys) <= set(network.heads.DENSE_KEYS):
+            raise MonocdError(f"export: sparse heads compute only {network.heads.DENSE_KEYS} whole, not {map_keys}")
+        self.sparse_heads = sparse_heads
         self.network = network
         self.max_detections = max_detections
         self.down_ratio = down_ratio
@@ -89,13 +99,29 @@ class PeakGraph(nn.Module):
         pad: Tensor,  # [B, 2] int64 (pad_x, pad_y)
         image_size: Tensor,  # [B, 2] int64 (W, H)
     ) -> tuple[Tensor, ...]:
-        outputs = self.network(image, edge_indices, edge_len) if self.takes_edges else self.network(image)
+        if self.sparse_heads:
+            features = self.network.neck(self.network.backbone(image))  # [B, 64, Ho, Wo]
+            outputs = self.network.heads.dense_maps(features, edge_indices, edge_len)  # heatmap, horizon
+        else:
+            outputs = self.network(image, edge_indices, edge_len) if self.takes_edges else self.network(image)
         Ho, Wo = outputs["heatmap"].shape[-2:]
         region = valid_region_mask(pad=pad.float(), image_size=image_size, down_ratio=self.down_ratio,
                                    out_size=(Wo, Ho))  # [B, Ho, Wo]
         heat, cls, pix = extract_peaks(outputs["heatmap"], self.max_detections, region)  # [B, K] each
-        gathered = [gather_at(outputs[k].float(), pix) for k in self.peak_keys]  # [B, K, ch] each
+        if self.sparse_heads:
+            at = self.network.heads.maps_at(features, pix, edge_indices, edge_len)  # key: [B, K, ch]
+            gathered = [at[k].float() for k in self.peak_keys]
+        else:
+            gathered = [gather_at(outputs[k].float(), pix) for k in self.peak_keys]  # [B, K, ch] each
         return (heat, cls, pix, *gathered, *(outputs[k] for k in self.map_keys))
+
+
+def supports_sparse_heads(network: nn.Module) -> bool:
+    """Whether ``network`` is backbone -> neck -> heads with heads that compute their per-object outputs at
+    given pixels (``dense_maps`` / ``maps_at``: the MonoFlex host)."""
+    heads = getattr(network, "heads", None)
+    return all(hasattr(network, m) for m in ("backbone", "neck")) and all(
+        hasattr(heads, m) for m in ("dense_maps", "maps_at", "DENSE_KEYS"))
 
 
 def set_dcn_impl(network: nn.Module, impl: str) -> int:
@@ -132,10 +158,11 @@ def _takes_edges(network: nn.Module) -> bool:
 
 
 def peak_graph(network: nn.Module, *, canvas: tuple[int, int], down_ratio: int, max_detections: int,
-               raw_maps: bool = False) -> PeakGraph:
+               raw_maps: bool = False, sparse_heads: bool = True) -> PeakGraph:
     """The :class:`PeakGraph` of ``network`` (in eval mode) for this canvas; the output keys are read off
     one forward pass: every map except ``heatmap`` and those of :data:`WHOLE_MAPS` is read at the peaks;
-    :data:`WHOLE_MAPS` (with ``raw_maps``: every map, the heatmap included) are exported whole."""
+    :data:`WHOLE_MAPS` (with ``raw_maps``: every map, the heatmap included) are exported whole.
+    ``sparse_heads`` (when the heads support it and not ``raw_maps``): the per-object heads at the peaks only."""
     network.eval()
     takes_edges = _takes_edges(network)
     x = example_inputs(canvas, down_ratio)
@@ -147,8 +174,9 @@ def peak_graph(network: nn.Module, *, canvas: tuple[int, int], down_ratio: int, 
     keys = [k for k, v in out.items() if isinstance(v, Tensor) and v.dim() == 4 and tuple(v.shape[-2:]) == (Ho, Wo)]
     peak_keys = tuple(k for k in keys if k != "heatmap" and k not in WHOLE_MAPS)
     map_keys = tuple(keys) if raw_maps else tuple(k for k in keys if k in WHOLE_MAPS)
+    sparse = sparse_heads and not raw_maps and supports_sparse_heads(network)
     return PeakGraph(network, max_detections=max_detections, peak_keys=peak_keys, map_keys=map_keys,
-                     takes_edges=takes_edges, down_ratio=down_ratio).eval()
+                     takes_edges=takes_edges, down_ratio=down_ratio, sparse_heads=sparse).eval()
 
 
 @dataclass
@@ -164,6 +192,7 @@ class ExportResult:
     ops: tuple[str, ...]
     max_abs_diff: dict[str, float] = field(default_factory=dict)  # float outputs, onnxruntime vs torch
     int_mismatch: dict[str, int] = field(default_factory=dict)  # int outputs: entries that differ
+    sparse_heads: bool = False  # the per-object heads computed at the K peaks only
 
 
 def _min_ir_version(proto) -> int:
@@ -202,6 +231,7 @@ def export_onnx(
     dynamic: bool = False,
     fp16: bool = False,
     raw_maps: bool = False,
+    sparse_heads: bool = True,
     metadata: dict[str, str] | None = None,
     verify: bool = True,
 ) -> ExportResult:
@@ -211,7 +241,9 @@ def export_onnx(
     ``dynamic`` makes the batch dimension symbolic (``B``). ``metadata`` is stored in the model's
     ``metadata_props`` beside the exporter's own ``monocd.*`` keys. ``verify`` runs the exported model in
     onnxruntime (CPU) on a seeded random input and records the largest difference from torch (float
-    outputs) and the number of differing entries (integer outputs) in the result.
+    outputs) and the number of differing entries (integer outputs) in the result; the torch reference is
+    the network's own dense forward read at the peaks (:class:`PeakGraph` with ``sparse_heads=False``), so
+    a sparse-heads graph is checked against the dense computation.
     """
     import onnx
 
@@ -225,7 +257,7 @@ def export_onnx(
     net = copy.deepcopy(network).float().eval()
     set_dcn_impl(net, ROUTE_DCN_IMPL[route])
     graph = peak_graph(net, canvas=canvas, down_ratio=down_ratio, max_detections=max_detections,
-                       raw_maps=raw_maps)
+                       raw_maps=raw_maps, sparse_heads=sparse_heads)
     x = example_inputs(canvas, down_ratio, batch=2 if dynamic else 1)
     dynamic_shapes = None
     if dynamic:
@@ -250,6 +282,7 @@ def export_onnx(
         "route": route, "opset": str(opset), "canvas": json.dumps([Wc, Hc]), "down_ratio": str(down_ratio),
         "max_detections": str(max_detections), "dynamic_batch": json.dumps(dynamic), "fp16": json.dumps(fp16),
         "peak_keys": json.dumps(graph.peak_keys), "map_keys": json.dumps(graph.map_keys),
+        "sparse_heads": json.dumps(graph.sparse_heads),
     }
     meta = {META_PREFIX + k: v for k, v in meta.items()}
     meta.update(metadata or {})
@@ -265,8 +298,11 @@ def export_onnx(
         inputs=tuple(i.name for i in proto.graph.input), outputs=tuple(o.name for o in proto.graph.output),
         ops=tuple(sorted({n.op_type for n in proto.graph.node})),
     )
+    result.sparse_heads = graph.sparse_heads
     if verify:
-        _verify(graph, path, x, result)
+        dense = PeakGraph(graph.network, max_detections=max_detections, peak_keys=graph.peak_keys,
+                          map_keys=graph.map_keys, takes_edges=graph.takes_edges, down_ratio=down_ratio).eval()
+        _verify(dense, path, x, result)
     return result
 
 

@@ -56,6 +56,25 @@ def _output_conv(in_channels: int, out_channels: int, key: str) -> nn.Conv2d:
     return conv
 
 
+def patches_at(x: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+    """The zero-padded 3x3 neighbourhoods of ``x [B, C, H, W]`` at flat pixels ``pix [B, P]`` (``y W + x``):
+    ``[B, P, C * 9]``, ordered (c, ky, kx) like a flattened conv weight ``[O, C, 3, 3]``."""
+    B, C, H, W = x.shape
+    P = pix.shape[1]
+    padded = F.pad(x, (1, 1, 1, 1)).reshape(B, C, (H + 2) * (W + 2))
+    ys = torch.div(pix, W, rounding_mode="floor")  # [B, P]
+    xs = pix - ys * W
+    k = torch.arange(3, device=pix.device)
+    idx = (ys[..., None, None] + k[:, None]) * (W + 2) + xs[..., None, None] + k  # [B, P, 3, 3] padded px
+    window = padded.gather(2, idx.reshape(B, 1, P * 9).expand(B, C, P * 9))  # [B, C, P*9]
+    return window.reshape(B, C, P, 9).transpose(1, 2).reshape(B, P, C * 9)
+
+
+def pointwise(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+    """A 1x1 ``conv`` applied to per-pixel features ``x [B, P, C_in] -> [B, P, C_out]``."""
+    return F.linear(x, conv.weight.flatten(1), conv.bias)
+
+
 class FusedStems(nn.Module):
     """N parallel "3x3 conv (no bias) + BN + LeakyReLU" branches on one input, as one convolution.
 
@@ -79,16 +98,45 @@ class FusedStems(nn.Module):
         i = self.names.index(name)
         return slice(i * self.width, (i + 1) * self.width)
 
+    def _folds(self) -> bool:
+        bn = self.bn
+        return not bn.training and bn.running_mean is not None and bn.running_var is not None
+
+    def folded(self, names: tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inference weights of the blocks ``names`` with BN folded in (per-channel scale and shift): conv
+        weight ``[n*W, C, 3, 3]`` and bias ``[n*W]``, blocks in the order of ``names``."""
+        if not self._folds():
+            raise MonocdError("FusedStems.folded needs eval mode (BN running statistics)")
+        bn = self.bn
+        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # [N*W]
+        weight = self.conv.weight * scale.view(-1, 1, 1, 1)  # [N*W, C, 3, 3]
+        bias = bn.bias - bn.running_mean * scale  # [N*W]
+        if tuple(names) == self.names:
+            return weight, bias
+        blocks = [self.index(n) for n in names]
+        return torch.cat([weight[b] for b in blocks]), torch.cat([bias[b] for b in blocks])
+
+    def dense(self, x: torch.Tensor, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        """Eval mode: only the stems ``names`` over the whole map, ``[B, C, H, W] -> name: [B, W, H, W]``."""
+        weight, bias = self.folded(names)
+        y = F.leaky_relu(F.conv2d(x, weight, bias, padding=1), LEAKY_SLOPE, inplace=True)  # [B, n*W, H, W]
+        return dict(zip(names, torch.split(y, self.width, dim=1)))
+
+    def at(self, x: torch.Tensor, pix: torch.Tensor, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        """Eval mode: the stems ``names`` at flat pixels ``pix [B, P]`` only, ``name: [B, P, W]``, equal to
+        the dense stems read there. The convolution at P pixels is one matmul over their 3x3 neighbourhoods
+        (:func:`patches_at`): the exported graph computes the per-object heads only at the K peaks."""
+        weight, bias = self.folded(names)
+        y = F.linear(patches_at(x, pix), weight.flatten(1), bias)  # [B, P, n*W]
+        y = F.leaky_relu(y, LEAKY_SLOPE)
+        return dict(zip(names, torch.split(y, self.width, dim=-1)))
+
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:  # [B, C, H, W] -> name: [B, W, H, W]
         bn = self.bn
         if self.fused:
-            if not bn.training and bn.running_mean is not None and bn.running_var is not None:
-                # Inference: fold BN into the conv (per-channel scale and shift), one pass less over the
-                # largest tensor of the network.
-                scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # [N*W]
-                y = F.conv2d(x, self.conv.weight * scale.view(-1, 1, 1, 1), bn.bias - bn.running_mean * scale,
-                             padding=1)
-                y = F.leaky_relu(y, LEAKY_SLOPE, inplace=True)  # [B, N*W, H, W]
+            if self._folds():
+                # Inference: BN folded into the conv, one pass less over the largest tensor of the network.
+                return self.dense(x, self.names)
             else:
                 y = F.leaky_relu(bn(self.conv(x)), LEAKY_SLOPE)  # [B, N*W, H, W]
             return dict(zip(self.names, torch.split(y, self.width, dim=1)))
@@ -172,14 +220,31 @@ class ComplementaryBranch(nn.Module):
             stems = self.stems(features)
         if stems is None and self.stem_names:
             raise MonocdError("ComplementaryBranch built with own_stems=False needs the host's stems")
-        if self.horizon_profile == "released":
-            horizon = self.horizon_out(stems["horizon"])  # [B, 1, H, W]
-        else:
-            horizon = self.paper_horizon(features)  # [B, 1, H, W]
-        out = {"horizon": horizon}
+        out = {"horizon": self._horizon(features, stems)}  # [B, 1, H, W]
         if self.comp_out is not None:
             out["comp_log_sigma"] = self.comp_out(stems["comp_log_sigma"])  # [B, G, H, W]
         return out
+
+    def _horizon(self, features: torch.Tensor, stems: dict[str, torch.Tensor] | None) -> torch.Tensor:
+        if self.horizon_profile == "released":
+            return self.horizon_out(stems["horizon"])  # [B, 1, H, W]
+        return self.paper_horizon(features)  # [B, 1, H, W]
+
+    def horizon_map(self, features: torch.Tensor, host_stems: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """Eval mode: the horizon logits ``[B, 1, H, W]`` alone, equal to ``forward``'s (the released profile's
+        stem from the branch's own stems, or the host's dense ``host_stems["horizon"]``)."""
+        if self.horizon_profile == "released" and self.stems is not None:
+            host_stems = self.stems.dense(features, ("horizon",))
+        return self._horizon(features, host_stems)
+
+    def comp_at(self, features: torch.Tensor, pix: torch.Tensor,
+                host_at: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """Eval mode: ``comp_log_sigma`` at flat pixels ``pix [B, K]`` only, ``[B, K, G]`` (empty for the
+        horizon-only control); the stem from the branch's own stems or the host's (``host_at``)."""
+        if self.comp_out is None:
+            return {}
+        at = self.stems.at(features, pix, ("comp_log_sigma",)) if self.stems is not None else host_at
+        return {"comp_log_sigma": pointwise(self.comp_out, at["comp_log_sigma"])}
 
 
 def _edge_branch(channels: int, out_channels: int) -> nn.Sequential:
@@ -216,20 +281,47 @@ class EdgeFusion(nn.Module):
         edge_indices: torch.Tensor,  # [B, E, 2] int64 (x, y) out px
         edge_len: torch.Tensor,  # [B] int64
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        b, wc, h, w = cls_feature.shape
+        return (self.fuse(self.heatmap, cls_feature, heatmap, edge_indices, edge_len),
+                self.fuse(self.offset, offset_feature, offset, edge_indices, edge_len))
+
+    @staticmethod
+    def loop_pixels(edge_indices: torch.Tensor, width: int) -> torch.Tensor:
+        """Flat output pixels ``[B, E]`` of the border loop ``edge_indices [B, E, 2]`` (x, y)."""
+        return edge_indices[..., 1].long() * width + edge_indices[..., 0].long()
+
+    @staticmethod
+    def correction(branch: nn.Sequential, loop_feature: torch.Tensor, edge_len: torch.Tensor) -> torch.Tensor:
+        """``branch`` along the loop, ``[B, Wc, E] -> [B, out, E]``, zero on the padding slots."""
+        e = loop_feature.shape[-1]
+        valid = torch.arange(e, device=loop_feature.device)[None] < edge_len.to(loop_feature.device)[:, None]
+        return branch(loop_feature) * valid[:, None].to(loop_feature.dtype)  # [B, out, E]
+
+    def fuse(self, branch: nn.Sequential, feature: torch.Tensor, raw: torch.Tensor, edge_indices: torch.Tensor,
+             edge_len: torch.Tensor) -> torch.Tensor:
+        """``raw [B, c, H, W]`` plus ``branch``'s correction from ``feature [B, Wc, H, W]`` on the loop."""
+        b, wc, h, w = feature.shape
         e = edge_indices.shape[1]
         if e == 0:
-            return heatmap, offset
-        idx = edge_indices[..., 1].long() * w + edge_indices[..., 0].long()  # [B, E]
-        cls_edge = cls_feature.reshape(b, wc, h * w).gather(2, idx[:, None].expand(b, wc, e))  # [B, Wc, E]
-        off_edge = offset_feature.reshape(b, wc, h * w).gather(2, idx[:, None].expand(b, wc, e))  # [B, Wc, E]
-        valid = torch.arange(e, device=idx.device)[None] < edge_len.to(idx.device)[:, None]  # [B, E]
-        d_heat = self.heatmap(cls_edge) * valid[:, None].to(heatmap.dtype)  # [B, C, E]
-        d_off = self.offset(off_edge) * valid[:, None].to(offset.dtype)  # [B, 2, E]
-        c = heatmap.shape[1]
-        heatmap = heatmap.reshape(b, c, h * w).scatter_add(2, idx[:, None].expand(b, c, e), d_heat.to(heatmap.dtype))
-        offset = offset.reshape(b, 2, h * w).scatter_add(2, idx[:, None].expand(b, 2, e), d_off.to(offset.dtype))
-        return heatmap.view(b, c, h, w), offset.view(b, 2, h, w)
+            return raw
+        idx = self.loop_pixels(edge_indices, w)  # [B, E]
+        loop = feature.reshape(b, wc, h * w).gather(2, idx[:, None].expand(b, wc, e))  # [B, Wc, E]
+        delta = self.correction(branch, loop, edge_len).to(raw.dtype)  # [B, c, E]
+        c = raw.shape[1]
+        return raw.reshape(b, c, h * w).scatter_add(2, idx[:, None].expand(b, c, e), delta).view(b, c, h, w)
+
+    def offset_at(self, offset_stems: FusedStems, features: torch.Tensor, pix: torch.Tensor,
+                  edge_indices: torch.Tensor, edge_len: torch.Tensor) -> torch.Tensor:
+        """Eval mode: the 3D offset's correction at flat pixels ``pix [B, K]``, ``[B, K, 2]``: the offset stem
+        computed on the loop only (``offset_stems.at``), the branch along it, and each loop slot's correction
+        summed onto the pixels it lies on (what ``fuse``'s scatter-add leaves there)."""
+        e = edge_indices.shape[1]
+        if e == 0:
+            return pix.new_zeros((*pix.shape, 2), dtype=features.dtype)
+        idx = self.loop_pixels(edge_indices, features.shape[-1])  # [B, E]
+        loop = offset_stems.at(features, idx, ("offset_3d",))["offset_3d"].transpose(1, 2)  # [B, Wc, E]
+        delta = self.correction(self.offset, loop, edge_len)  # [B, 2, E]
+        on_loop = (pix[:, :, None] == idx[:, None, :]).to(delta.dtype)  # [B, K, E]
+        return on_loop @ delta.transpose(1, 2)  # [B, K, 2]
 
 
 class MonoFlexHead(nn.Module):
@@ -272,11 +364,58 @@ class MonoFlexHead(nn.Module):
         for key, conv in self.outputs.items():
             out[key] = conv(stems[self.group_of[key]])
         if self.edge_fusion is not None:
-            if edge_indices is None or edge_len is None:
-                raise MonocdError("edge fusion is enabled: forward needs edge_indices and edge_len (spec §2.6)")
+            self._check_edges(edge_indices, edge_len)
             out["heatmap"], out["offset_3d"] = self.edge_fusion(
                 stems["cls"], stems["offset_3d"], out["heatmap"], out["offset_3d"], edge_indices, edge_len
             )
         if self.complementary is not None:
             out.update(self.complementary(features, stems if self.complementary.stems is None else None))
         return out
+
+    #: the outputs :meth:`dense_maps` computes over the whole map (the peak search and the horizon fit read them)
+    DENSE_KEYS: tuple[str, ...] = ("heatmap", "horizon")
+
+    def dense_maps(
+        self,
+        features: torch.Tensor,  # [B, 64, Ho, Wo]
+        edge_indices: torch.Tensor | None = None,  # [B, E, 2] int64
+        edge_len: torch.Tensor | None = None,  # [B] int64
+    ) -> dict[str, torch.Tensor]:
+        """Eval mode: only the outputs of :attr:`DENSE_KEYS` (``heatmap``, edge fused, and ``horizon`` with the
+        complementary branch), equal to :meth:`forward`'s; 2 of the 11 released stems instead of all."""
+        names = tuple(n for n in ("cls", "horizon") if n in self.stems.names)
+        stems = self.stems.dense(features, names)
+        heatmap = self.cls_out(stems["cls"])  # [B, C, Ho, Wo]
+        if self.edge_fusion is not None:
+            self._check_edges(edge_indices, edge_len)
+            heatmap = self.edge_fusion.fuse(self.edge_fusion.heatmap, stems["cls"], heatmap, edge_indices, edge_len)
+        out = {"heatmap": heatmap}
+        if self.complementary is not None:
+            out["horizon"] = self.complementary.horizon_map(features, stems)  # [B, 1, Ho, Wo]
+        return out
+
+    def maps_at(
+        self,
+        features: torch.Tensor,  # [B, 64, Ho, Wo]
+        pix: torch.Tensor,  # [B, K] int64 flat output pixels
+        edge_indices: torch.Tensor | None = None,  # [B, E, 2] int64
+        edge_len: torch.Tensor | None = None,  # [B] int64
+    ) -> dict[str, torch.Tensor]:
+        """Eval mode: every output of :meth:`forward` but :attr:`DENSE_KEYS`, computed at ``pix`` only:
+        ``key: [B, K, ch]``, equal to ``gather_at(forward(...)[key], pix)`` (the 3D offset's edge correction
+        from its stem on the border loop). The exported graph's per-object heads
+        (:class:`monocd.deploy.export.PeakGraph`): about 80 of the released network's 198 GFLOPs less."""
+        names = tuple(n for n in self.stems.names if n not in ("cls", "horizon"))
+        at = self.stems.at(features, pix, names)  # name: [B, K, W]
+        out = {key: pointwise(conv, at[self.group_of[key]]) for key, conv in self.outputs.items()}
+        if self.edge_fusion is not None:
+            self._check_edges(edge_indices, edge_len)
+            out["offset_3d"] = out["offset_3d"] + self.edge_fusion.offset_at(self.stems, features, pix, edge_indices,
+                                                                             edge_len)
+        if self.complementary is not None:
+            out.update(self.complementary.comp_at(features, pix, at))
+        return out
+
+    def _check_edges(self, edge_indices: torch.Tensor | None, edge_len: torch.Tensor | None) -> None:
+        if edge_indices is None or edge_len is None:
+            raise MonocdError("edge fusion is enabled: forward needs edge_indices and edge_len (spec §2.6)")

@@ -26,7 +26,7 @@ from monocd.engine.checkpoint import atomic_save
 from monocd.engine.config import config_to_dict, load_config
 from monocd.engine.predictor import Predictor
 from monocd.errors import MonocdError
-from monocd.models.decode import extract_peaks, valid_region_mask
+from monocd.models.decode import extract_peaks, gather_at, valid_region_mask
 from tests.conftest import KITTI_FIXTURE
 
 TINY = "configs/tiny_cpu.yaml"
@@ -92,17 +92,18 @@ def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("onnx")
     cache: dict = {}
 
-    def get(profile: str, route: str):
-        if (profile, route) not in cache:
+    def get(profile: str, route: str, raw_maps: bool = True):
+        """``raw_maps``: every map whole (dense heads); else the default export (MonoFlex: sparse heads)."""
+        if (profile, route, raw_maps) not in cache:
             cfg = load_config(TINY, list(COMMON + PROFILES[profile]))
             model = conditioned_network(cfg)
             ckpt = root / f"{profile}.pth"
             atomic_save({"model": model.state_dict(), "config": config_to_dict(cfg)}, ckpt)
-            out = root / f"{profile}_{route}.onnx"
-            args = ["export", "--ckpt", str(ckpt), "--out", str(out), "--route", route, "--raw-maps"]
-            assert main(args + (["--dynamic"] if route == "standard" else [])) == 0
-            cache[profile, route] = (cfg, model, ckpt, out)
-        return cache[profile, route]
+            out = root / f"{profile}_{route}{'_raw' if raw_maps else ''}.onnx"
+            args = ["export", "--ckpt", str(ckpt), "--out", str(out), "--route", route]
+            assert main(args + (["--raw-maps"] if raw_maps else []) + (["--dynamic"] if route == "standard" else [])) == 0
+            cache[profile, route, raw_maps] = (cfg, model, ckpt, out)
+        return cache[profile, route, raw_maps]
 
     return get
 
@@ -182,9 +183,73 @@ def numeric_fields(path):
     return rows
 
 
-@pytest.mark.parametrize(("profile", "route"), CASES)
-def test_predict_onnx_gives_the_lines_of_predict_ckpt(exported, profile, route, tmp_path):
-    _, _, ckpt, path = exported(profile, route)
+SPARSE_CASES = [("released", "native"), ("released", "standard"), ("fast", "native")]
+
+
+@pytest.mark.parametrize(("profile", "route"), SPARSE_CASES)
+def test_sparse_heads_graph_gives_the_dense_networks_values_at_the_peaks(exported, profile, route):
+    """The default MonoFlex / MonoCD export computes the per-object heads at the K peaks only: its outputs are
+    the dense torch network's maps read at the same peaks, and decode to the same boxes."""
+    cfg, model, _, path = exported(profile, route, raw_maps=False)
+    proto = onnx.load(str(path))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert json.loads(meta["monocd.sparse_heads"]) is True
+    net = OnnxNetwork(path, providers=["CPUExecutionProvider"])
+    assert [o.name for o in proto.graph.output] == [*PEAK_OUTPUTS, *net.peak_keys, "horizon_map"]
+    assert "offset_3d" in net.peak_keys and "comp_log_sigma" in net.peak_keys
+    batch = 2 if route == "standard" else 1
+    x = frame_inputs(batch)
+    if batch == 2:
+        x["image"][1] = torch.flip(x["image"][1], dims=(-1,))
+    got = net(*x.values())
+    with torch.no_grad():
+        ref = model(*net_inputs(x))  # the dense forward
+    Ho, Wo = ref["heatmap"].shape[-2:]
+    region = valid_region_mask(pad=x["pad"].float(), image_size=x["image_size"], down_ratio=4, out_size=(Wo, Ho))
+    heat, cls, pix = extract_peaks(ref["heatmap"], cfg.decode.max_detections, region)
+    assert torch.equal(got["classes"], cls) and torch.equal(got["indices"], pix)
+    loop = x["edge_indices"][..., 1] * Wo + x["edge_indices"][..., 0]
+    assert torch.isin(pix, loop[:, : int(x["edge_len"][0])]).any()  # some peaks carry the edge correction
+    for key in net.peak_keys:
+        diff = (got[key] - gather_at(ref[key], pix)).abs().max().item()
+        assert diff < 1e-4, (key, diff)
+    assert (got["horizon_map"] - ref["horizon"]).abs().max().item() < 1e-4
+    kw = build.decode_kwargs(cfg)
+    cam = {"P2": torch.tensor([[[60.0, 0, 64, 0], [0, 60.0, 30, 0], [0, 0, 1, 0]]]).expand(batch, 3, 4),
+           "pad": torch.tensor([[5, 5]]).expand(batch, 2), "image_size": torch.tensor([[118, 54]]).expand(batch, 2)}
+    decode = build.host_decode(cfg)
+    det_t = decode(ref, **cam, **kw)
+    det_o = decode_onnx_outputs(got, decode_fn=decode, peak_keys=net.peak_keys, map_size=net.map_size, **cam, **kw)
+    assert det_t["valid"].any()
+    for key, value in det_t.items():
+        if value.dtype in (torch.bool, torch.int64):
+            assert torch.equal(det_o[key], value), key
+        else:
+            torch.testing.assert_close(det_o[key], value, rtol=1e-4, atol=1e-4, equal_nan=True, msg=key)
+
+
+def test_dense_heads_switch_and_hosts_without_sparse_heads(exported, tmp_path):
+    _, model, _, _ = exported("fast", "native")
+    dense = export_onnx(model, tmp_path / "dense.onnx", canvas=CANVAS, sparse_heads=False)
+    sparse = export_onnx(model, tmp_path / "sparse.onnx", canvas=CANVAS)
+    assert not dense.sparse_heads and sparse.sparse_heads and dense.outputs == sparse.outputs
+    assert max(sparse.max_abs_diff.values()) < 1e-4  # checked against the dense torch forward
+    # the fused stem convolution: all 10 stems of width 8 (the paper horizon head has none) in the dense graph;
+    # in the sparse one only the class stem is a convolution over the map
+    stems = model.heads.stems
+    assert len(stems.names) == 10 and stems.width == 8
+    def conv_widths(path):  # output channels of every Conv node, from ONNX shape inference
+        proto = onnx.shape_inference.infer_shapes(onnx.load(str(path)))
+        dims = {v.name: v.type.tensor_type.shape.dim for v in [*proto.graph.value_info, *proto.graph.output]}
+        return sorted({dims[n.output[0]][1].dim_value for n in proto.graph.node if n.op_type == "Conv"})
+    assert 80 in conv_widths(tmp_path / "dense.onnx") and 80 not in conv_widths(tmp_path / "sparse.onnx")
+    _, dle, _, _ = exported("monodle", "native")
+    assert not export_onnx(dle, tmp_path / "dle.onnx", canvas=CANVAS, verify=False).sparse_heads  # dense: no maps_at
+
+
+@pytest.mark.parametrize(("profile", "route", "raw_maps"), [(p, r, True) for p, r in CASES] + [("released", "native", False)])
+def test_predict_onnx_gives_the_lines_of_predict_ckpt(exported, profile, route, raw_maps, tmp_path):
+    _, _, ckpt, path = exported(profile, route, raw_maps)
     common = ["--images", str(IMAGES / "*.png"), "--calib", str(CALIB)]
     assert main(["predict", "--ckpt", str(ckpt), *common, "--out", str(tmp_path / "torch")]) == 0
     assert main(["predict", "--onnx", str(path), *common, "--out", str(tmp_path / "onnx"), "--device", "cpu"]) == 0
