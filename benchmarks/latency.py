@@ -17,7 +17,8 @@ channels_last and torch.compile of the fast path.
 
 onnxruntime rows (``--onnx``, default on when onnxruntime is installed; ``--no-onnx`` skips them): the
 same weights exported by ``monocd.deploy.export`` on both routes (``ort_native``: ONNX DeformConv,
-``ort_standard``: GridSample), run with ``--ort-threads`` intra-op threads (default: ``--threads``) and
+``ort_standard``: GridSample; both with the per-object heads at the K peaks, the graph `monocd export` writes;
+``ort_native_dense``: the native route with every head dense, `--dense-heads`), run with ``--ort-threads`` intra-op threads (default: ``--threads``) and
 ``--ort-optimization`` (default ``all`` = ORT_ENABLE_ALL), timed in the same interleaved rounds as the
 torch variants. Their graph includes the peak stage (max-pool + top-K + gathers); their decode is
 the host's decoder read at the graph's peaks (``monocd.deploy.onnx_runner.decode_onnx_outputs``; the torch
@@ -294,8 +295,10 @@ def extra_rows(model: MonoCD, x: dict, args: argparse.Namespace, device: torch.d
     decode_fn = host_class(args.host).decode
     pad, size = x["pad"], x["image_size"]
     set_variant(model, "fast", device)
-    networks: list[tuple[str, str, MonoCD, dict[str, torch.Tensor]]] = [
-        ("ort_native", "native", model, ref), ("ort_standard", "standard", model, ref)]
+    # (row, route, network, its torch outputs, sparse heads: the per-object heads at the K peaks only)
+    networks: list[tuple[str, str, MonoCD, dict[str, torch.Tensor], bool]] = [
+        ("ort_native", "native", model, ref, True), ("ort_native_dense", "native", model, ref, False),
+        ("ort_standard", "standard", model, ref, True)]
     rows: dict[str, dict] = {}
     if args.plain:
         plain = build(device, args.head_conv, host=args.host, complementary=not args.no_complementary, neck="plain")
@@ -304,7 +307,7 @@ def extra_rows(model: MonoCD, x: dict, args: argparse.Namespace, device: torch.d
         rows["plain_fast"] = {"run": lambda: plain(image, ei, el), "decode_s": None,  # the torch decode
                               "info": {"profile": "plain-conv neck (another network: its own training)",
                                        "runtime": "torch, fused stems"}}
-        networks.append(("plain_ort", "native", plain, plain_ref))
+        networks.append(("plain_ort", "native", plain, plain_ref, True))
     tmp = tempfile.mkdtemp(prefix="monocd_latency_")
     result["onnxruntime"] = {"graph_optimization_level": args.ort_optimization, "intra_op_threads": threads,
                              "inter_op_threads": 1, "batch": 1, "export_s": {}, "max_abs_diff_vs_torch": {},
@@ -312,9 +315,9 @@ def extra_rows(model: MonoCD, x: dict, args: argparse.Namespace, device: torch.d
     import onnxruntime
 
     result["onnxruntime"]["version"] = onnxruntime.__version__
-    for name, route, net, net_ref in networks:
+    for name, route, net, net_ref, sparse in networks:
         t0 = time.perf_counter()
-        exp = export_onnx(net, f"{tmp}/{name}.onnx", canvas=canvas, route=route, verify=False)
+        exp = export_onnx(net, f"{tmp}/{name}.onnx", canvas=canvas, route=route, verify=False, sparse_heads=sparse)
         result["onnxruntime"]["export_s"][name] = time.perf_counter() - t0
         session = OnnxNetwork(exp.path, providers=["CPUExecutionProvider"], threads=threads,
                               optimization=args.ort_optimization)
@@ -338,8 +341,9 @@ def extra_rows(model: MonoCD, x: dict, args: argparse.Namespace, device: torch.d
         profile = ("released weights, DCN neck" if net is model
                    else "plain-conv neck (another network: its own training)")
         ops = ", ".join(o for o in ("DeformConv", "GridSample") if o in exp.ops) or "no deformable op"
+        heads = "per-object heads at the K peaks" if exp.sparse_heads else "dense heads"
         rows[name] = {"run": lambda s=session: s(image, ei, el, pad, size), "decode_s": t_dec,
-                      "info": {"profile": profile, "runtime": f"onnxruntime, {route} route ({ops})"}}
+                      "info": {"profile": profile, "runtime": f"onnxruntime, {route} route ({ops}), {heads}"}}
     return rows
 
 
