@@ -270,22 +270,26 @@ def test_predict_onnx_gives_the_lines_of_predict_ckpt(exported, profile, route, 
     assert n_lines > 0
 
 
-def test_fp16_model_is_valid_and_close(exported):
-    _, model, _, path = exported("fast", "native")
+@pytest.mark.parametrize("raw_maps", [True, False])
+def test_fp16_model_is_valid_and_close(exported, raw_maps):
+    _, model, _, path = exported("fast", "native", raw_maps)
     half = to_fp16(onnx.load(str(path)))
     onnx.checker.check_model(half, full_check=True)
     dtypes = {init.data_type for init in half.graph.initializer}
     assert onnx.TensorProto.FLOAT16 in dtypes
     assert [i.type.tensor_type.elem_type for i in half.graph.input][0] == onnx.TensorProto.FLOAT  # fp32 inputs
-    half_path = path.with_name("fast_fp16.onnx")
+    half_path = path.with_name(f"fast_fp16_{raw_maps}.onnx")
     onnx.save(half, str(half_path))
     x = frame_inputs()
     got = OnnxNetwork(half_path, providers=["CPUExecutionProvider"])(*x.values())
     with torch.no_grad():
         ref = model(*net_inputs(x))
-    for key in ("heatmap", "dims", "horizon"):
-        scale = ref[key].abs().max().item()
-        assert (got[key + "_map"].float() - ref[key]).abs().max().item() < 2e-2 * max(1.0, scale), key
+    for key in ("heatmap", "dims", "horizon", "keypoints"):
+        scale = max(1.0, ref[key].abs().max().item())
+        if raw_maps:
+            assert (got[key + "_map"].float() - ref[key]).abs().max().item() < 2e-2 * scale, key
+        elif key in ("dims", "keypoints"):  # the sparse heads' values at the graph's peaks
+            assert (got[key].float() - gather_at(ref[key], got["indices"])).abs().max().item() < 2e-2 * scale, key
 
 
 def test_export_rejects_bad_settings(exported):
