@@ -243,6 +243,13 @@ def test_dense_heads_switch_and_hosts_without_sparse_heads(exported, tmp_path):
         dims = {v.name: v.type.tensor_type.shape.dim for v in [*proto.graph.value_info, *proto.graph.output]}
         return sorted({dims[n.output[0]][1].dim_value for n in proto.graph.node if n.op_type == "Conv"})
     assert 80 in conv_widths(tmp_path / "dense.onnx") and 80 not in conv_widths(tmp_path / "sparse.onnx")
+    # the command's switch, read back from the model's metadata
+    _, _, ckpt, _ = exported("fast", "native")
+    for flag, expected in ((["--dense-heads"], False), ([], True)):
+        out = tmp_path / f"cli{len(flag)}.onnx"
+        assert main(["export", "--ckpt", str(ckpt), "--out", str(out), "--no-verify", *flag]) == 0
+        meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+        assert json.loads(meta["monocd.sparse_heads"]) is expected
     _, dle, _, _ = exported("monodle", "native")
     assert not export_onnx(dle, tmp_path / "dle.onnx", canvas=CANVAS, verify=False).sparse_heads  # dense: no maps_at
 
