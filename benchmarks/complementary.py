@@ -99,8 +99,7 @@ def run(args: argparse.Namespace) -> dict:
     if with_variants:
         arms += list(VARIANTS)
     warm_n, fine_n = plan["warm_iterations"], plan["fine_iterations"]
-    chunk = max(1, warm_n // 4) if not args.smoke else warm_n
-    cap = warm_n + 2 * chunk if not args.smoke else warm_n
+    chunk, cap = P.warm_chunks(warm_n) if not args.smoke else (warm_n, warm_n)
     epochs = math.ceil((cap + fine_n) / ipe) + 1
     print(json.dumps({"probe_s_per_iteration": {k: round(v, 3) for k, v in rates.items()},
                       "scoring_s": round(eval_s, 1), "warm_iterations": warm_n, "fine_iterations": fine_n,

@@ -152,6 +152,14 @@ def merge_beats_branches(s: Scores) -> tuple[bool, dict]:
     return len(branch) > 1 and maes["merged"] < min(branch), maes
 
 
+def warm_chunks(planned: int, parts: int = 4, extra: int = 2) -> tuple[int, int]:
+    """``(chunk, cap)`` of a warm start planned at ``planned`` iterations: ``parts`` chunks reach the plan (the
+    chunk rounded up, so that the check "at or after planned" falls on the plan's last chunk and not one chunk
+    later) and at most ``extra`` chunks more are allowed while the criterion is not met."""
+    chunk = max(1, math.ceil(planned / parts))
+    return chunk, planned + extra * chunk
+
+
 def warm_start(cfg: Config, out: Path, *, planned: int, chunk: int, cap: int, device: str, log=say) -> dict:
     """Train the shared baseline ``cfg`` into ``out`` in chunks until :func:`merge_beats_branches` holds at or
     after ``planned`` iterations (checked after every chunk from ``planned // 2`` on), or ``cap`` is reached."""

@@ -97,8 +97,7 @@ def run(args: argparse.Namespace) -> dict:
     for host in hosts:
         plain, cd = arms(host)
         warm_n, fine_n = plans[host]["warm_iterations"], plans[host]["fine_iterations"]
-        chunk = max(1, warm_n // 4) if not args.smoke else warm_n
-        cap = warm_n + 2 * chunk if not args.smoke else warm_n
+        chunk, cap = P.warm_chunks(warm_n) if not args.smoke else (warm_n, warm_n)
         epochs = math.ceil((cap + fine_n) / ipe) + 1
         print(f"[table2] {host}: warm start {warm_n} iterations, arms {fine_n}", flush=True)
         init = [f"solver.init_weights={args.warm_init}", "solver.init_only=[backbone,neck]"] if args.warm_init else []

@@ -141,3 +141,14 @@ def test_warm_start_continues_a_restarted_run(tmp_path, monkeypatch):
     assert w["iterations"] == 945 and w["criterion_met"] and not w["vacuous"]
     assert [h["iterations"] for h in w["history"]] == [378, 567, 756, 945]
     assert json.loads((out / "warm_history.json").read_text()) == w["history"]
+
+
+def test_warm_chunks_reach_the_plan_on_the_last_chunk():
+    # 757 planned: 4 chunks of 190 end at 760 (floor division gave 189: 756 < 757, so one chunk more, 945)
+    assert P.warm_chunks(757) == (190, 757 + 380)
+    assert P.warm_chunks(496) == (124, 496 + 248)  # divisible: exactly 4 chunks
+    assert P.warm_chunks(862) == (216, 862 + 432)
+    assert P.warm_chunks(3) == (1, 5) and P.warm_chunks(1, parts=4) == (1, 3)
+    for planned in range(1, 200):
+        chunk, cap = P.warm_chunks(planned)
+        assert planned <= 4 * chunk < planned + 4 and cap == planned + 2 * chunk
