@@ -113,6 +113,23 @@ def frame_inputs(batch: int = 1) -> dict[str, torch.Tensor]:
     return example_inputs(CANVAS, 4, batch=batch, seed=3, image_size=(118, 54))
 
 
+def assert_same_detections(cfg, ref: dict, got: dict, net: OnnxNetwork, batch: int) -> None:
+    """The host's decoder on the torch maps ``ref`` and on the graph's outputs ``got`` (read at its peaks)
+    gives identical detections, some of them valid."""
+    kw = build.decode_kwargs(cfg)
+    cam = {"P2": torch.tensor([[[60.0, 0, 64, 0], [0, 60.0, 30, 0], [0, 0, 1, 0]]]).expand(batch, 3, 4),
+           "pad": torch.tensor([[5, 5]]).expand(batch, 2), "image_size": torch.tensor([[118, 54]]).expand(batch, 2)}
+    decode = build.host_decode(cfg)
+    det_t = decode(ref, **cam, **kw)
+    det_o = decode_onnx_outputs(got, decode_fn=decode, peak_keys=net.peak_keys, map_size=net.map_size, **cam, **kw)
+    assert det_t["valid"].any()
+    for key, value in det_t.items():
+        if value.dtype in (torch.bool, torch.int64):
+            assert torch.equal(det_o[key], value), key
+        else:
+            torch.testing.assert_close(det_o[key], value, rtol=1e-4, atol=1e-4, equal_nan=True, msg=key)
+
+
 CASES = [("released", "native"), ("released", "standard"), ("fast", "native"), ("monodle", "native"),
          ("monocon", "native")]
 
@@ -161,19 +178,7 @@ def test_raw_maps_peaks_and_boxes_equal_torch(exported, profile, route):
     heat, cls, pix = extract_peaks(ref["heatmap"], cfg.decode.max_detections, region)
     assert torch.equal(got["classes"], cls) and torch.equal(got["indices"], pix)
     assert (got["scores"] - heat).abs().max() < 1e-5
-    # the same decode after the peaks: identical detections
-    kw = build.decode_kwargs(cfg)
-    cam = {"P2": torch.tensor([[[60.0, 0, 64, 0], [0, 60.0, 30, 0], [0, 0, 1, 0]]]).expand(batch, 3, 4),
-           "pad": torch.tensor([[5, 5]]).expand(batch, 2), "image_size": torch.tensor([[118, 54]]).expand(batch, 2)}
-    decode = build.host_decode(cfg)
-    det_t = decode(ref, **cam, **kw)
-    det_o = decode_onnx_outputs(got, decode_fn=decode, peak_keys=net.peak_keys, map_size=net.map_size, **cam, **kw)
-    assert det_t["valid"].any()
-    for key, value in det_t.items():
-        if value.dtype in (torch.bool, torch.int64):
-            assert torch.equal(det_o[key], value), key
-        else:
-            torch.testing.assert_close(det_o[key], value, rtol=1e-4, atol=1e-4, equal_nan=True, msg=key)
+    assert_same_detections(cfg, ref, got, net, batch)  # the same decode after the peaks
 
 
 def numeric_fields(path):
@@ -214,18 +219,7 @@ def test_sparse_heads_graph_gives_the_dense_networks_values_at_the_peaks(exporte
         diff = (got[key] - gather_at(ref[key], pix)).abs().max().item()
         assert diff < 1e-4, (key, diff)
     assert (got["horizon_map"] - ref["horizon"]).abs().max().item() < 1e-4
-    kw = build.decode_kwargs(cfg)
-    cam = {"P2": torch.tensor([[[60.0, 0, 64, 0], [0, 60.0, 30, 0], [0, 0, 1, 0]]]).expand(batch, 3, 4),
-           "pad": torch.tensor([[5, 5]]).expand(batch, 2), "image_size": torch.tensor([[118, 54]]).expand(batch, 2)}
-    decode = build.host_decode(cfg)
-    det_t = decode(ref, **cam, **kw)
-    det_o = decode_onnx_outputs(got, decode_fn=decode, peak_keys=net.peak_keys, map_size=net.map_size, **cam, **kw)
-    assert det_t["valid"].any()
-    for key, value in det_t.items():
-        if value.dtype in (torch.bool, torch.int64):
-            assert torch.equal(det_o[key], value), key
-        else:
-            torch.testing.assert_close(det_o[key], value, rtol=1e-4, atol=1e-4, equal_nan=True, msg=key)
+    assert_same_detections(cfg, ref, got, net, batch)
 
 
 def test_dense_heads_switch_and_hosts_without_sparse_heads(exported, tmp_path):
