@@ -100,7 +100,7 @@ class PeakGraph(nn.Module):
         image_size: Tensor,  # [B, 2] int64 (W, H)
     ) -> tuple[Tensor, ...]:
         if self.sparse_heads:
-            features = self.network.neck(self.network.backbone(image))  # [B, 64, Ho, Wo]
+            features = self.network.features(image)  # [B, 64, Ho, Wo]
             outputs = self.network.heads.dense_maps(features, edge_indices, edge_len)  # heatmap, horizon
         else:
             outputs = self.network(image, edge_indices, edge_len) if self.takes_edges else self.network(image)
@@ -117,10 +117,10 @@ class PeakGraph(nn.Module):
 
 
 def supports_sparse_heads(network: nn.Module) -> bool:
-    """Whether ``network`` is backbone -> neck -> heads with heads that compute their per-object outputs at
-    given pixels (``dense_maps`` / ``maps_at``: the MonoFlex host)."""
+    """Whether ``network`` is ``features`` -> heads with heads that compute their per-object outputs at given
+    pixels (``dense_maps`` / ``maps_at``: the MonoFlex host)."""
     heads = getattr(network, "heads", None)
-    return all(hasattr(network, m) for m in ("backbone", "neck")) and all(
+    return hasattr(network, "features") and all(
         hasattr(heads, m) for m in ("dense_maps", "maps_at", "DENSE_KEYS"))
 
 

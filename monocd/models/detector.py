@@ -117,8 +117,11 @@ class MonoCD(nn.Module):
         edge_indices: torch.Tensor | None = None,  # [B, E, 2] int64 (x, y) out px
         edge_len: torch.Tensor | None = None,  # [B] int64
     ) -> dict[str, torch.Tensor]:  # raw maps [B, ch, H/4, W/4], see docs/interfaces.md
-        features = self.neck(self.backbone(image))  # [B, 64, H/4, W/4]
-        return self.heads(features, edge_indices, edge_len)
+        return self.heads(self.features(image), edge_indices, edge_len)
+
+    def features(self, image: torch.Tensor) -> torch.Tensor:  # [B, 3, H, W] -> [B, 64, H/4, W/4]
+        """The neck's map that every head reads (backbone -> neck)."""
+        return self.neck(self.backbone(image))
 
 
 def build_model(**kwargs: object) -> MonoCD:
