@@ -20,7 +20,6 @@ model:
   pretrained: true           # ImageNet DLA-34 through timm (or model.pretrained_path=FILE offline)
   neck: dcn
   head_conv: 256
-  edge_fusion: true
 decode:
   max_detections: 50
   score_threshold: 0.2

@@ -15,8 +15,10 @@ model:
   pretrained: true           # ImageNet DLA-34 (the release loads it too)
   neck: plain                # DLAUp with plain 3x3 convs (+ BN + ReLU), no DCN, as released
   head_conv: 256             # every head: 3x3 conv (64 -> 256) + ReLU + 1x1
-  # size_3d regresses (h, w, l) directly: the release's default (meanshape: False); its paper's residual to
-  # the class mean is the host keyword size_residual=True (not a config field)
+  host_options:
+    # size_3d regresses (h, w, l) directly: the release's default (meanshape: False); true: its paper's
+    # residual to the class mean
+    size_residual: false
 decode:
   max_detections: 50
   score_threshold: 0.2       # on the heatmap score; the reported score is heat * exp(-log sigma)

@@ -49,7 +49,7 @@ from monocd.data.targets import canvas_layout, edge_indices
 from monocd.deploy import DEFAULT_OPSET, MIN_OPSET, ROUTES
 from monocd.errors import MonocdError
 from monocd.models.dcn import ModulatedDeformConv2d
-from monocd.models.decode import extract_peaks, gather_at, valid_region_mask
+from monocd.models.peaks import extract_peaks, gather_at, valid_region_mask
 
 #: The deformable-convolution implementation each route traces.
 ROUTE_DCN_IMPL: dict[str, str] = {"native": "torchvision", "standard": "grid_sample"}
@@ -77,8 +77,8 @@ class PeakGraph(nn.Module):
         super().__init__()
         if sparse_heads and not supports_sparse_heads(network):
             raise MonocdError("export: sparse heads need a network whose heads have dense_maps / maps_at (MonoFlex)")
-        if sparse_heads and not set(map_keys) <= set(network.heads.DENSE_KEYS):
-            raise MonocdError(f"export: sparse heads compute only {network.heads.DENSE_KEYS} whole, not {map_keys}")
+        if sparse_heads and not set(map_keys) <= set(network.heads.dense_keys):
+            raise MonocdError(f"export: sparse heads compute only {network.heads.dense_keys} whole, not {map_keys}")
         self.sparse_heads = sparse_heads
         self.network = network
         self.max_detections = max_detections
@@ -117,11 +117,12 @@ class PeakGraph(nn.Module):
 
 
 def supports_sparse_heads(network: nn.Module) -> bool:
-    """Whether ``network`` is ``features`` -> heads with heads that compute their per-object outputs at given
-    pixels (``dense_maps`` / ``maps_at``: the MonoFlex host)."""
+    """Whether ``network`` is ``features`` -> a host whose heads compute their per-object outputs at given
+    pixels (``Host.supports_sparse_heads``: ``dense_maps`` / ``maps_at``, the MonoFlex host)."""
+    from monocd.models.hosts.base import Host
+
     heads = getattr(network, "heads", None)
-    return hasattr(network, "features") and all(
-        hasattr(heads, m) for m in ("dense_maps", "maps_at", "DENSE_KEYS"))
+    return hasattr(network, "features") and isinstance(heads, Host) and heads.supports_sparse_heads
 
 
 def set_dcn_impl(network: nn.Module, impl: str) -> int:

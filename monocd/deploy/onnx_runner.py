@@ -150,24 +150,24 @@ def dense_outputs(outputs: dict[str, Tensor], *, peak_keys: tuple[str, ...], map
 
 
 def decode_onnx_outputs(outputs: dict[str, Tensor], *, decode_fn, peak_keys: tuple[str, ...],
-                        map_size: tuple[int, int], **decode_kwargs) -> dict[str, Tensor]:
+                        map_size: tuple[int, int], options, P2: Tensor, pad: Tensor, image_size: Tensor,
+                        plane: Tensor | None = None) -> dict[str, Tensor]:
     """Detections from the outputs of an exported graph: ``decode_fn`` (the host's decoder,
     :func:`monocd.engine.build.host_decode`) on :func:`dense_outputs`, read at the graph's peaks
-    (``indices`` / ``classes``). ``decode_kwargs`` as for the decoder (``P2``, ``pad``, ``image_size``, ...;
-    ``max_detections`` is the graph's K and is ignored here). Peaks in the padding are not valid (the
+    (``indices`` / ``classes``). ``options``: the decoder's
+    :class:`~monocd.models.hosts.base.DecodeOptions` (``max_detections`` is the graph's K and is ignored here). Peaks in the padding are not valid (the
     graph already searched only the image, this covers K larger than the image's cells)."""
-    from monocd.models.decode import valid_region_mask
+    from monocd.models.peaks import valid_region_mask
 
-    decode_kwargs.pop("max_detections", None)
-    device = decode_kwargs["dim_mean"].device
+    device = options.dim_mean.device
     outputs = {k: v.to(device) for k, v in outputs.items()}
-    maps = dense_outputs(outputs, peak_keys=peak_keys, map_size=map_size,
-                         num_classes=int(decode_kwargs["dim_mean"].shape[0]))
+    maps = dense_outputs(outputs, peak_keys=peak_keys, map_size=map_size, num_classes=int(options.dim_mean.shape[0]))
     pix = outputs["indices"].long()
-    det = decode_fn(maps, indices=pix, index_cls=outputs["classes"].long(), **decode_kwargs)
+    det = decode_fn(maps, P2=P2, pad=pad, image_size=image_size, plane=plane, options=options, indices=pix,
+                    index_cls=outputs["classes"].long())
     Ho, Wo = map_size
-    region = valid_region_mask(pad=decode_kwargs["pad"].to(device).float(), image_size=decode_kwargs["image_size"],
-                               down_ratio=decode_kwargs.get("down_ratio", 4), out_size=(Wo, Ho))  # [B, Ho, Wo]
+    region = valid_region_mask(pad=pad.to(device).float(), image_size=image_size, down_ratio=options.down_ratio,
+                               out_size=(Wo, Ho))  # [B, Ho, Wo]
     det["valid"] = det["valid"] & region.reshape(pix.shape[0], -1).gather(1, pix)
     return det
 
@@ -189,7 +189,7 @@ class OnnxPredictor(Predictor):
 
         outputs = self.model(image, edge_indices, edge_len, camera["pad"], camera["image_size"])
         return decode_onnx_outputs(outputs, decode_fn=host_decode(self.cfg), peak_keys=self.model.peak_keys,
-                                   map_size=self.model.map_size, **camera, **self.kwargs)
+                                   map_size=self.model.map_size, options=self.options, **camera)
 
 
 def onnx_predictor(path: str | Path, device: str | None = None, camera_height: float | None = None,

@@ -117,7 +117,7 @@ def host_ablations(cfg: Config) -> dict[str, dict]:
     ``comp_forms``)."""
     if not cfg.model.complementary or cfg.model.horizon_only:
         return {}
-    forms = getattr(build.host_class(cfg.model.host), "comp_forms", ("eq14", "z_glo", "eq15"))
+    forms = build.host_class(cfg.model.host).comp_forms
     return {name: over for name, over in ABLATIONS.items() if over.get("comp_form", "eq14") in forms}
 
 
@@ -407,15 +407,14 @@ def depth_error_sources(cfg: Config, model: torch.nn.Module, device: torch.devic
     from monocd.models.complementary import out_to_img
     from monocd.models.decode import branch_depths
 
-    if cfg.model.host != "monoflex":
+    if not build.host_class(cfg.model.host).supports_error_sources:
         raise MonocdError(f"depth_error_sources reads MonoFlex's 10 keypoints; model.host is {cfg.model.host!r}")
 
     was_training = model.training
     model.eval()
-    kwargs = build.decode_kwargs(cfg)
-    kwargs["dim_mean"] = kwargs["dim_mean"].to(device)
+    options = build.decode_options(cfg, device)
     decode = build.host_decode(cfg)
-    r = int(kwargs["down_ratio"])
+    r = int(options.down_ratio)
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False,
                                          num_workers=min(cfg.data.num_workers, 2), collate_fn=build.collate)
     z_all: dict[str, list] = {k: [] for k in ERROR_SOURCES}
@@ -429,7 +428,7 @@ def depth_error_sources(cfg: Config, model: torch.nn.Module, device: torch.devic
         outputs = model(batch["image"], batch["edge_indices"], batch["edge_len"])
         Wo = outputs["heatmap"].shape[-1]
         idx = build.object_index(cfg, batch, Wo)  # [B, M] the host's object peaks
-        at = decode(outputs, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], **kwargs,
+        at = decode(outputs, P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], options=options,
                     indices=idx, index_cls=batch["cls"])
         pad = batch["pad"].float()[:, None, None, :]  # [B, 1, 1, 2]
         kp_true = out_to_img(batch["center"].float()[:, :, None, :] + batch["keypoints"].float(), pad, r)  # [B, M, 10, 2]

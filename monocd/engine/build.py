@@ -7,6 +7,7 @@ but the config (layers: config < build < inference < analysis < pictures < repor
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from monocd.engine.config import Config, config_to_dict, load_config, replace
 from monocd.errors import MonocdError
 from monocd.models.detector import MonoCD
 from monocd.models.hosts import host_class
+from monocd.models.hosts.base import ComplementaryWeights, DecodeOptions, LossOptions, option_fields
 
 #: KITTI class means (h, w, l) in metres; spec §2.4 gives the Car mean (the release's DIMENSION_MEAN).
 CLASS_DIM_MEAN: dict[str, tuple[float, float, float]] = {
@@ -71,10 +73,15 @@ def build_model(cfg: Config) -> MonoCD:
     m = cfg.model
     return MonoCD(
         num_classes=len(cfg.data.classes), head_conv=m.head_conv, neck=m.neck, dcn_impl=m.dcn_impl,
-        horizon_profile=m.horizon_profile, complementary=m.complementary, edge_fusion=m.edge_fusion,
-        pretrained=m.pretrained, pretrained_path=m.pretrained_path, backbone=m.backbone, host=m.host,
-        horizon_only=m.horizon_only,
+        horizon_profile=m.horizon_profile, complementary=m.complementary, pretrained=m.pretrained,
+        pretrained_path=m.pretrained_path, backbone=m.backbone, host=m.host, horizon_only=m.horizon_only,
+        host_options=host_options(cfg),
     )
+
+
+def host_options(cfg: Config):
+    """The configured host's ``Options`` (``model.host_options``; unset fields keep the host's defaults)."""
+    return host_class(cfg.model.host).options_of(dict(cfg.model.host_options))
 
 
 def branch_names(cfg: Config) -> tuple[str, ...]:
@@ -85,49 +92,70 @@ def branch_names(cfg: Config) -> tuple[str, ...]:
 
 
 def object_index(cfg: Config, batch: dict, Wo: int) -> torch.Tensor:
-    """``[B, M]`` flat output pixels where the host reads its ground-truth objects: ``Host.object_index`` when
-    it has one (MonoCon: its 2D-centre peaks), else the 3D-centre peaks ``center``."""
-    host = host_class(cfg.model.host)
-    if hasattr(host, "object_index"):
-        return host.object_index(batch, Wo)
-    return batch["center"][..., 1] * Wo + batch["center"][..., 0]
+    """``[B, M]`` flat output pixels where the host reads its ground-truth objects (``Host.object_index``:
+    the 3D-centre peaks ``center``, MonoCon its 2D-centre peaks)."""
+    return host_class(cfg.model.host).object_index(batch, Wo)
 
 
 def host_decode(cfg: Config) -> Callable[..., dict]:
-    """The configured host's decoder (``decode(outputs, P2=, pad=, image_size=, **decode_kwargs(cfg))``)."""
+    """The configured host's decoder: ``decode(outputs, P2=, pad=, image_size=, options=decode_options(cfg))``."""
     return host_class(cfg.model.host).decode
+
+
+def loss_weights(cfg: Config) -> tuple[object, ComplementaryWeights]:
+    """``(host weights, complementary weights)`` from the config's ``loss:`` section (checked at load)."""
+    host = host_class(cfg.model.host)
+    comp_keys = option_fields(ComplementaryWeights)
+    own = {k: v for k, v in cfg.loss.items() if k not in comp_keys}
+    comp = {k: v for k, v in cfg.loss.items() if k in comp_keys}
+    return host.LossWeights(**own), ComplementaryWeights(**comp)
+
+
+def loss_options(cfg: Config, *, dim_mean: torch.Tensor, reducer: Callable | None = None,
+                 num_replicas: int = 1) -> LossOptions:
+    """The typed loss options of this config (built once per training run)."""
+    m = cfg.model
+    own, comp = loss_weights(cfg)
+    return LossOptions(
+        dim_mean=dim_mean, complementary=m.complementary, comp_weights=comp, host_weights=own,
+        host_options=host_options(cfg), camera_height=cfg.data.camera_height, down_ratio=cfg.data.down_ratio,
+        comp_form=m.comp_form, comp_gradient=m.comp_gradient, y_source=m.y_source,
+        horizon_fit=cfg.decode.horizon_fit, horizon_only=m.horizon_only,
+        y_glo_doubled_center=cfg.released_bugs.y_glo_doubled_center, comp_loss_sum=cfg.released_bugs.comp_loss_sum,
+        num_positive_reducer=reducer, num_replicas=num_replicas)
 
 
 def build_loss(cfg: Config, reducer: Callable | None = None, num_replicas: int = 1
                ) -> Callable[[dict, dict], dict]:
     """``loss_fn(outputs, batch) -> dict of named terms`` with the config's weights; under DDP ``reducer``
     sums the normalising counts over the ``num_replicas`` processes."""
-    means = dim_mean(cfg.data.classes)
-    compute_losses = host_class(cfg.model.host).losses
+    host = host_class(cfg.model.host)
+    options = loss_options(cfg, dim_mean=dim_mean(cfg.data.classes), reducer=reducer, num_replicas=num_replicas)
+    host.check_options(options)  # a host that cannot honour an option refuses it before the first step
+    by_device: dict[torch.device, LossOptions] = {}
 
     def loss_fn(outputs: dict, batch: dict) -> dict:
-        return compute_losses(outputs, batch, weights=cfg.loss, dim_mean=means.to(batch["image"].device),
-                              complementary=cfg.model.complementary, camera_height=cfg.data.camera_height,
-                              down_ratio=cfg.data.down_ratio, num_positive_reducer=reducer,
-                              num_replicas=num_replicas, comp_gradient=cfg.model.comp_gradient,
-                              horizon_fit=cfg.decode.horizon_fit, y_source=cfg.model.y_source,
-                              comp_form=cfg.model.comp_form, horizon_only=cfg.model.horizon_only,
-                              y_glo_doubled_center=cfg.released_bugs.y_glo_doubled_center,
-                              comp_loss_sum=cfg.released_bugs.comp_loss_sum)
+        device = batch["image"].device
+        if device not in by_device:
+            by_device[device] = dataclasses.replace(options, dim_mean=options.dim_mean.to(device))
+        return host.losses(outputs, batch, by_device[device])
 
     return loss_fn
 
 
-def decode_kwargs(cfg: Config) -> dict:
-    """Keyword arguments of :func:`monocd.models.decode.decode` for this config (all but the per-batch ones)."""
+def decode_options(cfg: Config, device: torch.device | str | None = None) -> DecodeOptions:
+    """The typed decode options of this config (all but the per-batch camera), with ``dim_mean`` on
+    ``device``; the host refuses here what it cannot honour."""
     dc, m = cfg.decode, cfg.model
-    return dict(dim_mean=dim_mean(cfg.data.classes), complementary=m.complementary and not m.horizon_only,
-                down_ratio=cfg.data.down_ratio, max_detections=dc.max_detections,
-                score_threshold=dc.score_threshold, camera_height=dc.camera_height, horizon_fit=dc.horizon_fit,
-                mask_invalid_groups=dc.mask_invalid_groups,
-                uncertainty_as_confidence=dc.uncertainty_as_confidence,
-                y_source=dc.y_source or m.y_source, comp_form=dc.comp_form or m.comp_form,
-                released_semantics=dc.released_semantics)
+    options = DecodeOptions(
+        dim_mean=dim_mean(cfg.data.classes).to(device or "cpu"), complementary=m.complementary and not m.horizon_only,
+        host_options=host_options(cfg), down_ratio=cfg.data.down_ratio, max_detections=dc.max_detections,
+        score_threshold=dc.score_threshold, camera_height=dc.camera_height, horizon_fit=dc.horizon_fit,
+        mask_invalid_groups=dc.mask_invalid_groups, uncertainty_as_confidence=dc.uncertainty_as_confidence,
+        y_source=dc.y_source or m.y_source, comp_form=dc.comp_form or m.comp_form,
+        released_semantics=dc.released_semantics)
+    host_class(cfg.model.host).check_options(options)
+    return options
 
 
 def make_writer(path: Path):
@@ -181,7 +209,7 @@ def converted_config(kwargs: Mapping[str, object], config: str | Path | None = N
         cfg = load_config(RELEASED_CONFIG)
     else:
         cfg = replace(Config(), data={"horizon_source": "planes"}, model={"horizon_profile": "released"})
-    if cfg.model.host != "monoflex":
+    if not host_class(cfg.model.host).released_variant:
         raise MonocdError(f"the MonoCD release's weights are those of the MonoFlex host, but the config "
                           f"({config or RELEASED_CONFIG.name}) sets model.host={cfg.model.host!r}; the MonoDLE and "
                           "MonoCon releases' own checkpoints are not converted (train them with `monocd train`)")
@@ -190,6 +218,6 @@ def converted_config(kwargs: Mapping[str, object], config: str | Path | None = N
         raise MonocdError(f"the released weights detect {n} classes but the config "
                           f"({config or RELEASED_CONFIG.name}) names {len(cfg.data.classes)} "
                           f"({', '.join(cfg.data.classes)}); pass --config with data.classes of {n} names")
-    model = {k: kwargs[k] for k in ("head_conv", "neck", "horizon_profile", "complementary", "edge_fusion")}
+    model = {k: kwargs[k] for k in ("head_conv", "neck", "horizon_profile", "complementary", "host_options")}
     cfg = replace(cfg, model={**model, "pretrained": False, "pretrained_path": None})
     return config_to_dict(cfg)

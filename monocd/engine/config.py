@@ -20,7 +20,8 @@ import yaml
 
 from monocd.data.targets import FilterConfig
 from monocd.errors import ConfigError
-from monocd.models.losses import LossWeights
+from monocd.models.hosts import HOSTS
+from monocd.models.hosts.base import ComplementaryWeights, option_fields
 
 
 @dataclass(frozen=True)
@@ -57,8 +58,11 @@ class DataSettings:
 
 @dataclass(frozen=True)
 class ModelSettings:
-    # the detector carrying the complementary branch (monocd.models.hosts; docs/hosts.md)
-    host: Literal["monoflex", "monodle", "monocon"] = "monoflex"
+    # the detector carrying the complementary branch: a key of the registry monocd.models.hosts.HOSTS (docs/hosts.md)
+    host: str = "monoflex"
+    # the host's constructor / decode options (its Options dataclass, e.g. monoflex: {edge_fusion: true},
+    # monodle: {size_residual: false}, monocon: {norm: an}); checked against the host's fields
+    host_options: dict[str, Any] = field(default_factory=dict)
     complementary: bool = True  # False: the plain host (for monoflex the MonoFlex baseline)
     # False (an ablation): the complementary depths' losses reach only their sigmas and y's sources, not the
     # keypoints or the 3D height (which they train in the release)
@@ -78,7 +82,6 @@ class ModelSettings:
     neck: Literal["dcn", "plain"] = "dcn"
     dcn_impl: Literal["auto", "torchvision", "grid_sample", "gather"] = "auto"
     head_conv: int = 256
-    edge_fusion: bool = True
 
 
 @dataclass(frozen=True)
@@ -158,7 +161,9 @@ class EvalSettings:
 class Config:
     data: DataSettings = field(default_factory=DataSettings)
     model: ModelSettings = field(default_factory=ModelSettings)
-    loss: LossWeights = field(default_factory=LossWeights)  # spec §5 weights table
+    # loss weights: the host's own terms (its LossWeights, e.g. monoflex's spec §5 table) and the complementary
+    # ones (compensated_depth, horizon_hm); unset keys keep their defaults
+    loss: dict[str, float] = field(default_factory=dict)
     decode: DecodeSettings = field(default_factory=DecodeSettings)
     solver: SolverSettings = field(default_factory=SolverSettings)
     eval: EvalSettings = field(default_factory=EvalSettings)
@@ -178,6 +183,16 @@ def _convert(value: Any, tp: Any, key: str, source: str) -> Any:
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a mapping of {tp.__name__} fields, got {value!r}")
         return _build(tp, value, key, source)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+        vt = args[1] if len(args) == 2 else Any
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ConfigError(f"{where}: keys must be names, got {k!r}")
+            out[k] = v if vt is Any else _convert(v, vt, f"{key}.{k}", source)
+        return out
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
@@ -275,14 +290,42 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 
 def _check(cfg: Config, source: str) -> Config:
-    """Cross-field rules that one field's type cannot express."""
+    """Cross-field rules that one field's type cannot express; the host-dependent sections (``model.host``
+    through the registry, ``model.host_options`` against the host's ``Options``, ``loss`` against its
+    ``LossWeights`` and :class:`~monocd.models.hosts.base.ComplementaryWeights`)."""
+    if cfg.model.host not in HOSTS:
+        raise ConfigError(f"model.host (in {source}): expected one of {', '.join(map(repr, HOSTS))}, "
+                          f"got {cfg.model.host!r}")
+    host = HOSTS[cfg.model.host]
+    options = _build(host.Options, dict(cfg.model.host_options), "model.host_options", source)
+    known = option_fields(host.LossWeights) + option_fields(ComplementaryWeights)
+    unknown = sorted(set(cfg.loss) - set(known))
+    if unknown:
+        raise ConfigError(f"unknown config key {', '.join('loss.' + k for k in unknown)} (in {source}); the "
+                          f"{cfg.model.host} host's loss weights: {', '.join(known)}")
     if cfg.model.horizon_only and not cfg.model.complementary:
         raise ConfigError(f"model.horizon_only (in {source}): needs model.complementary: true (the horizon head)")
-    return cfg
+    given = {k: getattr(options, k) for k in cfg.model.host_options}  # as given (converted); unset keys: defaults
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, host_options=given))
+
+
+def _migrate(data: dict) -> dict:
+    """Older run folders' ``config.yaml`` (and converted checkpoints) wrote ``model.edge_fusion`` (now the
+    MonoFlex host's option): read it as ``model.host_options.edge_fusion`` for a host that has that option; for
+    the others it never had an effect (they have no edge fusion) and is dropped."""
+    model = data.get("model")
+    if isinstance(model, dict) and "edge_fusion" in model:
+        model = dict(model)
+        value = model.pop("edge_fusion")
+        host = HOSTS.get(model.get("host", ModelSettings.host))
+        if host is not None and "edge_fusion" in option_fields(host.Options):
+            model["host_options"] = {"edge_fusion": value, **(model.get("host_options") or {})}
+        data = {**data, "model": model}
+    return data
 
 
 def config_from_dict(data: dict, source: str = "<dict>") -> Config:
-    return _check(_build(Config, data, "", source), source)
+    return _check(_build(Config, _migrate(data), "", source), source)
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
@@ -326,6 +369,10 @@ def save_config(cfg: Config, path: str | Path) -> None:
 
 
 def replace(cfg: Config, **sections) -> Config:
-    """``replace(cfg, data={"root": "x"})``: a copy with some fields of some sections changed."""
-    changed = {name: dataclasses.replace(getattr(cfg, name), **vals) for name, vals in sections.items()}
-    return dataclasses.replace(cfg, **changed)
+    """``replace(cfg, data={"root": "x"})``: a copy with some fields of some sections changed (a mapping
+    section such as ``loss`` is updated key by key), checked again like a loaded config."""
+    changed = {}
+    for name, vals in sections.items():
+        current = getattr(cfg, name)
+        changed[name] = {**current, **vals} if isinstance(current, dict) else dataclasses.replace(current, **vals)
+    return _check(dataclasses.replace(cfg, **changed), "<replace>")

@@ -12,6 +12,7 @@ Under DDP each rank runs its share of the frames and rank 0 gathers the results.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -91,10 +92,10 @@ def _shard(n: int) -> list[int]:
 class _Collector:
     """The read-outs of one decode setting, batch by batch."""
 
-    def __init__(self, kwargs: dict, classes: tuple[str, ...], branches: tuple[str, ...], records: bool,
+    def __init__(self, options, classes: tuple[str, ...], branches: tuple[str, ...], records: bool,
                  detection_records: bool, decode: Callable[..., dict],
                  object_index: Callable[[dict, int], torch.Tensor]) -> None:
-        self.kwargs, self.classes, self.branches = kwargs, classes, branches
+        self.options, self.classes, self.branches = options, classes, branches  # options: DecodeOptions
         self.decode, self.object_index = decode, object_index  # the host's decoder and object peaks
         self.records, self.detection_records = records, detection_records
         self.detections: dict[str, list] = {}
@@ -103,11 +104,10 @@ class _Collector:
         self.parts: list[BranchRecords] = []
 
     def add(self, outputs: dict, batch: dict) -> None:
-        kwargs = self.kwargs
-        common = dict(P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"])
-        if kwargs.get("y_source") == "plane":
+        common = dict(P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], options=self.options)
+        if self.options.y_source == "plane":
             common["plane"] = batch["ground_plane"]
-        det = self.decode(outputs, **common, **kwargs)
+        det = self.decode(outputs, **common)
         for b, fid in enumerate(batch["frame_id"]):
             self.detections[fid] = to_kitti_objects(det, b, self.classes)
             self.horizons[fid] = tuple(float(v) for v in det["horizon_line"][b].cpu())
@@ -116,7 +116,7 @@ class _Collector:
         if self.records and batch["mask"].any():
             Wo = outputs["heatmap"].shape[-1]
             idx = self.object_index(batch, Wo)  # [B, M] flat out px of the host's object peaks
-            at = self.decode(outputs, **common, **kwargs, indices=idx, index_cls=batch["cls"])
+            at = self.decode(outputs, **common, indices=idx, index_cls=batch["cls"])
             m = batch["mask"]
             self.parts.append(BranchRecords(
                 branches=self.branches,
@@ -152,14 +152,13 @@ def predict_split(cfg: Config, model: torch.nn.Module, device: torch.device, dat
     """
     was_training = model.training
     model.eval()
-    base = build.decode_kwargs(cfg)
-    base["dim_mean"] = base["dim_mean"].to(device)
+    base = dataclasses.replace(build.decode_options(cfg, device), **(decode_overrides or {}))
     branches = build.branch_names(cfg)  # the host's own branches, then its complementary ones
     classes = tuple(cfg.data.classes)
     host = dict(decode=build.host_decode(cfg), object_index=lambda batch, Wo: build.object_index(cfg, batch, Wo))
-    main = _Collector({**base, **(decode_overrides or {})}, classes, branches, records, detection_records, **host)
-    others = {name: _Collector({**base, **(decode_overrides or {}), **over}, classes, branches, records,
-                               detection_records, **host) for name, over in (decode_variants or {}).items()}
+    main = _Collector(base, classes, branches, records, detection_records, **host)
+    others = {name: _Collector(dataclasses.replace(base, **over), classes, branches, records, detection_records, **host)
+              for name, over in (decode_variants or {}).items()}
     subset = torch.utils.data.Subset(dataset, _shard(len(dataset)))
     loader = DataLoader(subset, batch_size=batch_size, shuffle=False, num_workers=min(cfg.data.num_workers, 2),
                         collate_fn=build.collate)

@@ -8,6 +8,7 @@ result says which was done. Boxes always come back in the pixels and camera fram
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,12 +55,11 @@ class Predictor:
         self.cfg = cfg
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
-        self.kwargs = build.decode_kwargs(cfg)
-        self.kwargs["dim_mean"] = self.kwargs["dim_mean"].to(self.device)
+        self.options = build.decode_options(cfg, self.device)  # DecodeOptions
         if camera_height is not None:
-            self.kwargs["camera_height"] = float(camera_height)
-        if self.kwargs["y_source"] == "plane":  # a single image has no ground-truth plane
-            self.kwargs["y_source"] = "horizon"
+            self.options = dataclasses.replace(self.options, camera_height=float(camera_height))
+        if self.options.y_source == "plane":  # a single image has no ground-truth plane
+            self.options = dataclasses.replace(self.options, y_source="horizon")
 
     @staticmethod
     def from_checkpoint(path: str | Path, device: str = "cpu", camera_height: float | None = None, *,
@@ -83,7 +83,7 @@ class Predictor:
                **camera: torch.Tensor) -> dict[str, torch.Tensor]:
         """Network + decode of a padded batch (``camera``: P2, pad, image_size); the ONNX predictor
         (:class:`monocd.deploy.onnx_runner.OnnxPredictor`) overrides this."""
-        return build.host_decode(self.cfg)(self.model(image, edge_indices, edge_len), **camera, **self.kwargs)
+        return build.host_decode(self.cfg)(self.model(image, edge_indices, edge_len), **camera, options=self.options)
 
     @torch.no_grad()
     def __call__(self, image: np.ndarray, P2: np.ndarray) -> Prediction:

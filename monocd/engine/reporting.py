@@ -36,12 +36,10 @@ def log_images(writer, cfg: Config, model: torch.nn.Module, device: torch.device
     model.eval()
     with torch.no_grad():
         out = model(sample["image"].to(device), sample["edge_indices"].to(device), sample["edge_len"].to(device))
-        kw = build.decode_kwargs(cfg)
-        kw["dim_mean"] = kw["dim_mean"].to(device)
-        if kw["y_source"] == "plane":
-            kw["plane"] = sample["ground_plane"].to(device)
+        options = build.decode_options(cfg, device)
+        plane = sample["ground_plane"].to(device) if options.y_source == "plane" else None
         det = build.host_decode(cfg)(out, P2=sample["P2"].to(device), pad=sample["pad"].to(device),
-                                     image_size=sample["image_size"].to(device), **kw)
+                                     image_size=sample["image_size"].to(device), plane=plane, options=options)
     model.train(was)
     fid = sample["frame_id"][0]
 

@@ -42,9 +42,9 @@ from monocd.models.horizon_fit import fit_horizon
 from monocd.models.terms import focal_loss, uncertain_depth_loss
 
 __all__ = [
-    "COMP_FORMS", "ComplementaryBranch", "HostObjects", "PLANE_SOURCES", "PaperHorizonHead", "Y_SOURCES",
+    "COMP_FORMS", "ComplementaryBranch", "bottom_center_uv", "HostObjects", "PLANE_SOURCES", "PaperHorizonHead", "Y_SOURCES",
     "clamp_depth", "complementary_depths_for", "compensated_depth_loss", "ground_height", "ground_planes",
-    "grouped_depths", "horizon_hm_loss", "local_ground_height", "merge_depths", "out_to_img",
+    "grouped_depths", "horizon_hm_loss", "local_ground_height", "merge_depths", "keypoint_bottom_uv", "out_to_img", "training_y_glo",
 ]
 
 #: Forms of the complementary depth (paper Table 4): Eq. 14 (segment midpoint row at ``y_glo - H/2``, the
@@ -263,3 +263,62 @@ def horizon_hm_loss(horizon_logits: Tensor, target: Tensor, *, weight: float, no
     ``norm(num_positives)`` (the host's count normaliser, DDP-aware), weighted."""
     total, pos = focal_loss(horizon_logits, target)
     return weight * total / norm(pos)
+
+
+def bottom_center_uv(center_uv: Tensor, depth: Tensor, height: Tensor, calib: Calibration) -> Tensor:
+    """The bottom-face centre ``[.., 2]`` img px of boxes whose 3D centre projects to ``center_uv [.., 2]`` at
+    camera depth ``depth [..]``: unprojected there (full ``P2``), moved down by ``height / 2``, projected."""
+    centre = calib.unproject(center_uv[..., 0], center_uv[..., 1], depth)  # [.., 3]
+    down = torch.stack((torch.zeros_like(height), height / 2, torch.zeros_like(height)), dim=-1)
+    return calib.project(centre + down)[0]
+
+
+def keypoint_bottom_uv(batch: dict[str, Tensor], *, down_ratio: int = 4, doubled_center: bool = False,
+                       device: torch.device | None = None) -> Tensor:
+    """``[B, M, 2]`` img px: the ground-truth bottom-centre keypoint ``center + keypoints[8]`` of every slot.
+    ``doubled_center`` reproduces the release (spec §5.8 / §9.2 bug 1): the pixel
+    ``(2 center + keypoints[8]) * down_ratio - pad``, the centre added twice."""
+    pad = batch["pad"].to(device=device, dtype=torch.float32)
+    center = batch["center"].to(device=device, dtype=torch.float32)
+    kp8 = batch["keypoints"].to(device=device, dtype=torch.float32)[..., 8, :]
+    if doubled_center:
+        kp8 = kp8 + center  # the release passes absolute keypoints and adds the centre again
+    return out_to_img(center + kp8, pad[:, None, :], down_ratio)
+
+
+def training_y_glo(
+    outputs: dict[str, Tensor],
+    batch: dict[str, Tensor],
+    *,
+    camera_height: float = 1.65,
+    down_ratio: int = 4,
+    y_range: tuple[float, float] = (-2.14, 4.09),
+    y_source: str = "horizon",
+    horizon_fit: str = "ls",
+    doubled_center: bool = False,
+    bottom_uv: Tensor | None = None,
+) -> Tensor:
+    """The training-time ground height ``y_glo [B, M]`` (no gradient; DESIGN §3): the one path every host's
+    loss uses (through the host base class).
+
+    Evaluated once at each object's ground-truth bottom centre, on the plane of its own image: fitted to the
+    current predicted horizon heatmap (``y_source='horizon'``), the flat road (``fixed``) or
+    ``batch['ground_plane']`` (``plane``); clamped to ``y_range``. The bottom centre is ``bottom_uv [B, M, 2]``
+    (img px) when the host gives it, else the keypoint ``center + keypoints[8]``
+    (:func:`keypoint_bottom_uv`, with the release's ``doubled_center``).
+    """
+    device = outputs["heatmap"].device
+    P2 = batch["P2"].to(device=device, dtype=torch.float32)
+    pad = batch["pad"].to(device=device, dtype=torch.float32)
+    with torch.no_grad():
+        _, plane = ground_planes(
+            outputs, Calibration(P2), pad=pad, image_size=batch["image_size"].to(device), down_ratio=down_ratio,
+            camera_height=camera_height, y_source=y_source, plane=batch.get("ground_plane"),
+            horizon_fit=horizon_fit)
+        if plane is None:
+            raise ValueError("complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')")
+        if bottom_uv is not None:
+            bottom = bottom_uv.to(device=device, dtype=torch.float32)
+        else:
+            bottom = keypoint_bottom_uv(batch, down_ratio=down_ratio, doubled_center=doubled_center, device=device)
+        return ground_height(plane, Calibration(P2[:, None]), bottom, y_range)

@@ -72,7 +72,7 @@ def official_model_kwargs(official: Mapping[str, torch.Tensor]) -> dict[str, obj
         "neck": "dcn",
         "horizon_profile": "released",
         "complementary": complementary,
-        "edge_fusion": _HEAD + "trunc_heatmap_conv.0.weight" in official,
+        "host_options": {"edge_fusion": _HEAD + "trunc_heatmap_conv.0.weight" in official},
     }
 
 
@@ -153,7 +153,7 @@ def convert_official_state_dict(
             out[f"heads.complementary.horizon_out.{p}"] = take(f"{_HEAD}horizon_head.2.{p}")
 
     # Edge fusion: same layout, plain BN1d.
-    if kwargs["edge_fusion"]:
+    if kwargs["host_options"]["edge_fusion"]:  # type: ignore[index]
         for ours, theirs in (("heatmap", "trunc_heatmap_conv"), ("offset", "trunc_offset_conv")):
             for key in src:
                 if key.startswith(f"{_HEAD}{theirs}."):

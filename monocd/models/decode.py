@@ -8,9 +8,13 @@ image's region of the output map (the padding's heat is zeroed first). Detection
 threshold, and padding cells picked to fill K, are kept in the padded ``[B, K]`` tensors with
 ``valid = False`` (no data-dependent shapes, no CPU sync).
 
-The small activation helpers (:func:`decode_dims`, :func:`decode_direct_depth`, :func:`decode_alpha`,
-:func:`branch_depths`) are shared with :mod:`monocd.models.losses`, so training and inference read the
-raw channels the same way (layout: ``docs/interfaces.md``, "Network output").
+This module holds the MonoFlex host's activation helpers (:func:`decode_dims`, :func:`decode_direct_depth`,
+:func:`decode_alpha`, :func:`branch_depths`, its segments and record), shared by its loss and its decoder so
+that training and inference read the raw channels the same way (layout: ``docs/interfaces.md``, "Network
+output"); :func:`decode`, the MonoFlex decoder in keyword form (the pipeline itself is the host base
+class's, :mod:`monocd.models.hosts.base`); and the KITTI result lines of any host's detections. The
+host-neutral readout (``gather_at``, ``heat_peaks``, ...) lives in :mod:`monocd.models.peaks` and is
+re-exported here.
 """
 
 from __future__ import annotations
@@ -19,39 +23,26 @@ import math
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from monocd.data.kitti import KittiObject
-from monocd.geometry import (
-    DEPTH_GROUPS,
-    Calibration,
-    ground_calibration,
-    keypoint_depths,
-    keypoint_depths_released,
-    location_calibration,
-    ry_from_alpha,
-    wrap_angle,
-)
+from monocd.geometry import DEPTH_GROUPS, Calibration, keypoint_depths, wrap_angle
 from monocd.models.complementary import (
     COMP_FORMS,
     Y_SOURCES,
     HostObjects,
     clamp_depth,
-    complementary_depths_for,
-    ground_height,
     ground_planes,
     grouped_depths,
-    local_ground_height,
-    merge_depths,
-    out_to_img,
 )
+from monocd.models.peaks import extract_peaks, gather_at, heat_peaks, pixel_xy, valid_region_mask
 from monocd.models.terms import HEAT_CLAMP, sigmoid_clamped
 
 __all__ = [
     "COMP_FORMS", "HEAT_CLAMP", "MONOFLEX_GROUPS", "ORI_BIN_CENTERS", "Y_SOURCES", "branch_depths",
     "clamp_depth", "compensated_depths", "decode", "decode_alpha", "decode_dims", "decode_direct_depth",
-    "extract_peaks", "gather_at", "ground_planes", "heat_peaks", "keypoint_group_visible", "keypoint_segments", "pixel_xy", "result_lines",
+    "extract_peaks", "gather_at", "ground_planes", "heat_peaks", "keypoint_group_visible", "keypoint_segments",
+    "monoflex_objects", "pixel_xy", "result_lines",
     "sigmoid_clamped", "to_kitti_objects", "valid_region_mask",
 ]
 
@@ -70,14 +61,6 @@ MONOFLEX_GROUPS: tuple[tuple[int, ...], ...] = ((0,), (1, 2), (3, 4))
 # ---------------------------------------------------------------------------------------------------------
 # shared activations
 # ---------------------------------------------------------------------------------------------------------
-def gather_at(feature: Tensor, index: Tensor) -> Tensor:
-    """Values ``[B, K, C]`` of ``feature [B, C, H, W]`` at flat pixel indices ``index [B, K]`` (y W + x)."""
-    B, C = feature.shape[:2]
-    flat = feature.reshape(B, C, -1)
-    idx = index.clamp(0, flat.shape[-1] - 1)[:, None, :].expand(B, C, index.shape[1])
-    return flat.gather(2, idx).transpose(1, 2)
-
-
 def decode_dims(raw: Tensor, cls: Tensor, dim_mean: Tensor) -> Tensor:
     """``(h, w, l) = exp(raw) * dim_mean[cls]``: raw ``[..., 3]``, cls ``[...]``, dim_mean ``[C, 3]``."""
     mean = dim_mean.to(device=raw.device, dtype=raw.dtype)[cls.clamp(0, dim_mean.shape[0] - 1)]
@@ -182,223 +165,28 @@ def keypoint_group_visible(kp_uv: Tensor, image_size: Tensor) -> Tensor:
     return torch.stack(groups, dim=-1)
 
 
-def valid_region_mask(*, pad: Tensor, image_size: Tensor, down_ratio: int, out_size: tuple[int, int]) -> Tensor:
-    """``[B, Ho, Wo]`` bool: the output cells of the real image, for ``pad [B, 2]``, ``image_size [B, 2]`` (W, H)
-    and ``out_size = (Wo, Ho)``; batched :func:`monocd.data.targets.valid_region` (spec §1.4): x from
-    ``ceil(pad_x / r)`` to ``floor((pad_x + W - 1) / r)``, y likewise."""
-    pad_i = pad.round().long()  # [B, 2]
-    lo = -torch.div(-pad_i, down_ratio, rounding_mode="floor")  # [B, 2] ceil
-    hi = torch.div(pad_i + image_size.to(pad_i.device).long() - 1, down_ratio, rounding_mode="floor")  # [B, 2]
-    x = torch.arange(out_size[0], device=pad.device)[None, None, :]  # [1, 1, Wo]
-    y = torch.arange(out_size[1], device=pad.device)[None, :, None]  # [1, Ho, 1]
-    lo, hi = lo[:, :, None, None], hi[:, :, None, None]  # [B, 2, 1, 1]
-    return (x >= lo[:, 0]) & (x <= hi[:, 0]) & (y >= lo[:, 1]) & (y <= hi[:, 1])
-
-
 # ---------------------------------------------------------------------------------------------------------
 # decode
 # ---------------------------------------------------------------------------------------------------------
-def pixel_xy(pix: Tensor, Wo: int) -> Tensor:
-    """``[..., 2]`` float32 (x, y) output px of flat output pixels ``pix = y * Wo + x`` (int64)."""
-    ys = torch.div(pix, Wo, rounding_mode="floor")
-    return torch.stack((pix - ys * Wo, ys), dim=-1).to(torch.float32)
-
-
-def extract_peaks(
-    heat_logits: Tensor,  # [B, C, Ho, Wo]
-    max_detections: int,
-    region: Tensor | None = None,  # [B, Ho, Wo] bool
-) -> tuple[Tensor, Tensor, Tensor]:
-    """The top ``K = min(max_detections, C Ho Wo)`` heatmap peaks: ``(heat, cls, pix)``, each ``[B, K]``.
-
-    ``heat`` = ``sigmoid`` clamped (:func:`sigmoid_clamped`) at the peak, ``cls`` its class, ``pix`` its flat
-    output pixel ``y * Wo + x``. ``region`` (:func:`valid_region_mask`) zeroes the heat outside it first. A
-    peak is a pixel equal to the 3x3 max-pool of its class plane (others are set to 0 before the top-K, whose
-    flat index is split with floor division). Equal values come in increasing flat-index order (the rule of
-    ONNX ``TopK``), so that plateaus give the same peaks here and in the exported ONNX graph
-    (:mod:`monocd.deploy.export`), whose peak stage this is.
-    """
-    B, C, Ho, Wo = heat_logits.shape
-    heat = sigmoid_clamped(heat_logits.float())  # [B, C, Ho, Wo]
-    if region is not None:
-        heat = heat * region[:, None].to(heat.dtype)
-    pooled = F.max_pool2d(heat, kernel_size=3, stride=1, padding=1)
-    heat = torch.where(pooled == heat, heat, torch.zeros_like(heat))
-    K = min(max_detections, C * Ho * Wo)
-    if torch.onnx.is_in_onnx_export():
-        score_heat, flat = heat.reshape(B, -1).topk(K, dim=1)  # ONNX TopK: ties in increasing index order
-    else:  # the same order (torch.topk leaves ties unordered): a stable descending sort
-        score_heat, flat = heat.reshape(B, -1).sort(dim=1, descending=True, stable=True)
-        score_heat, flat = score_heat[:, :K], flat[:, :K]  # [B, K]
-    cls = torch.div(flat, Ho * Wo, rounding_mode="floor")
-    return score_heat, cls, flat - cls * (Ho * Wo)
-
-
-def heat_peaks(
-    heat_logits: Tensor,  # [B, C, Ho, Wo]
-    max_detections: int,
-    indices: Tensor | None = None,  # [B, K] flat output pixels
-    index_cls: Tensor | None = None,  # [B, K]
-    region: Tensor | None = None,  # [B, Ho, Wo] bool
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``(heat [B, K], cls [B, K], pix [B, K], peak [B, K, 2] float (x, y) out px)`` of a class heatmap.
-
-    The peaks of :func:`extract_peaks` (inside ``region`` when given); or, with ``indices``, the heat at
-    those flat pixels ``y * Wo + x`` (classes ``index_cls``, default 0; no max-pool, no top-K).
-    """
-    B, C, Ho, Wo = heat_logits.shape
-    if indices is None:
-        score_heat, cls, pix = extract_peaks(heat_logits, max_detections, region)
-    else:  # read out at given pixels (e.g. the ground-truth centres, for the per-branch analysis)
-        heat = sigmoid_clamped(heat_logits.float())
-        pix = indices.to(device=heat.device, dtype=torch.long).clamp(0, Ho * Wo - 1)  # [B, K]
-        cls = torch.zeros_like(pix) if index_cls is None else index_cls.to(device=heat.device, dtype=torch.long)
-        cls = cls.clamp(0, C - 1)
-        score_heat = heat.reshape(B, -1).gather(1, cls * (Ho * Wo) + pix)  # [B, K]
-    return score_heat, cls, pix, pixel_xy(pix, Wo)  # peak [B, K, 2] out px
-
-
 def decode(
     outputs: dict[str, Tensor],
     *,
     P2: Tensor,
     pad: Tensor,
     image_size: Tensor,
-    dim_mean: Tensor,
-    complementary: bool,
-    down_ratio: int = 4,
-    max_detections: int = 50,
-    score_threshold: float = 0.2,
-    camera_height: float = 1.65,
-    horizon_fit: str = "ls",
-    ransac_seed: int = 0,
-    mask_invalid_groups: bool = False,
-    depth_range: tuple[float, float] = (0.1, 100.0),
-    y_range: tuple[float, float] = (-2.14, 4.09),
-    y_source: str = "horizon",
     plane: Tensor | None = None,
-    comp_form: str = "eq14",
     indices: Tensor | None = None,
     index_cls: Tensor | None = None,
-    uncertainty_as_confidence: bool = True,
-    released_semantics: bool = False,
+    **options,
 ) -> dict[str, Tensor]:
-    """Detections of a batch, padded to ``K = max_detections`` (``docs/interfaces.md``, "Decoded detections").
+    """The MonoFlex host's decoder in keyword form: :meth:`monocd.models.hosts.base.Host.decode` of
+    :class:`~monocd.models.hosts.monoflex.MonoFlexHost` with ``DecodeOptions(**options)`` (an unknown
+    keyword is a ``TypeError``). ``depths`` / ``sigmas`` ``[B, K, n]``: direct, 3 keypoint, [3 complementary];
+    ``keypoints [B, K, 10, 2]`` img px."""
+    from monocd.models.hosts.monoflex import MonoFlexHost
 
-    Args:
-        outputs: the network output dict (raw maps ``[B, ch, Ho, Wo]``).
-        P2 ``[B, 3, 4]``, pad ``[B, 2]`` (pad_x, pad_y), image_size ``[B, 2]`` (W, H): per image.
-        dim_mean: ``[C, 3]`` class mean (h, w, l).
-        complementary: MonoCD (7 depths) or the MonoFlex baseline (4 depths).
-        mask_invalid_groups: leave keypoint / complementary groups whose keypoints fall off the image out
-            of the combination (the release always uses all 7).
-        y_source, plane: where ``y_glo`` comes from (``horizon`` | ``fixed`` | ``plane`` | ``local``, see
-            :data:`monocd.models.complementary.Y_SOURCES`; ``local`` has no plane).
-        comp_form: ``eq14`` | ``z_glo`` | ``eq15`` (see :func:`compensated_depths`).
-        indices, index_cls: ``[B, K]`` flat output pixels (``y * Wo + x``) and their classes: decode at
-            these positions instead of the heatmap peaks (no max-pool, no top-K; the threshold still sets
-            ``valid``).
-        uncertainty_as_confidence: ``score = heat * (1 - clamp(sigma, 0.01, 1))`` (the release) or, when
-            False, ``score = heat``. A model whose combined depth sigma is still >= 1 m everywhere (early in
-            training) scores every box 0 with the former.
-        released_semantics: decode as the release does (spec §6, Appendix B): the horizon fitted to the
-            clamped probabilities over the release's columns, ``y_glo`` and the 3D centre with its partial
-            use of ``P2``'s translation column, its keypoint-depth denominator ``relu(h) + 1e-3``
-            (:mod:`monocd.geometry.released`), 2D boxes clamped to the padded canvas. Off: the exact
-            geometry, boxes clamped to the image.
-    Returns:
-        dict of ``[B, K, ...]`` tensors (see the module docstring) plus per image ``horizon_line [B, 2]``
-        and ``ground_plane [B, 4]`` (NaN when no plane is available: baseline with ``y_source='horizon'``).
-        ``depths`` / ``sigmas`` ``[B, K, n]`` list every branch: direct, 3 keypoint, [3 complementary];
-        ``branch_valid [B, K, n]`` says which took part in the combination; ``keypoints [B, K, 10, 2]`` img px.
-    """
-    heat_logits = outputs["heatmap"]
-    B, C, Ho, Wo = heat_logits.shape
-    dtype = torch.float32
-    P2 = P2.to(device=heat_logits.device, dtype=dtype)
-    pad_f = pad.to(device=heat_logits.device, dtype=dtype)
-    size = image_size.to(device=heat_logits.device)
-    calib = Calibration(P2)
-    calib_k = Calibration(P2[:, None])  # batch shape [B, 1], broadcasts against [B, K]
-
-    # -- peaks ---------------------------------------------------------------------------------------------
-    region = None
-    if indices is None:
-        # peaks only on the real image: the padding's heat is zeroed before the peak search (so it neither
-        # suppresses nor crowds out the image's peaks), and a padding cell picked to fill K is not valid
-        region = valid_region_mask(pad=pad_f, image_size=size, down_ratio=down_ratio, out_size=(Wo, Ho))
-    score_heat, cls, pix, peak = heat_peaks(heat_logits, max_detections, indices, index_cls, region=region)
-    K = pix.shape[1]
-    valid = score_heat >= score_threshold
-    if region is not None:
-        valid = valid & region.reshape(B, -1).gather(1, pix)  # [B, K]
-
-    def at(key: str) -> Tensor:
-        return gather_at(outputs[key].float(), pix)
-
-    # -- per-detection regression ----------------------------------------------------------------------------
-    dims = decode_dims(at("dims"), cls, dim_mean)  # [B, K, 3] (h, w, l)
-    height = dims[..., 0]
-    z_dir = decode_direct_depth(at("depth")[..., 0], depth_range)  # [B, K]
-    kp_out = peak[..., None, :] + at("keypoints").reshape(B, K, 10, 2)  # [B, K, 10, 2] out px
-    kp_img = out_to_img(kp_out, pad_f[:, None, None, :], down_ratio)
-    if released_semantics:
-        z_kp = clamp_depth(keypoint_depths_released(kp_img[..., 1], height, calib_k), depth_range)  # [B, K, 3]
-    else:
-        z_kp = branch_depths(kp_img[..., 1], height, calib_k, y_ground=None, depth_range=depth_range)
-    groups_ok = keypoint_group_visible(kp_img, size[:, None, :])  # [B, K, 3]
-    objects = monoflex_objects(kp_img, height, torch.cat((z_dir[..., None], z_kp), dim=-1),
-                               torch.cat((at("depth_log_sigma"), at("keypoint_log_sigma")), dim=-1),
-                               seg_valid=groups_ok)
-
-    horizon_line, plane_b = ground_planes(
-        outputs, calib, pad=pad_f, image_size=size, down_ratio=down_ratio, camera_height=camera_height,
-        y_source=y_source, plane=plane, horizon_fit=horizon_fit, ransac_seed=ransac_seed,
-        released=released_semantics)
-    if plane_b is not None:
-        calib_y = ground_calibration(calib_k) if released_semantics else calib_k
-        yg = ground_height(plane_b, calib_y, objects.ground_uv, y_range)  # [B, K]
-    else:
-        yg = local_ground_height(objects, calib_k, y_range) if y_source == "local" else torch.full_like(z_dir, math.nan)
-        horizon_line = torch.full((B, 2), math.nan, device=P2.device, dtype=dtype)
-        plane_b = torch.full((B, 4), math.nan, device=P2.device, dtype=dtype)
-
-    use_comp = complementary
-    z_comp = complementary_depths_for(objects, yg, calib_k, comp_form, depth_range) if use_comp else None
-    parts = [torch.ones_like(groups_ok[..., :1]), groups_ok] + ([groups_ok] if use_comp else [])
-    branch_valid = torch.cat(parts, dim=-1)  # [B, K, n]
-    if not mask_invalid_groups:
-        branch_valid = torch.ones_like(branch_valid)
-    # sigmas unclamped at inference (spec §3.3); branches: direct, 3 keypoint, [3 complementary]
-    depth, sigma, depths, sigmas = merge_depths(
-        objects.depths, objects.log_sigmas, z_comp, at("comp_log_sigma") if use_comp else None,
-        branch_valid if mask_invalid_groups else None)
-    # the release's uncertainty-aware confidence (TEST.UNCERTAINTY_AS_CONFIDENCE); off: the heatmap alone
-    score = score_heat * (1 - sigma.clamp(0.01, 1.0)) if uncertainty_as_confidence else score_heat
-
-    # -- location, orientation, 2D box ------------------------------------------------------------------------
-    center_img = out_to_img(peak + at("offset_3d"), pad_f[:, None, :], down_ratio)  # [B, K, 2]
-    calib_loc = location_calibration(calib_k) if released_semantics else calib_k
-    center_3d = calib_loc.unproject(center_img[..., 0], center_img[..., 1], depth)  # [B, K, 3]
-    location = center_3d + torch.stack((torch.zeros_like(height), height / 2, torch.zeros_like(height)), -1)
-    alpha = decode_alpha(at("ori_cls"), at("ori_offset"))
-    ry = ry_from_alpha(alpha, center_3d[..., 0], center_3d[..., 2])
-
-    ltrb = F.relu(at("box2d"))  # [B, K, 4]
-    box = torch.cat((peak - ltrb[..., :2], peak + ltrb[..., 2:]), dim=-1) * down_ratio
-    box = box - pad_f[:, None, :].repeat(1, 1, 2)
-    lim_hi = (size.to(dtype) - 1)[:, None, :].repeat(1, 1, 2)  # [B, 1, 4] (W-1, H-1, W-1, H-1)
-    if released_semantics:  # the release clamps to the padded canvas size (spec §6.6, §9.3)
-        canvas = torch.tensor([Wo * down_ratio - 1, Ho * down_ratio - 1], device=size.device, dtype=dtype)
-        lim_hi = canvas.repeat(2).expand(B, 1, 4)
-    box2d = torch.minimum(box.clamp(min=0), lim_hi)
-
-    return {
-        "valid": valid, "cls": cls, "score": score, "heat": score_heat, "box2d": box2d, "dims": dims,
-        "location": location, "ry": ry, "alpha": alpha, "depths": depths, "sigmas": sigmas,
-        "branch_valid": branch_valid, "depth": depth, "sigma": sigma, "y_glo": yg, "peak": peak,
-        "keypoints": kp_img, "horizon_line": horizon_line, "ground_plane": plane_b,
-    }
+    return MonoFlexHost.decode_kw(outputs, P2=P2, pad=pad, image_size=image_size, plane=plane, indices=indices,
+                                  index_cls=index_cls, **options)
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """The MonoCD network: DLA-34 backbone -> DLAUp/IDAUp neck -> host heads (+ complementary branch) (spec §3).
 
-The host (``host='monoflex' | 'monodle' | 'monocon'``, :data:`monocd.models.hosts.HOSTS`) owns its heads,
+The host (``host``, a key of the registry :data:`monocd.models.hosts.HOSTS`) owns its heads,
 losses, targets and decode (the contract: :mod:`monocd.models.hosts.base`); it lives at ``self.heads`` (the
 state-dict prefix ``heads.``). ``complementary=True`` attaches MonoCD's
 :class:`~monocd.models.complementary.ComplementaryBranch` to it; ``complementary=False`` gives the plain host
@@ -37,9 +37,9 @@ class MonoCD(nn.Module):
         horizon_profile: ``'paper'`` (2 dilated 3x3 convs + BN + ReLU) or ``'released'`` (one 3x3 conv
             + BN + LeakyReLU) horizon head.
         complementary: carry MonoCD's complementary branch (True) or not (the plain host).
-        edge_fusion: learned corrections on the border of the valid image region (spec §3.4; MonoFlex only).
-        host: the detector carrying the branch (``monoflex`` | ``monodle`` | ``monocon``).
-        host_options: further keyword arguments of the host's constructor (host-specific).
+        host: the detector carrying the branch (a key of :data:`monocd.models.hosts.HOSTS`).
+        host_options: the host's ``Options`` (a dataclass or a mapping of its fields; e.g. MonoFlex's
+            ``edge_fusion``: learned corrections on the border of the valid image region, spec §3.4).
         horizon_only: with ``complementary``, the horizon head alone (no complementary-depth sigmas): the
             control "does horizon supervision alone help the host's own branches?".
         pretrained / pretrained_path: ImageNet DLA-34 weights from timm's hub / from a local file.
@@ -58,12 +58,11 @@ class MonoCD(nn.Module):
         dcn_impl: str = "auto",
         horizon_profile: str = "paper",
         complementary: bool = True,
-        edge_fusion: bool = True,
         pretrained: bool = False,
         pretrained_path: str | Path | None = None,
         backbone: str = "dla34",
         host: str = "monoflex",
-        host_options: dict | None = None,
+        host_options: object = None,
         horizon_only: bool = False,
     ) -> None:
         super().__init__()
@@ -80,11 +79,8 @@ class MonoCD(nn.Module):
                                 num_depths=0 if horizon_only else host_cls.num_comp_depths)
             if complementary else None
         )
-        options = dict(host_options or {})
-        if host == "monoflex":
-            options.setdefault("edge_fusion", edge_fusion)
         self.heads = host_cls(in_channels=self.neck.out_channels, num_classes=num_classes, head_conv=head_conv,
-                              complementary=branch, **options)
+                              complementary=branch, options=host_cls.options_of(host_options))
 
     @property
     def host(self) -> nn.Module:

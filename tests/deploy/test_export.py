@@ -26,31 +26,22 @@ from monocd.engine.checkpoint import atomic_save
 from monocd.engine.config import config_to_dict, load_config
 from monocd.engine.predictor import Predictor
 from monocd.errors import MonocdError
-from monocd.models.decode import extract_peaks, gather_at, valid_region_mask
+from monocd.models.hosts import HOSTS
+from monocd.models.peaks import extract_peaks, gather_at, valid_region_mask
 from tests.conftest import KITTI_FIXTURE
 
 TINY = "configs/tiny_cpu.yaml"
 CANVAS = (128, 64)
 COMMON = ("model.backbone=test_resnet", "model.head_conv=8", f"data.canvas=[{CANVAS[0]},{CANVAS[1]}]",
           "decode.max_detections=12", "decode.score_threshold=0.58", "decode.uncertainty_as_confidence=false")
+#: MonoFlex's two profiles, then every other registered host (plain neck, with its complementary branch)
 PROFILES = {
     "released": ("model.neck=dcn", "model.horizon_profile=released"),
     "fast": ("model.neck=plain",),
-    "monodle": ("model.host=monodle", "model.neck=plain"),
-    "monocon": ("model.host=monocon", "model.neck=plain"),
+    **{name: (f"model.host={name}", "model.neck=plain") for name in HOSTS if name != "monoflex"},
 }
 IMAGES = KITTI_FIXTURE / "training" / "image_2"
 CALIB = KITTI_FIXTURE / "training" / "calib" / "000001.txt"
-
-
-def heatmap_conv(model: torch.nn.Module) -> torch.nn.Conv2d:
-    """The output convolution of the class heatmap of each host."""
-    heads = model.heads
-    if hasattr(heads, "cls_out"):  # MonoFlex
-        return heads.cls_out
-    if hasattr(heads, "outputs"):  # MonoDLE
-        return heads.outputs["heatmap"]
-    return heads.heads["heatmap"][-1]  # MonoCon
 
 
 def net_inputs(x: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
@@ -79,7 +70,7 @@ def conditioned_network(cfg, seed: int = 0) -> torch.nn.Module:
             bn.momentum = 0.1
             bn.running_var.clamp_(min=0.1)
         # heat spread around 0.5 (logits of unit spread) rather than at the focal-loss prior
-        conv = heatmap_conv(model)
+        conv = model.heads.heatmap_conv
         conv.bias.zero_()
         logits = model(*net_inputs(example_inputs(CANVAS, 4, batch=2, seed=seed)))["heatmap"]
         conv.weight.div_(logits.std())
@@ -116,12 +107,13 @@ def frame_inputs(batch: int = 1) -> dict[str, torch.Tensor]:
 def assert_same_detections(cfg, ref: dict, got: dict, net: OnnxNetwork, batch: int) -> None:
     """The host's decoder on the torch maps ``ref`` and on the graph's outputs ``got`` (read at its peaks)
     gives identical detections, some of them valid."""
-    kw = build.decode_kwargs(cfg)
+    options = build.decode_options(cfg)
     cam = {"P2": torch.tensor([[[60.0, 0, 64, 0], [0, 60.0, 30, 0], [0, 0, 1, 0]]]).expand(batch, 3, 4),
            "pad": torch.tensor([[5, 5]]).expand(batch, 2), "image_size": torch.tensor([[118, 54]]).expand(batch, 2)}
     decode = build.host_decode(cfg)
-    det_t = decode(ref, **cam, **kw)
-    det_o = decode_onnx_outputs(got, decode_fn=decode, peak_keys=net.peak_keys, map_size=net.map_size, **cam, **kw)
+    det_t = decode(ref, **cam, options=options)
+    det_o = decode_onnx_outputs(got, decode_fn=decode, peak_keys=net.peak_keys, map_size=net.map_size, options=options,
+                                **cam)
     assert det_t["valid"].any()
     for key, value in det_t.items():
         if value.dtype in (torch.bool, torch.int64):
@@ -130,8 +122,8 @@ def assert_same_detections(cfg, ref: dict, got: dict, net: OnnxNetwork, batch: i
             torch.testing.assert_close(det_o[key], value, rtol=1e-4, atol=1e-4, equal_nan=True, msg=key)
 
 
-CASES = [("released", "native"), ("released", "standard"), ("fast", "native"), ("monodle", "native"),
-         ("monocon", "native")]
+CASES = [("released", "native"), ("released", "standard"), ("fast", "native"),
+         *((name, "native") for name in PROFILES if name not in ("released", "fast"))]
 
 
 @pytest.mark.parametrize(("profile", "route"), CASES)

@@ -67,11 +67,11 @@ def test_ablation_and_released_switches_reach_loss_and_decode():
 
     cfg = load_config("configs/monocd_released.yaml", ["model.y_source=fixed", "model.comp_form=eq15"])
     assert cfg.released_bugs.y_glo_doubled_center and cfg.released_bugs.comp_loss_sum
-    kw = build.decode_kwargs(cfg)
-    assert kw["released_semantics"] and kw["y_source"] == "fixed" and kw["comp_form"] == "eq15"
-    assert build.decode_kwargs(load_config("configs/monocd_released.yaml", ["decode.y_source=plane"]))["y_source"] == "plane"
+    opts = build.decode_options(cfg)
+    assert opts.released_semantics and opts.y_source == "fixed" and opts.comp_form == "eq15"
+    assert build.decode_options(load_config("configs/monocd_released.yaml", ["decode.y_source=plane"])).y_source == "plane"
     default = load_config("configs/monocd_kitti.yaml")
-    assert not build.decode_kwargs(default)["released_semantics"]
+    assert not build.decode_options(default).released_semantics
     assert not default.released_bugs.y_glo_doubled_center and not default.released_bugs.comp_loss_sum
     scene = make_scene([SCENE_BOXES])
     scene["image"] = torch.zeros(1, 3, 8, 8)

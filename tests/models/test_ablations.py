@@ -245,7 +245,7 @@ def test_local_y_is_the_hosts_bottom_centre(scene):
 
 
 def test_horizon_only_network_and_decode(scene):
-    net = MonoCD(backbone="resnet18", pretrained=False, neck="plain", head_conv=8, edge_fusion=False,
+    net = MonoCD(backbone="resnet18", pretrained=False, neck="plain", head_conv=8, host_options={"edge_fusion": False},
                  horizon_only=True).eval()
     with torch.no_grad():
         out = net(torch.randn(1, 3, 64, 128))

@@ -47,7 +47,7 @@ def test_fixture_lists_the_release() -> None:
     assert len(state) == 494 and "backbone.base.level3.project.0.weight" in state
     assert official_model_kwargs(state) == {"num_classes": 1, "head_conv": 256, "neck": "dcn",
                                             "horizon_profile": "released", "complementary": True,
-                                            "edge_fusion": True}
+                                            "host_options": {"edge_fusion": True}}
 
 
 @pytest.mark.parametrize("with_tracked", [True, False])

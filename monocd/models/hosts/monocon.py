@@ -35,7 +35,6 @@ Complementary depth (MonoCD on MonoCon): :func:`segments` / :data:`COMP_GROUPS` 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -46,20 +45,20 @@ from torch import Tensor, nn
 
 from monocd.data.targets import encode_targets as _encode_common
 from monocd.errors import MonocdError
-from monocd.geometry import Calibration, ry_from_alpha, wrap_angle
-from monocd.models.complementary import (
-    ComplementaryBranch,
-    HostObjects,
-    compensated_depth_loss,
-    complementary_depths_for,
-    ground_height,
-    ground_planes,
-    horizon_hm_loss,
-    local_ground_height,
-    merge_depths,
-    out_to_img,
+from monocd.geometry import wrap_angle
+from monocd.models.complementary import ComplementaryBranch, HostObjects, out_to_img
+from monocd.models.decode import decode_direct_depth
+from monocd.models.hosts.base import (
+    ComplementaryTerms,
+    DecodeOptions,
+    Host,
+    LossContext,
+    LossOptions,
+    PeakContext,
+    PeakObjects,
+    TargetObjects,
 )
-from monocd.models.decode import decode_direct_depth, gather_at, heat_peaks, pixel_xy, valid_region_mask
+from monocd.models.peaks import gather_at, pixel_xy
 from monocd.models.terms import focal_loss, masked_sum
 
 NUM_KEYPOINTS = 9  # 8 corners (monocd.geometry.box_corners order) + the projected 3D box centre
@@ -370,7 +369,8 @@ def batch_targets(batch: dict[str, Tensor], *, num_classes: int, out_size: tuple
 # ---------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class MonoConLossWeights:
-    """Weights of MonoCon's terms (all 1 but the 2D size, 0.1; the release's config)."""
+    """Weights of MonoCon's terms (all 1 but the 2D size, 0.1; the release's config): the config's ``loss:``
+    keys for this host."""
 
     hm: float = 1.0
     wh: float = 0.1
@@ -384,46 +384,34 @@ class MonoConLossWeights:
     alpha_reg: float = 1.0
 
 
+@dataclass(frozen=True)
+class MonoConOptions:
+    """``model.host_options`` of the MonoCon host."""
+
+    norm: str = "an"  # 'an' (attentive BN, the release) or 'bn' (plain BatchNorm) in the head stems
+
+
+#: metres: decoded sizes are clamped to stay positive, so every line is a valid KITTI box (the release does not clamp)
+MIN_DIM = 0.01
 LOSS_NAMES: tuple[str, ...] = (
     "hm_loss", "wh_loss", "offset_loss", "dims_loss", "keypoint_loss", "kpt_hm_loss", "kpt_offset_loss",
-    "alpha_cls_loss", "alpha_reg_loss", "depth_loss", "compensated_depth_loss", "horizon_hm_loss",
+    "alpha_cls_loss", "alpha_reg_loss", "depth_loss",
 )
 #: ``log b = log std - log sqrt(2)``: MonoCon's depth channel is the log std of a Laplacian; the merge and the
 #: complementary sigmas use its scale b (MonoFlex's ``|dz| / b + log b``).
 LOG_SQRT2 = 0.5 * math.log(2.0)
 
 
-def compute_losses(
-    outputs: dict[str, Tensor],
-    batch: dict[str, Tensor],
-    *,
-    weights=None,
-    host_weights: MonoConLossWeights = MonoConLossWeights(),
-    complementary: bool = False,
-    camera_height: float = 1.65,
-    down_ratio: int = 4,
-    depth_range: tuple[float, float] = (0.1, 100.0),
-    y_range: tuple[float, float] = (-2.14, 4.09),
-    uncertainty_range: tuple[float, float] = (-10.0, 10.0),
-    comp_form: str = "eq14",
-    comp_gradient: bool = True,
-    y_source: str = "horizon",
-    horizon_fit: str = "ls",
-    num_positive_reducer: Callable[[Tensor], Tensor] | None = None,
-    num_replicas: int = 1,
-    horizon_only: bool = False,
-    comp_loss_sum: bool = False,
-    **_unused,
-) -> dict[str, Tensor]:
-    """MonoCon's named, weighted loss terms (their sum is the objective); with ``complementary`` also MonoCD's.
+# ---------------------------------------------------------------------------------------------------------
+# the host (contract: monocd.models.hosts.base)
+# ---------------------------------------------------------------------------------------------------------
+class MonoConHost(MonoConHead, Host):
+    """MonoCon heads + targets + losses + decode behind the host contract; with a
+    :class:`~monocd.models.complementary.ComplementaryBranch` (own stems) also the horizon heatmap and the 3
+    complementary-depth log sigmas.
 
-    ``host_weights`` weigh MonoCon's own terms; ``weights`` (the config's :class:`~monocd.models.losses.
-    LossWeights`) only gives the complementary ones (``compensated_depth``, ``horizon_hm``). Other keywords
-    as :func:`monocd.models.losses.compute_losses`: ``y_source`` (``horizon`` | ``fixed`` | ``plane`` |
-    ``local``), ``comp_form``, ``comp_gradient``, ``horizon_only`` (horizon loss, no complementary depth),
-    ``comp_loss_sum`` (the release's summed invalid term). MonoFlex-only ones (``dim_mean``,
-    ``y_glo_doubled_center``, ``zero_if_empty``: the release's MonoCon has no empty-batch guard) are
-    accepted and ignored.
+    Losses (their sum is the objective; ``host_weights`` weigh MonoCon's own terms; the release's MonoCon has
+    no empty-batch guard):
 
     - ``hm_loss``, ``kpt_hm_loss``: penalty-reduced focal loss / number of peaks.
     - ``wh_loss``, ``offset_loss``: L1 averaged over every coordinate of every object.
@@ -436,270 +424,26 @@ def compute_losses(
       averaged over objects (not clamped, as released).
     - ``alpha_cls_loss``: per-bin sigmoid cross-entropy against the one-hot bin, averaged over objects x
       bins (the release's ``use_sigmoid=True``); ``alpha_reg_loss``: L1 of the true bin's residual.
-    - ``compensated_depth_loss`` (MonoCD, weight ``weights.compensated_depth``): the uncertainty-aware loss
-      of the 3 complementary depths from the predicted corner rows and height, with ``y_glo`` (no gradient)
-      at the ground-truth bottom-corner mean on the plane of ``y_source``; groups whose edges leave the
-      image only raise their sigma. ``horizon_hm_loss``: focal loss of the horizon heatmap.
+    - the complementary terms (base class): the 3 complementary depths from the predicted corner rows and
+      height, ``y_glo`` (no gradient) at the ground-truth bottom-corner mean; groups whose edges leave the
+      image only raise their sigma.
+
+    Decoding: peaks on the 2D-centre heatmap; 2D box: peak + offset +- wh / 2; the projected 3D centre is the
+    9th keypoint (unprojected with the full P2; the release uses the 3x3 intrinsics); dims direct; alpha
+    from the argmax bin. ``score = heat / (sqrt 2 sigma)`` (``std = sqrt 2 * sigma``; without the branch the
+    release's ``heat * exp(-s)``); ``valid`` is ``score >= score_threshold`` (the release thresholds that
+    product at 0.4). Dims are clamped to at least :data:`MIN_DIM`. ``keypoints`` ``[B, K, 9, 2]`` img px.
     """
-    hw = host_weights
-    heat = outputs["heatmap"]
-    device = heat.device
-    B, C, Ho, Wo = heat.shape
-    t = batch_targets(batch, num_classes=C, out_size=(Ho, Wo), down_ratio=down_ratio, device=device)
-    mask = batch["mask"].to(device=device, dtype=torch.bool)  # [B, M]
-    M = mask.shape[1]
-
-    def norm(count: Tensor) -> Tensor:
-        c = count.to(torch.float32)
-        if num_positive_reducer is not None:
-            c = num_positive_reducer(c)
-        return c.clamp(min=1.0) / num_replicas
-
-    def read(key: str) -> Tensor:  # [B, M, ch] at the integer 2D centres; empty slots detached
-        g = gather_at(outputs[key].float(), t["mc_index"])
-        return torch.where(mask[..., None], g, g.detach())
-
-    def gt(key: str) -> Tensor:
-        return batch[key].to(device=device, dtype=torch.float32)
-
-    n_obj = norm(mask.sum())
-    losses: dict[str, Tensor] = {}
-    hm_sum, hm_pos = focal_loss(heat, t["mc_heatmap"])
-    losses["hm_loss"] = hw.hm * hm_sum / norm(hm_pos)
-    m2 = mask[..., None].expand(B, M, 2)
-    losses["wh_loss"] = hw.wh * masked_sum((read("wh") - t["mc_wh"]).abs(), m2) / (2 * n_obj)
-    losses["offset_loss"] = hw.offset_2d * masked_sum((read("offset_2d") - t["mc_offset_2d"]).abs(), m2) / (2 * n_obj)
-
-    dims_pred, dims_gt = read("dims"), gt("dims")  # [B, M, 3]
-    err = (dims_pred - dims_gt).abs()
-    m3 = mask[..., None].expand_as(err)
-    scaled = err / dims_gt.clamp(min=1e-3)
-    with torch.no_grad():
-        comp = masked_sum(err, m3) / masked_sum(scaled, m3).clamp(min=1e-12)
-    losses["dims_loss"] = hw.dims * masked_sum(scaled * comp, m3) / (3 * n_obj)
-
-    kp_pred = read("keypoints").reshape(B, M, NUM_KEYPOINTS, 2)
-    kp_err = (kp_pred - t["mc_keypoints"]).abs()
-    kp_mask = mask[..., None, None].expand_as(kp_err)
-    losses["keypoint_loss"] = hw.keypoint * masked_sum(kp_err, kp_mask) / norm(kp_mask.sum())
-
-    if "kpt_heatmap" in outputs:
-        k_sum, k_pos = focal_loss(outputs["kpt_heatmap"], t["mc_kpt_heatmap"])
-        losses["kpt_hm_loss"] = hw.kpt_hm * k_sum / norm(k_pos)
-        sub = gather_at(outputs["kpt_offset"].float(), t["mc_kpt_index"].reshape(B, -1))  # [B, M*9, 2]
-        sub_err = (sub.reshape(B, M, NUM_KEYPOINTS, 2) - t["mc_kpt_offset"]).abs()
-        sub_mask = t["mc_kpt_inside"].bool()[..., None].expand_as(sub_err)
-        losses["kpt_offset_loss"] = hw.kpt_offset * masked_sum(sub_err, sub_mask) / norm(sub_mask.sum())
-
-    logits = read("ori_cls")  # [B, M, 12]
-    onehot = F.one_hot(t["mc_ori_bin"], logits.shape[-1]).to(logits.dtype)
-    bce = F.binary_cross_entropy_with_logits(logits, onehot, reduction="none")
-    losses["alpha_cls_loss"] = hw.alpha_cls * masked_sum(bce, mask[..., None].expand_as(bce)) / (
-        logits.shape[-1] * n_obj)
-    res = read("ori_offset").gather(-1, t["mc_ori_bin"][..., None])[..., 0]  # [B, M]
-    losses["alpha_reg_loss"] = hw.alpha_reg * masked_sum((res - t["mc_ori_res"]).abs(), mask) / n_obj
-
-    z_gt = gt("depth")
-    z = decode_direct_depth(read("depth")[..., 0], depth_range)
-    s = read("depth_log_sigma")[..., 0]
-    per = math.sqrt(2.0) * torch.exp(-s) * (z - z_gt).abs() + s
-    losses["depth_loss"] = hw.depth * masked_sum(per, mask) / n_obj
-
-    if complementary and weights is None:
-        raise ValueError("complementary MonoCon losses need weights (compensated_depth, horizon_hm)")
-    if complementary and not horizon_only:
-        P2 = batch["P2"].to(device=device, dtype=torch.float32)
-        pad = batch["pad"].to(device=device, dtype=torch.float32)
-        calib_m = Calibration(P2[:, None])
-        ct_int = torch.stack((t["mc_index"] % Wo, torch.div(t["mc_index"], Wo, rounding_mode="floor")), -1).float()
-        kp_img = out_to_img(ct_int[..., None, :] + kp_pred, pad[:, None, None, :], down_ratio)  # [B, M, 9, 2]
-        kp_gt_img = out_to_img(ct_int[..., None, :] + t["mc_keypoints"], pad[:, None, None, :], down_ratio)
-        objects = HostObjects(depths=z[..., None], log_sigmas=s[..., None] - LOG_SQRT2, height=dims_pred[..., 0],
-                              seg_v=segments(kp_img), groups=COMP_GROUPS, ground_uv=ground_uv(kp_gt_img))
-        if y_source == "local":
-            y_ground = local_ground_height(objects, calib_m, y_range)  # [B, M], no gradient
-        else:
-            with torch.no_grad():
-                _, plane = ground_planes(outputs, Calibration(P2), pad=pad, image_size=batch["image_size"].to(device),
-                                         down_ratio=down_ratio, camera_height=camera_height, y_source=y_source,
-                                         plane=batch.get("ground_plane"), horizon_fit=horizon_fit)
-                if plane is None:
-                    raise ValueError("complementary losses need outputs['horizon'] (or y_source 'fixed' / 'plane')")
-                y_ground = ground_height(plane, calib_m, objects.ground_uv, y_range)  # [B, M]
-        z_comp = complementary_depths_for(objects, y_ground, calib_m, comp_form, depth_range,
-                                          detach_inputs=not comp_gradient)  # [B, M, 3]
-        u_comp = read("comp_log_sigma").clamp(*uncertainty_range)
-        ok = group_valid(t["mc_kpt_inside"].bool())  # [B, M, 3]
-        good, bad = mask[..., None] & ok, mask[..., None] & ~ok
-        losses["compensated_depth_loss"] = compensated_depth_loss(
-            z_comp, u_comp, z_gt, group_valid=good, group_invalid=bad, n_valid=norm(good.sum()),
-            n_invalid=norm(bad.sum()), weight=weights.compensated_depth, sum_invalid=comp_loss_sum)
-    if complementary:
-        losses["horizon_hm_loss"] = horizon_hm_loss(outputs["horizon"], gt("horizon_heatmap"),
-                                                    weight=weights.horizon_hm, norm=norm)
-    return {name: losses[name] for name in LOSS_NAMES if name in losses}
-
-
-# ---------------------------------------------------------------------------------------------------------
-# host objects and decode
-# ---------------------------------------------------------------------------------------------------------
-def host_objects(
-    outputs: dict[str, Tensor],
-    *,
-    index: Tensor,  # [B, N] flat output pixels
-    cls: Tensor | None = None,  # [B, N] (unused: MonoCon's dims have no class prior)
-    pad: Tensor,  # [B, 2]
-    dim_mean: Tensor | None = None,  # unused
-    down_ratio: int = 4,
-    P2: Tensor | None = None,  # unused (no keypoint depths)
-    image_size: Tensor | None = None,  # [B, 2] (W, H): gives seg_valid
-    depth_range: tuple[float, float] = (0.1, 100.0),
-    uncertainty_range: tuple[float, float] | None = None,
-) -> HostObjects:
-    """MonoCon's contract record at ``index``: D = 1 depth (direct; log sigma = log of its Laplace scale
-    ``b = std / sqrt 2``, so that it merges on the scale of the complementary sigmas), H = predicted height,
-    S = 5 segments (:func:`segments` of the predicted keypoints) in the G = 3 groups :data:`COMP_GROUPS`
-    (as MonoFlex's, so that Table 2's hosts carry the same branch: centre, edges 0-4 / 2-6, edges 1-5 / 3-7;
-    a diagonal pair averages to the box centre's depth), y_glo at the mean of the 4 bottom corners (the
-    bottom-face centre up to perspective; on a flat road exactly the same height)."""
-    Wo = outputs["heatmap"].shape[-1]
-    pix = index.to(torch.long)
-    peak = pixel_xy(pix, Wo)  # [B, N, 2] out px
-
-    def at(key: str) -> Tensor:
-        return gather_at(outputs[key].float(), pix)
-
-    B, N = pix.shape
-    kp_img = out_to_img(peak[..., None, :] + at("keypoints").reshape(B, N, NUM_KEYPOINTS, 2),
-                        pad.to(peak)[:, None, None, :], down_ratio)  # [B, N, 9, 2]
-    log_sigma = at("depth_log_sigma")
-    if uncertainty_range is not None:
-        log_sigma = log_sigma.clamp(*uncertainty_range)
-    seg_valid = None
-    if image_size is not None:
-        seg_valid = group_valid(_inside_image(kp_img, image_size.to(pix.device)[:, None, None, :]))
-    return HostObjects(depths=decode_direct_depth(at("depth"), depth_range), log_sigmas=log_sigma - LOG_SQRT2,
-                       height=at("dims")[..., 0], seg_v=segments(kp_img), groups=COMP_GROUPS,
-                       ground_uv=ground_uv(kp_img), seg_valid=seg_valid)
-
-
-def decode(
-    outputs: dict[str, Tensor],
-    *,
-    P2: Tensor,
-    pad: Tensor,
-    image_size: Tensor,
-    complementary: bool = False,
-    down_ratio: int = 4,
-    max_detections: int = 30,
-    score_threshold: float = 0.4,
-    camera_height: float = 1.65,
-    horizon_fit: str = "ls",
-    ransac_seed: int = 0,
-    mask_invalid_groups: bool = False,
-    depth_range: tuple[float, float] = (0.1, 100.0),
-    y_range: tuple[float, float] = (-2.14, 4.09),
-    y_source: str = "horizon",
-    plane: Tensor | None = None,
-    comp_form: str = "eq14",
-    indices: Tensor | None = None,
-    index_cls: Tensor | None = None,
-    uncertainty_as_confidence: bool = True,
-    **_unused,
-) -> dict[str, Tensor]:
-    """MonoCon detections padded to ``K = max_detections`` (``docs/interfaces.md``, "Decoded detections").
-
-    Peaks: 3x3 max-pool on the 2D-centre heatmap, top-K over classes x pixels (or the given ``indices`` /
-    ``index_cls``). 2D box: peak + offset +- wh / 2. The projected 3D centre is the 9th keypoint; the depth
-    is the direct one, or with ``complementary`` its uncertainty-weighted merge with the 3 complementary
-    depths (paper Eq. 2; ``y_glo`` from the plane of ``y_source``, ``mask_invalid_groups`` leaves groups
-    off the image out); the 3D centre is unprojected with the full P2 at that depth (the release uses
-    the 3x3 intrinsics); dims direct; alpha from the argmax bin, ``ry = alpha + atan2(x, z)``.
-    ``score = heat * exp(-log std)`` of the depth used (``std = sqrt 2 * sigma``; without the branch this
-    is the release's ``heat * exp(-s)`` with s its log-std channel); ``uncertainty_as_confidence=False``:
-    heat; ``valid`` is ``score >= score_threshold`` (the release thresholds that product at 0.4).
-    ``depths`` / ``sigmas``: direct [, 3 complementary] (sigmas on the Laplace scale b); ``keypoints``
-    ``[B, K, 9, 2]`` img px. Without a plane ``y_glo``, ``horizon_line``, ``ground_plane`` are NaN
-    (``y_source='local'``: ``y_glo`` from the direct depth). ``released_semantics`` (MonoCD's released
-    post-processing, MonoFlex host) and ``dim_mean`` are accepted and ignored.
-    """
-    heat_logits = outputs["heatmap"]
-    B, C, Ho, Wo = heat_logits.shape
-    dtype = torch.float32
-    dev = heat_logits.device
-    P2 = P2.to(device=dev, dtype=dtype)
-    pad_f = pad.to(device=dev, dtype=dtype)
-    size = image_size.to(device=dev)
-    calib_k = Calibration(P2[:, None])
-
-    # peaks only on the real image (the padding's heat zeroed before the search), as the other hosts
-    region = (valid_region_mask(pad=pad_f, image_size=size, down_ratio=down_ratio, out_size=(Wo, Ho))
-              if indices is None else None)  # [B, Ho, Wo]
-    score_heat, cls, pix, peak = heat_peaks(heat_logits, max_detections, indices, index_cls, region=region)
-    K = pix.shape[1]
-
-    def at(key: str) -> Tensor:
-        return gather_at(outputs[key].float(), pix)
-
-    ct = peak + at("offset_2d")
-    wh = at("wh")
-    box = out_to_img(torch.cat((ct - wh / 2, ct + wh / 2), dim=-1), pad_f[:, None, :].repeat(1, 1, 2), down_ratio)
-    box2d = torch.minimum(box.clamp(min=0), (size.to(dtype) - 1)[:, None, :].repeat(1, 1, 2))
-
-    obj = host_objects(outputs, index=pix, pad=pad_f, down_ratio=down_ratio, image_size=size, depth_range=depth_range)
-    kp_img = out_to_img(peak[..., None, :] + at("keypoints").reshape(B, K, NUM_KEYPOINTS, 2),
-                        pad_f[:, None, None, :], down_ratio)  # [B, K, 9, 2]
-    horizon_line, plane_b = ground_planes(
-        outputs, Calibration(P2), pad=pad_f, image_size=size, down_ratio=down_ratio, camera_height=camera_height,
-        y_source=y_source, plane=plane, horizon_fit=horizon_fit, ransac_seed=ransac_seed)
-    if plane_b is not None:
-        yg = ground_height(plane_b, calib_k, obj.ground_uv, y_range)
-    else:
-        yg = local_ground_height(obj, calib_k, y_range) if y_source == "local" else \
-            torch.full((B, K), math.nan, device=dev, dtype=dtype)
-        horizon_line = torch.full((B, 2), math.nan, device=dev, dtype=dtype)
-        plane_b = torch.full((B, 4), math.nan, device=dev, dtype=dtype)
-    z_comp = u_comp = valid_b = None
-    if complementary:
-        z_comp = complementary_depths_for(obj, yg, calib_k, comp_form, depth_range)  # [B, K, 3]
-        u_comp = at("comp_log_sigma")
-        valid_b = torch.cat((torch.ones_like(obj.seg_valid[..., :1]), obj.seg_valid), dim=-1)
-    depth, sigma, depths, sigmas = merge_depths(obj.depths, obj.log_sigmas, z_comp, u_comp,
-                                                valid_b if mask_invalid_groups else None)
-    branch_valid = valid_b if (mask_invalid_groups and valid_b is not None) else torch.ones_like(depths, dtype=torch.bool)
-    score = score_heat / (math.sqrt(2.0) * sigma) if uncertainty_as_confidence else score_heat
-
-    dims = at("dims")
-    height = dims[..., 0]
-    c3d = calib_k.unproject(kp_img[..., 8, 0], kp_img[..., 8, 1], depth)  # [B, K, 3]
-    location = c3d + torch.stack((torch.zeros_like(height), height / 2, torch.zeros_like(height)), -1)
-    alpha = bin_to_alpha(at("ori_cls"), at("ori_offset"))
-    ry = ry_from_alpha(alpha, c3d[..., 0], c3d[..., 2])
-    return {
-        "valid": (score >= score_threshold) & (True if region is None else region.reshape(B, -1).gather(1, pix)),
-        "cls": cls, "score": score, "heat": score_heat, "box2d": box2d,
-        "dims": dims, "location": location, "ry": ry, "alpha": alpha, "depths": depths, "sigmas": sigmas,
-        "branch_valid": branch_valid, "depth": depth, "sigma": sigma, "y_glo": yg, "peak": peak,
-        "keypoints": kp_img, "horizon_line": horizon_line, "ground_plane": plane_b,
-    }
-
-
-# ---------------------------------------------------------------------------------------------------------
-# the host (contract: monocd.models.hosts.base)
-# ---------------------------------------------------------------------------------------------------------
-class MonoConHost(MonoConHead):
-    """MonoCon heads + targets + losses + decode behind the host contract; with a
-    :class:`~monocd.models.complementary.ComplementaryBranch` (own stems) also the horizon heatmap and the 3
-    complementary-depth log sigmas."""
 
     name: ClassVar[str] = "monocon"
     num_comp_depths: ClassVar[int] = len(COMP_GROUPS)
     fuses_complementary_stems: ClassVar[bool] = False
     branch_names: ClassVar[tuple[str, ...]] = ("direct",)
     comp_branch_names: ClassVar[tuple[str, ...]] = ("comp_center", "comp_02", "comp_13")
-    target_keys: ClassVar[tuple[str, ...]] = (
-        "mask", "cls", "box2d", "center", "keypoints", "offset_3d", "dims", "depth", "alpha", "P2", "pad",
-        "image_size", "horizon_heatmap", "ground_plane", *TARGET_KEYS)
+    loss_names: ClassVar[tuple[str, ...]] = LOSS_NAMES
+    LossWeights: ClassVar[type] = MonoConLossWeights
+    Options: ClassVar[type] = MonoConOptions
+    threshold_on_score: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -708,12 +452,10 @@ class MonoConHost(MonoConHead):
         num_classes: int = 1,
         head_conv: int = 64,
         complementary: ComplementaryBranch | None = None,
-        norm: str = "an",
+        options: MonoConOptions | None = None,
     ) -> None:
-        super().__init__(in_channels, num_classes, head_conv, norm=norm)
-        if complementary is not None and complementary.num_depths != self.num_comp_depths:
-            raise MonocdError(f"MonoCon carries {self.num_comp_depths} complementary depths, the branch has "
-                              f"{complementary.num_depths}")
+        self.check_branch(complementary)
+        super().__init__(in_channels, num_classes, head_conv, norm=self.options_of(options).norm)
         self.complementary = complementary
 
     def forward(self, features: Tensor, edge_indices: Tensor | None = None, edge_len: Tensor | None = None,
@@ -723,15 +465,169 @@ class MonoConHost(MonoConHead):
             out.update(self.complementary(features))
         return out
 
-    @staticmethod
-    def object_index(batch: dict[str, Tensor], Wo: int) -> Tensor:
+    encode_targets = staticmethod(encode_targets)
+
+    @property
+    def heatmap_conv(self) -> nn.Conv2d:
+        return self.heads["heatmap"][-1]
+
+    @classmethod
+    def object_index(cls, batch: dict[str, Tensor], Wo: int) -> Tensor:
         """``[B, M]`` flat output pixels of the ground-truth objects: their integer 2D centres (``mc_index``
         of :func:`encode_targets`)."""
         if "mc_index" not in batch:
             raise MonocdError("the MonoCon host reads its objects at batch['mc_index'] (its encode_targets adds it)")
         return batch["mc_index"]
 
-    losses = staticmethod(compute_losses)
-    host_objects = staticmethod(host_objects)
-    decode = staticmethod(decode)
-    encode_targets = staticmethod(encode_targets)
+    # -- losses ---------------------------------------------------------------------------------------------------
+    @classmethod
+    def prepare_targets(cls, outputs: dict[str, Tensor], batch: dict[str, Tensor], options: LossOptions
+                        ) -> dict[str, Tensor]:
+        heat = outputs["heatmap"]
+        B, C, Ho, Wo = heat.shape
+        return batch_targets(batch, num_classes=C, out_size=(Ho, Wo), down_ratio=options.down_ratio,
+                             device=heat.device)
+
+    @classmethod
+    def loss_index(cls, batch: dict[str, Tensor], targets: dict[str, Tensor], Wo: int) -> Tensor:
+        return targets["mc_index"]  # the integer 2D centres (computed here when the encoder did not add them)
+
+    @classmethod
+    def target_objects(cls, ctx: LossContext) -> TargetObjects:
+        o, t = ctx.options, ctx.targets
+        B, M = ctx.mask.shape
+        Wo = ctx.outputs["heatmap"].shape[-1]
+        kp_pred = ctx.read("keypoints").reshape(B, M, NUM_KEYPOINTS, 2)
+        z = decode_direct_depth(ctx.read("depth")[..., 0], o.depth_range)
+        s = ctx.read("depth_log_sigma")[..., 0]
+        dims_pred = ctx.read("dims")  # [B, M, 3]
+        ct_int = torch.stack((t["mc_index"] % Wo, torch.div(t["mc_index"], Wo, rounding_mode="floor")), -1).float()
+        pad = ctx.pad[:, None, None, :]
+        kp_img = out_to_img(ct_int[..., None, :] + kp_pred, pad, o.down_ratio)  # [B, M, 9, 2]
+        kp_gt_img = out_to_img(ct_int[..., None, :] + t["mc_keypoints"], pad, o.down_ratio)
+        bottom = ground_uv(kp_gt_img)  # [B, M, 2]
+        objects = HostObjects(depths=z[..., None], log_sigmas=s[..., None] - LOG_SQRT2, height=dims_pred[..., 0],
+                              seg_v=segments(kp_img), groups=COMP_GROUPS, ground_uv=bottom)
+        ok = group_valid(t["mc_kpt_inside"].bool())  # [B, M, 3]
+        return TargetObjects(objects=objects, ground_uv=bottom, comp_valid=ctx.mask[..., None] & ok,
+                             comp_invalid=ctx.mask[..., None] & ~ok,
+                             extras={"kp_pred": kp_pred, "z": z, "s": s, "dims": dims_pred})
+
+    @classmethod
+    def own_losses(cls, ctx: LossContext, targets: TargetObjects, comp: ComplementaryTerms | None
+                   ) -> dict[str, Tensor]:
+        hw, t, x = cls.weights_of(ctx.options.host_weights), ctx.targets, targets.extras
+        outputs, mask = ctx.outputs, ctx.mask
+        B, M = mask.shape
+        n_obj = ctx.norm(mask.sum())
+        losses: dict[str, Tensor] = {}
+        hm_sum, hm_pos = focal_loss(outputs["heatmap"], t["mc_heatmap"])
+        losses["hm_loss"] = hw.hm * hm_sum / ctx.norm(hm_pos)
+        m2 = mask[..., None].expand(B, M, 2)
+        losses["wh_loss"] = hw.wh * masked_sum((ctx.read("wh") - t["mc_wh"]).abs(), m2) / (2 * n_obj)
+        losses["offset_loss"] = hw.offset_2d * masked_sum((ctx.read("offset_2d") - t["mc_offset_2d"]).abs(), m2) / (
+            2 * n_obj)
+
+        dims_pred, dims_gt = x["dims"], ctx.gt("dims")  # [B, M, 3]
+        err = (dims_pred - dims_gt).abs()
+        m3 = mask[..., None].expand_as(err)
+        scaled = err / dims_gt.clamp(min=1e-3)
+        with torch.no_grad():
+            c = masked_sum(err, m3) / masked_sum(scaled, m3).clamp(min=1e-12)
+        losses["dims_loss"] = hw.dims * masked_sum(scaled * c, m3) / (3 * n_obj)
+
+        kp_err = (x["kp_pred"] - t["mc_keypoints"]).abs()
+        kp_mask = mask[..., None, None].expand_as(kp_err)
+        losses["keypoint_loss"] = hw.keypoint * masked_sum(kp_err, kp_mask) / ctx.norm(kp_mask.sum())
+
+        if "kpt_heatmap" in outputs:
+            k_sum, k_pos = focal_loss(outputs["kpt_heatmap"], t["mc_kpt_heatmap"])
+            losses["kpt_hm_loss"] = hw.kpt_hm * k_sum / ctx.norm(k_pos)
+            sub = gather_at(outputs["kpt_offset"].float(), t["mc_kpt_index"].reshape(B, -1))  # [B, M*9, 2]
+            sub_err = (sub.reshape(B, M, NUM_KEYPOINTS, 2) - t["mc_kpt_offset"]).abs()
+            sub_mask = t["mc_kpt_inside"].bool()[..., None].expand_as(sub_err)
+            losses["kpt_offset_loss"] = hw.kpt_offset * masked_sum(sub_err, sub_mask) / ctx.norm(sub_mask.sum())
+
+        logits = ctx.read("ori_cls")  # [B, M, 12]
+        onehot = F.one_hot(t["mc_ori_bin"], logits.shape[-1]).to(logits.dtype)
+        bce = F.binary_cross_entropy_with_logits(logits, onehot, reduction="none")
+        losses["alpha_cls_loss"] = hw.alpha_cls * masked_sum(bce, mask[..., None].expand_as(bce)) / (
+            logits.shape[-1] * n_obj)
+        res = ctx.read("ori_offset").gather(-1, t["mc_ori_bin"][..., None])[..., 0]  # [B, M]
+        losses["alpha_reg_loss"] = hw.alpha_reg * masked_sum((res - t["mc_ori_res"]).abs(), mask) / n_obj
+
+        per = math.sqrt(2.0) * torch.exp(-x["s"]) * (x["z"] - ctx.gt("depth")).abs() + x["s"]
+        losses["depth_loss"] = hw.depth * masked_sum(per, mask) / n_obj
+        return losses
+
+    # -- decode ---------------------------------------------------------------------------------------------------
+    @classmethod
+    def host_objects(cls, outputs: dict[str, Tensor], *, index: Tensor, classes: Tensor | None = None, pad: Tensor,
+                     P2: Tensor | None = None, image_size: Tensor | None = None,
+                     options: DecodeOptions | None = None) -> HostObjects:
+        """MonoCon's contract record at ``index``: D = 1 depth (direct; log sigma = log of its Laplace scale
+        ``b = std / sqrt 2``, so that it merges on the scale of the complementary sigmas), H = predicted height,
+        S = 5 segments (:func:`segments` of the predicted keypoints) in the G = 3 groups :data:`COMP_GROUPS`
+        (as MonoFlex's, so that Table 2's hosts carry the same branch: centre, edges 0-4 / 2-6, edges 1-5 / 3-7;
+        a diagonal pair averages to the box centre's depth), y_glo at the mean of the 4 bottom corners (the
+        bottom-face centre up to perspective; on a flat road exactly the same height). ``classes`` and ``P2``
+        are not needed (no class prior, no keypoint depths)."""
+        o = options or DecodeOptions()
+        Wo = outputs["heatmap"].shape[-1]
+        pix = index.to(torch.long)
+        peak = pixel_xy(pix, Wo)  # [B, N, 2] out px
+
+        def at(key: str) -> Tensor:
+            return gather_at(outputs[key].float(), pix)
+
+        B, N = pix.shape
+        kp_img = out_to_img(peak[..., None, :] + at("keypoints").reshape(B, N, NUM_KEYPOINTS, 2),
+                            pad.to(peak)[:, None, None, :], o.down_ratio)  # [B, N, 9, 2]
+        seg_valid = None
+        if image_size is not None:
+            seg_valid = group_valid(_inside_image(kp_img, image_size.to(pix.device)[:, None, None, :]))
+        return HostObjects(depths=decode_direct_depth(at("depth"), o.depth_range),
+                           log_sigmas=at("depth_log_sigma") - LOG_SQRT2, height=at("dims")[..., 0],
+                           seg_v=segments(kp_img), groups=COMP_GROUPS, ground_uv=ground_uv(kp_img), seg_valid=seg_valid)
+
+    @classmethod
+    def peak_objects(cls, ctx: PeakContext) -> PeakObjects:
+        o = ctx.options
+        B, K = ctx.pix.shape
+        ct = ctx.peak + ctx.at("offset_2d")
+        wh = ctx.at("wh")
+        box = out_to_img(torch.cat((ct - wh / 2, ct + wh / 2), dim=-1), ctx.pad[:, None, :].repeat(1, 1, 2),
+                         o.down_ratio)
+        box2d = torch.minimum(box.clamp(min=0), (ctx.image_size.to(box.dtype) - 1)[:, None, :].repeat(1, 1, 2))
+        obj = cls.host_objects(ctx.outputs, index=ctx.pix, pad=ctx.pad, image_size=ctx.image_size, options=o)
+        kp_img = out_to_img(ctx.peak[..., None, :] + ctx.at("keypoints").reshape(B, K, NUM_KEYPOINTS, 2),
+                            ctx.pad[:, None, None, :], o.down_ratio)  # [B, K, 9, 2]
+        return PeakObjects(objects=obj, own_valid=torch.ones_like(obj.depths, dtype=torch.bool),
+                           center_uv=kp_img[..., 8, :], dims=ctx.at("dims").clamp(min=MIN_DIM),
+                           alpha=bin_to_alpha(ctx.at("ori_cls"), ctx.at("ori_offset")), box2d=box2d, keypoints=kp_img)
+
+    @classmethod
+    def confidence(cls, heat: Tensor, sigma: Tensor) -> Tensor:
+        """``heat * exp(-log std)`` of the depth used, ``std = sqrt 2 * sigma``."""
+        return heat / (math.sqrt(2.0) * sigma)
+
+
+def compute_losses(outputs: dict[str, Tensor], batch: dict[str, Tensor], **options) -> dict[str, Tensor]:
+    """:meth:`MonoConHost.losses` in keyword form (``options``: the fields of ``LossOptions``)."""
+    return MonoConHost.losses(outputs, batch, LossOptions(**options))
+
+
+def host_objects(outputs: dict[str, Tensor], *, index: Tensor, pad: Tensor, image_size: Tensor | None = None,
+                 **options) -> HostObjects:
+    """:meth:`MonoConHost.host_objects` in keyword form."""
+    return MonoConHost.host_objects(outputs, index=index, pad=pad, image_size=image_size,
+                                    options=DecodeOptions(**options))
+
+
+def decode(outputs: dict[str, Tensor], *, P2: Tensor, pad: Tensor, image_size: Tensor, plane: Tensor | None = None,
+           indices: Tensor | None = None, index_cls: Tensor | None = None, max_detections: int = 30,
+           score_threshold: float = 0.4, **options) -> dict[str, Tensor]:
+    """:meth:`MonoConHost.decode` in keyword form, with the release's 30 detections at threshold 0.4."""
+    return MonoConHost.decode(outputs, P2=P2, pad=pad, image_size=image_size, plane=plane, indices=indices,
+                              index_cls=index_cls, options=DecodeOptions(max_detections=max_detections,
+                                                                         score_threshold=score_threshold, **options))

@@ -59,7 +59,6 @@ column of ``P2``).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -68,22 +67,26 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from monocd.data.targets import encode_targets as _encode_targets
-from monocd.errors import MonocdError
-from monocd.geometry import Calibration, ry_from_alpha, wrap_angle
+from monocd.geometry import Calibration, wrap_angle
 from monocd.models.complementary import (
     ComplementaryBranch,
     HostObjects,
-    compensated_depth_loss,
-    complementary_depths_for,
-    ground_height,
-    ground_planes,
-    horizon_hm_loss,
-    local_ground_height,
-    merge_depths,
+    bottom_center_uv,
+    keypoint_bottom_uv,
     out_to_img,
 )
-from monocd.models.decode import decode_direct_depth, gather_at, heat_peaks, pixel_xy, valid_region_mask
-from monocd.models.losses import LossWeights, training_y_glo
+from monocd.models.decode import decode_direct_depth
+from monocd.models.hosts.base import (
+    ComplementaryTerms,
+    DecodeOptions,
+    Host,
+    LossContext,
+    LossOptions,
+    PeakContext,
+    PeakObjects,
+    TargetObjects,
+)
+from monocd.models.peaks import gather_at, pixel_xy
 from monocd.models.terms import focal_loss, masked_sum
 
 #: The heads in the release's order: (output key, channels); ``None`` = the number of classes.
@@ -106,7 +109,7 @@ LOSS_NAMES: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class MonoDLELossWeights:
-    """Weight of each MonoDLE loss term (all 1 in the release)."""
+    """Weight of each MonoDLE loss term (all 1 in the release): the config's ``loss:`` keys for this host."""
 
     hm: float = 1.0
     offset2d: float = 1.0
@@ -115,6 +118,14 @@ class MonoDLELossWeights:
     depth: float = 1.0
     size3d: float = 1.0
     heading: float = 1.0
+
+
+@dataclass(frozen=True)
+class MonoDLEOptions:
+    """``model.host_options`` of the MonoDLE host."""
+
+    # regress (h, w, l) as a residual to the class mean (the release's ``meanshape: True``) instead of directly
+    size_residual: bool = False
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -210,13 +221,6 @@ def laplacian_depth_loss(depth: Tensor, log_sigma: Tensor, target: Tensor) -> Te
     return math.sqrt(2.0) * torch.exp(-log_sigma) * (depth - target).abs() + log_sigma
 
 
-def check_comp_form(comp_form: str) -> None:
-    """MonoDLE has no vertical keypoint segments: only Eq. 14 at the projected 3D centre is defined."""
-    if comp_form != "eq14":
-        raise MonocdError(f"model.comp_form={comp_form!r} needs the bottom / top rows of vertical keypoint segments; "
-                          "the MonoDLE host has none (it gives Eq. 14 at the projected 3D centre): use 'eq14'")
-
-
 def decode_dims(raw: Tensor, cls: Tensor, dim_mean: Tensor, size_residual: bool) -> Tensor:
     """(h, w, l) ``[..., 3]`` from the raw ``size_3d [..., 3]``: itself, or plus the class mean, >= MIN_DIM."""
     if size_residual:
@@ -238,323 +242,28 @@ def monodle_objects(depth: Tensor, log_sigma: Tensor, height: Tensor, center_v: 
                        ground_uv=ground_uv, seg_valid=seg_valid)
 
 
-def monodle_losses(
-    outputs: dict[str, Tensor],
-    batch: dict[str, Tensor],
-    *,
-    dim_mean: Tensor,
-    weights: LossWeights | None = None,
-    complementary: bool = False,
-    camera_height: float = 1.65,
-    down_ratio: int = 4,
-    depth_range: tuple[float, float] = (0.1, 100.0),
-    y_range: tuple[float, float] = (-2.14, 4.09),
-    uncertainty_range: tuple[float, float] = (-10.0, 10.0),
-    comp_form: str = "eq14",
-    comp_gradient: bool = True,
-    y_source: str = "horizon",
-    horizon_fit: str = "ls",
-    num_positive_reducer: Callable[[Tensor], Tensor] | None = None,
-    num_replicas: int = 1,
-    horizon_only: bool = False,
-    y_glo_doubled_center: bool = False,
-    comp_loss_sum: bool = False,
-    zero_if_empty: bool = False,
-    size_residual: bool = False,
-    host_weights: MonoDLELossWeights = MonoDLELossWeights(),
-) -> dict[str, Tensor]:
-    """MonoDLE's named, weighted loss terms (:data:`LOSS_NAMES`; module docstring), plus with
-    ``complementary`` MonoCD's ``compensated_depth_loss`` and ``horizon_hm_loss`` (weights
-    ``weights.compensated_depth``, ``weights.horizon_hm``). Their sum is the objective.
-
-    Predictions are read at the ground-truth integer centres; values at empty slots are detached, so nothing
-    computed there reaches the network. Under DDP ``num_positive_reducer`` sums the counts over the
-    ``num_replicas`` processes before ``max(1, .)`` (the size-3D compensation weight stays per process).
-    A batch without objects gives the heatmap's negative term and zero regression terms, as released
-    (``zero_if_empty=True``: every term zero, MonoFlex's guard).
-
-    The complementary depth (one, Eq. 14 at the projected 3D centre): from the predicted 3D-centre row
-    (``center + offset_3d``) and height, with ``y_glo`` taken once at the ground-truth bottom centre
-    (:func:`monocd.models.losses.training_y_glo`, no gradient) on the ``y_source`` plane; its group is valid
-    where the 3D centre projects inside the image (``~trunc``), invalid groups only push their sigma up
-    (averaged, or summed with ``comp_loss_sum``). ``y_source='local'`` ("lo."): the predicted bottom centre
-    at the direct depth instead of a plane. ``comp_gradient=False`` lets it train only its sigma;
-    ``horizon_only`` keeps only ``horizon_hm_loss``. ``comp_form`` must be ``eq14`` (no segments);
-    ``y_glo_doubled_center`` (a bug of the MonoCD release, which has no MonoDLE variant) is refused.
-    """
-    if y_glo_doubled_center:
-        raise MonocdError("released_bugs.y_glo_doubled_center reproduces the MonoCD (MonoFlex) release; the MonoDLE "
-                          "host has no released MonoCD variant: set it to false")
-    weights = weights or LossWeights()
-    w = host_weights
-
-    def norm(count: Tensor) -> Tensor:
-        c = count.to(torch.float32)
-        if num_positive_reducer is not None:
-            c = num_positive_reducer(c)
-        return c.clamp(min=1.0) / num_replicas
-
-    heat_logits = outputs["heatmap"]
-    device = heat_logits.device
-    Wo = heat_logits.shape[-1]
-    t = monodle_targets({k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()},
-                        dim_mean=dim_mean, size_residual=size_residual, down_ratio=down_ratio)
-    mask_2d, mask_3d = t["mask_2d"], t["mask_3d"]  # [B, M]
-    center = batch["center"].to(device)
-    index = center[..., 1] * Wo + center[..., 0]  # [B, M]
-
-    def read(key: str, mask: Tensor) -> Tensor:  # [B, M, ch]
-        g = gather_at(outputs[key].float(), index)
-        return torch.where(mask[..., None], g, g.detach())
-
-    def gt(key: str, dtype=torch.float32) -> Tensor:
-        return batch[key].to(device=device, dtype=dtype)
-
-    n_2d, n_3d = norm(mask_2d.sum()), norm(mask_3d.sum())
-    losses: dict[str, Tensor] = {}
-
-    hm_sum, hm_pos = focal_loss(heat_logits, gt("heatmap"))
-    losses["hm_loss"] = w.hm * hm_sum / norm(hm_pos)
-
-    l1_off2d = (read("offset_2d", mask_2d) - t["offset_2d"]).abs().sum(-1)  # [B, M]
-    losses["offset2d_loss"] = w.offset2d * masked_sum(l1_off2d, mask_2d) / (2 * n_2d)
-    l1_size2d = (read("size_2d", mask_2d) - t["size_2d"]).abs().sum(-1)
-    losses["size2d_loss"] = w.size2d * masked_sum(l1_size2d, mask_2d) / (2 * n_2d)
-
-    off3d = read("offset_3d", mask_3d)  # [B, M, 2]
-    losses["offset3d_loss"] = w.offset3d * masked_sum((off3d - gt("offset_3d")).abs().sum(-1), mask_3d) / (2 * n_3d)
-
-    raw_depth = read("depth", mask_3d)  # [B, M, 2]
-    z = decode_direct_depth(raw_depth[..., 0], depth_range)
-    z_gt = gt("depth")
-    losses["depth_loss"] = w.depth * masked_sum(laplacian_depth_loss(z, raw_depth[..., 1], z_gt), mask_3d) / n_3d
-
-    dims_gt = gt("dims")
-    dim_safe = torch.where(mask_3d[..., None], dims_gt, torch.ones_like(dims_gt)).clamp(min=1e-3)  # [B, M, 3]
-    raw_size = read("size_3d", mask_3d)
-    err = (raw_size - t["size_3d"]).abs()  # [B, M, 3]
-    m3 = mask_3d[..., None].expand_as(err)
-    scaled = err / dim_safe
-    with torch.no_grad():
-        num, den = masked_sum(err, m3), masked_sum(scaled, m3)
-        compensation = torch.where(den > 0, num / den.clamp(min=1e-12), torch.ones_like(den))
-    losses["size3d_loss"] = w.size3d * compensation * masked_sum(scaled, m3) / (3 * n_3d)
-
-    heading = read("heading", mask_2d)  # [B, M, 24]
-    ce = F.cross_entropy(heading[..., :NUM_HEADING_BINS].flatten(0, 1), t["heading_bin"].flatten(),
-                         reduction="none").view_as(mask_2d)
-    res = heading[..., NUM_HEADING_BINS:].gather(-1, t["heading_bin"][..., None])[..., 0]
-    losses["heading_loss"] = w.heading * masked_sum(ce + (res - t["heading_res"]).abs(), mask_2d) / n_2d
-
-    if complementary and not horizon_only:
-        check_comp_form(comp_form)
-        pad = gt("pad")[:, None, :]  # [B, 1, 2]
-        calib = Calibration(gt("P2")[:, None])  # [B, 1]
-        center_f = center.to(torch.float32)
-        height = decode_dims(raw_size, gt("cls", torch.long), dim_mean, size_residual)[..., 0]  # [B, M]
-        center_uv = out_to_img(center_f + off3d, pad, down_ratio)  # [B, M, 2] img px
-        if y_source == "local":  # the predicted bottom centre, at the direct depth
-            objects = monodle_objects(z, raw_depth[..., 1], height, center_uv[..., 1],
-                                      bottom_center_uv(center_uv, z, height, calib))
-            y_ground = local_ground_height(objects, calib, y_range)
-        else:  # y_glo once at the ground-truth bottom centre, on the y_source plane
-            bottom = out_to_img(center_f + gt("keypoints")[..., 8, :], pad, down_ratio)  # [B, M, 2]
-            objects = monodle_objects(z, raw_depth[..., 1], height, center_uv[..., 1], bottom)
-            y_ground = training_y_glo(outputs, batch, camera_height=camera_height, down_ratio=down_ratio,
-                                      y_range=y_range, y_source=y_source, horizon_fit=horizon_fit,
-                                      bottom_uv=bottom)  # [B, M]
-        z_comp = complementary_depths_for(objects, y_ground, calib, comp_form, depth_range,
-                                          detach_inputs=not comp_gradient)  # [B, M, 1]
-        u_comp = read("comp_log_sigma", mask_3d).clamp(*uncertainty_range)  # [B, M, 1]
-        trunc = gt("trunc", torch.bool)
-        ok, bad = (mask_3d & ~trunc)[..., None], (mask_3d & trunc)[..., None]
-        losses["compensated_depth_loss"] = compensated_depth_loss(
-            z_comp, u_comp, z_gt, group_valid=ok, group_invalid=bad, n_valid=norm(ok.sum()),
-            n_invalid=norm(bad.sum()), weight=weights.compensated_depth, sum_invalid=comp_loss_sum)
-    if complementary:
-        losses["horizon_hm_loss"] = horizon_hm_loss(outputs["horizon"], gt("horizon_heatmap"),
-                                                    weight=weights.horizon_hm, norm=norm)
-    if zero_if_empty:
-        total = mask_2d.sum().to(torch.float32)
-        if num_positive_reducer is not None:
-            total = num_positive_reducer(total)
-        losses = {k: v * (total > 0).to(torch.float32) for k, v in losses.items()}
-    return losses
-
-
-# ---------------------------------------------------------------------------------------------------------
-# decode
-# ---------------------------------------------------------------------------------------------------------
-def bottom_center_uv(center_uv: Tensor, depth: Tensor, height: Tensor, calib: Calibration) -> Tensor:
-    """The bottom-face centre ``[.., 2]`` img px of boxes whose 3D centre projects to ``center_uv [.., 2]`` at
-    camera depth ``depth [..]``: unprojected there (full ``P2``), moved down by ``height / 2``, projected."""
-    centre = calib.unproject(center_uv[..., 0], center_uv[..., 1], depth)  # [.., 3]
-    down = torch.stack((torch.zeros_like(height), height / 2, torch.zeros_like(height)), dim=-1)
-    return calib.project(centre + down)[0]
-
-
-def monodle_host_objects(
-    outputs: dict[str, Tensor],
-    *,
-    index: Tensor,  # [B, N] flat output pixels
-    cls: Tensor,  # [B, N]
-    pad: Tensor,  # [B, 2]
-    dim_mean: Tensor,  # [C, 3]
-    down_ratio: int = 4,
-    P2: Tensor | None = None,  # [B, 3, 4]
-    image_size: Tensor | None = None,  # [B, 2] (W, H): gives seg_valid
-    depth_range: tuple[float, float] = (0.1, 100.0),
-    uncertainty_range: tuple[float, float] | None = None,
-    size_residual: bool = False,
-) -> HostObjects:
-    """The contract record of the objects at ``index`` (``[B, N]``), from the predictions alone.
-
-    ``ground_uv`` (where ``y_glo`` is read) is the bottom-face centre: the projected 3D centre unprojected at
-    the direct depth, moved down by h/2 and projected again (full ``P2``). For a box at its true depth this
-    is exactly its bottom centre, and a depth error moves it only along the object's vertical, which changes
-    ``y_glo`` only through the road's tilt. The 2D box bottom, the other candidate, is the lowest projected
-    corner, not the bottom centre (tens of pixels below it for a near car), and is cut by truncation and
-    occlusion. ``seg_valid [B, N, 1]``: the 3D centre projects inside the image.
-    """
-    if P2 is None:
-        raise ValueError("MonoDLEHost.host_objects needs P2 for the bottom-centre point")
-    Wo = outputs["heatmap"].shape[-1]
-    pix = index.to(torch.long)
-    peak = pixel_xy(pix, Wo)  # [B, N, 2] out px
-
-    def at(key: str) -> Tensor:
-        return gather_at(outputs[key].float(), pix)
-
-    raw_depth = at("depth")
-    z = decode_direct_depth(raw_depth[..., 0], depth_range)  # [B, N]
-    log_sigma = raw_depth[..., 1]
-    if uncertainty_range is not None:
-        log_sigma = log_sigma.clamp(*uncertainty_range)
-    h = decode_dims(at("size_3d"), cls, dim_mean, size_residual)[..., 0]
-    center_uv = out_to_img(peak + at("offset_3d"), pad.to(peak)[:, None, :], down_ratio)  # [B, N, 2] img px
-    bottom_uv = bottom_center_uv(center_uv, z, h, Calibration(P2.to(peak)[:, None]))
-    seg_valid = None
-    if image_size is not None:
-        lim = (image_size.to(peak) - 1)[:, None, :]  # [B, 1, 2]
-        seg_valid = ((center_uv >= 0) & (center_uv <= lim)).all(-1, keepdim=True)  # [B, N, 1]
-    return monodle_objects(z, log_sigma, h, center_uv[..., 1], bottom_uv, seg_valid)
-
-
-def decode_monodle(
-    outputs: dict[str, Tensor],
-    *,
-    P2: Tensor,
-    pad: Tensor,
-    image_size: Tensor,
-    dim_mean: Tensor,
-    complementary: bool = False,
-    down_ratio: int = 4,
-    max_detections: int = 50,
-    score_threshold: float = 0.2,
-    camera_height: float = 1.65,
-    horizon_fit: str = "ls",
-    ransac_seed: int = 0,
-    mask_invalid_groups: bool = False,
-    depth_range: tuple[float, float] = (0.1, 100.0),
-    y_range: tuple[float, float] = (-2.14, 4.09),
-    y_source: str = "horizon",
-    plane: Tensor | None = None,
-    comp_form: str = "eq14",
-    indices: Tensor | None = None,
-    index_cls: Tensor | None = None,
-    uncertainty_as_confidence: bool = True,
-    released_semantics: bool = False,
-    size_residual: bool = False,
-) -> dict[str, Tensor]:
-    """MonoDLE's detections ``[B, K, ...]``: the "Decoded detections" dict of ``docs/interfaces.md``
-    (module docstring, "Decoding"), keywords as :func:`monocd.models.decode.decode`.
-
-    ``depths`` / ``sigmas`` ``[B, K, 1 or 2]``: the direct depth [and the complementary one]; ``sigmas`` are
-    Laplace scales b (as for every host; MonoDLE's c = log(sqrt(2) b)). ``depth`` / ``sigma``: their merge
-    (Eq. 2), or the direct depth. ``score = heat * exp(-c)`` with ``c = log(sqrt(2) sigma)`` (exactly the
-    release's confidence without the branch), or ``heat`` with ``uncertainty_as_confidence=False``.
-    ``keypoints`` is ``[B, K, 0, 2]`` (no keypoints). ``mask_invalid_groups`` leaves the complementary depth
-    out where the 3D centre projects outside the image. ``y_source='local'``: ``y`` of the bottom centre at
-    the direct depth (no plane). ``released_semantics`` (the MonoCD release's decoder) is refused.
-    """
-    if released_semantics:
-        raise MonocdError("decode.released_semantics reproduces the MonoCD (MonoFlex) release's decoder; the MonoDLE "
-                          "host has no released MonoCD variant: set it to false")
-    heat_logits = outputs["heatmap"]
-    device, dtype = heat_logits.device, torch.float32
-    B = heat_logits.shape[0]
-    P2 = P2.to(device=device, dtype=dtype)
-    pad_f = pad.to(device=device, dtype=dtype)
-    size = image_size.to(device=device)
-    Ho, Wo = heat_logits.shape[-2:]
-    # peaks only on the real image (as MonoFlex's decode): the padding's heat is zeroed before the search
-    region = (valid_region_mask(pad=pad_f, image_size=size, down_ratio=down_ratio, out_size=(Wo, Ho))
-              if indices is None else None)  # [B, Ho, Wo]
-    heat, cls, pix, peak = heat_peaks(heat_logits, max_detections, indices, index_cls, region=region)
-    K = pix.shape[1]
-    valid = heat >= score_threshold  # [B, K]
-    if region is not None:
-        valid = valid & region.reshape(B, -1).gather(1, pix)
-
-    def at(key: str) -> Tensor:
-        return gather_at(outputs[key].float(), pix)
-
-    centre_2d = out_to_img(peak + at("offset_2d"), pad_f[:, None, :], down_ratio)  # [B, K, 2] img px
-    half = at("size_2d") * (down_ratio / 2)
-    lim = (size.to(dtype) - 1)[:, None, :].repeat(1, 1, 2)  # [B, 1, 4]
-    box2d = torch.minimum(torch.cat((centre_2d - half, centre_2d + half), -1).clamp(min=0), lim)
-    dims = decode_dims(at("size_3d"), cls, dim_mean, size_residual)  # [B, K, 3]
-    objects = monodle_host_objects(outputs, index=pix, cls=cls, pad=pad_f, dim_mean=dim_mean, down_ratio=down_ratio,
-                                   P2=P2, image_size=size, depth_range=depth_range, size_residual=size_residual)
-
-    calib_k = Calibration(P2[:, None])  # [B, 1]
-    horizon_line, plane_b = ground_planes(
-        outputs, Calibration(P2), pad=pad_f, image_size=size, down_ratio=down_ratio, camera_height=camera_height,
-        y_source=y_source, plane=plane, horizon_fit=horizon_fit, ransac_seed=ransac_seed)
-    if plane_b is not None:
-        yg = ground_height(plane_b, calib_k, objects.ground_uv, y_range)  # [B, K]
-    else:
-        yg = (local_ground_height(objects, calib_k, y_range) if y_source == "local"
-              else torch.full((B, K), math.nan, device=device, dtype=dtype))
-        horizon_line = torch.full((B, 2), math.nan, device=device, dtype=dtype)
-        plane_b = torch.full((B, 4), math.nan, device=device, dtype=dtype)
-    z_comp = None
-    if complementary:
-        check_comp_form(comp_form)
-        z_comp = complementary_depths_for(objects, yg, calib_k, comp_form, depth_range)  # [B, K, 1]
-    assert objects.seg_valid is not None
-    branch_valid = torch.cat([torch.ones_like(objects.seg_valid)] + ([objects.seg_valid] if complementary else []), -1)
-    if not mask_invalid_groups:
-        branch_valid = torch.ones_like(branch_valid)
-    depth, sigma, depths, sigmas = merge_depths(
-        objects.depths, objects.log_sigmas, z_comp, at("comp_log_sigma") if complementary else None,
-        branch_valid if mask_invalid_groups else None)
-    score = heat * torch.exp(-(torch.log(sigma) + LOG_SQRT2)) if uncertainty_as_confidence else heat
-
-    u, v = out_to_img(peak + at("offset_3d"), pad_f[:, None, :], down_ratio).unbind(-1)
-    centre = calib_k.unproject(u, v, depth)  # [B, K, 3]
-    h = dims[..., 0]
-    location = centre + torch.stack((torch.zeros_like(h), h / 2, torch.zeros_like(h)), dim=-1)
-    alpha = heading_from_bins(at("heading"))
-    ry = ry_from_alpha(alpha, centre[..., 0], centre[..., 2])
-    return {
-        "valid": valid, "cls": cls, "score": score, "heat": heat, "box2d": box2d, "dims": dims,
-        "location": location, "ry": ry, "alpha": alpha, "depths": depths, "sigmas": sigmas,
-        "branch_valid": branch_valid, "depth": depth, "sigma": sigma, "y_glo": yg, "peak": peak,
-        "keypoints": torch.zeros(B, K, 0, 2, device=device, dtype=dtype), "horizon_line": horizon_line,
-        "ground_plane": plane_b,
-    }
-
-
 # ---------------------------------------------------------------------------------------------------------
 # the host
 # ---------------------------------------------------------------------------------------------------------
-class MonoDLEHost(MonoDLEHead):
+class MonoDLEHost(MonoDLEHead, Host):
     """MonoDLE heads + losses + decode behind the host contract (:mod:`monocd.models.hosts.base`).
 
     With ``complementary`` (a :class:`ComplementaryBranch` with ``num_depths=1`` and its own stems) the
     forward also returns ``horizon [B, 1, Ho, Wo]`` and ``comp_log_sigma [B, 1, Ho, Wo]`` (``num_depths=0``,
     the horizon-only control: ``horizon`` alone).
+
+    Losses (weights all 1, as released; module docstring), normalised like the rest of the package by
+    ``max(1, count)``. The complementary depth (one, Eq. 14 at the projected 3D centre): from the predicted
+    3D-centre row (``center + offset_3d``) and height, with ``y_glo`` taken once at the ground-truth bottom
+    centre; its group is valid where the 3D centre projects inside the image (``~trunc``). ``y_source='local'``
+    ("lo."): the predicted bottom centre at the direct depth instead of a plane. A batch without objects
+    gives the heatmap's negative term and zero regression terms, as released (``zero_if_empty=True``:
+    every term zero, MonoFlex's guard).
+
+    Decoding: ``valid = heat >= score_threshold`` on the heatmap score, then ``score = heat * exp(-c)`` as
+    released with ``c = log(sqrt(2) sigma)`` (threshold first, then the uncertainty factor; scores may exceed
+    1 for sigma < 1 m); ``sigmas`` are Laplace scales b (as for every host). ``keypoints`` is ``[B, K, 0, 2]``.
+    ``mask_invalid_groups`` leaves the complementary depth out where the 3D centre projects outside the image.
     """
 
     name: ClassVar[str] = "monodle"
@@ -562,11 +271,11 @@ class MonoDLEHost(MonoDLEHead):
     fuses_complementary_stems: ClassVar[bool] = False
     branch_names: ClassVar[tuple[str, ...]] = ("direct",)
     comp_branch_names: ClassVar[tuple[str, ...]] = ("comp_center",)
+    loss_names: ClassVar[tuple[str, ...]] = LOSS_NAMES
+    LossWeights: ClassVar[type] = MonoDLELossWeights
+    Options: ClassVar[type] = MonoDLEOptions
     #: the complementary forms it defines (no vertical segments: Eq. 14 at the projected 3D centre only)
     comp_forms: ClassVar[tuple[str, ...]] = ("eq14",)
-    target_keys: ClassVar[tuple[str, ...]] = (
-        "heatmap", "horizon_heatmap", "mask", "cls", "center", "offset_3d", "trunc", "box2d", "keypoints", "dims",
-        "depth", "alpha", "P2", "pad", "image_size", "ground_plane")
 
     def __init__(
         self,
@@ -575,12 +284,11 @@ class MonoDLEHost(MonoDLEHead):
         num_classes: int = 1,
         head_conv: int = 256,
         complementary: ComplementaryBranch | None = None,
+        options: MonoDLEOptions | None = None,
     ) -> None:
+        self.check_branch(complementary)
+        self.options_of(options)  # size_residual is a loss / decode option; checked here
         super().__init__(in_channels, num_classes, head_conv)
-        if complementary is not None and (complementary.num_depths not in (0, 1)
-                                          or (complementary.stem_names and complementary.stems is None)):
-            raise MonocdError("the MonoDLE host carries a ComplementaryBranch(own_stems=True, num_depths=1 or 0 for "
-                              "the horizon-only control)")
         self.complementary = complementary
 
     def forward(self, features: Tensor, edge_indices: Tensor | None = None,
@@ -590,9 +298,157 @@ class MonoDLEHost(MonoDLEHead):
             out.update(self.complementary(features))
         return out
 
-    losses = staticmethod(monodle_losses)
-    host_objects = staticmethod(monodle_host_objects)
-    decode = staticmethod(decode_monodle)
+    @property
+    def heatmap_conv(self) -> nn.Conv2d:
+        return self.outputs["heatmap"]
+
     #: the shared Batch (``monocd.data.targets.encode_targets``); MonoDLE's own targets are derived from it
     #: in the loss (:func:`monodle_targets`)
     encode_targets = staticmethod(_encode_targets)
+
+    # -- losses ---------------------------------------------------------------------------------------------------
+    @classmethod
+    def prepare_targets(cls, outputs: dict[str, Tensor], batch: dict[str, Tensor], options: LossOptions
+                        ) -> dict[str, Tensor]:
+        device = outputs["heatmap"].device
+        return monodle_targets({k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()},
+                               dim_mean=options.dim_mean, size_residual=cls.options_of(options.host_options).size_residual,
+                               down_ratio=options.down_ratio)
+
+    @classmethod
+    def target_objects(cls, ctx: LossContext) -> TargetObjects:
+        o, t = ctx.options, ctx.targets
+        mask_3d = t["mask_3d"]  # [B, M]
+        center = ctx.gt("center")
+        pad = ctx.pad[:, None, :]  # [B, 1, 2]
+        raw_depth = ctx.read("depth", mask_3d)  # [B, M, 2]
+        z = decode_direct_depth(raw_depth[..., 0], o.depth_range)
+        raw_size = ctx.read("size_3d", mask_3d)
+        off3d = ctx.read("offset_3d", mask_3d)  # [B, M, 2]
+        size_residual = cls.options_of(o.host_options).size_residual
+        height = decode_dims(raw_size, ctx.gt("cls", torch.long), o.dim_mean, size_residual)[..., 0]  # [B, M]
+        center_uv = out_to_img(center + off3d, pad, o.down_ratio)  # [B, M, 2] img px
+        # the record's ground point: the predicted bottom centre at the direct depth (y_source 'local')
+        objects = monodle_objects(z, raw_depth[..., 1], height, center_uv[..., 1],
+                                  bottom_center_uv(center_uv, z, height, ctx.calib))
+        trunc = ctx.gt("trunc", torch.bool)
+        return TargetObjects(
+            objects=objects, ground_uv=keypoint_bottom_uv(ctx.batch, down_ratio=o.down_ratio, device=ctx.device),
+            comp_valid=(mask_3d & ~trunc)[..., None], comp_invalid=(mask_3d & trunc)[..., None],
+            extras={"raw_depth": raw_depth, "z": z, "raw_size": raw_size, "offset_3d": off3d})
+
+    @classmethod
+    def own_losses(cls, ctx: LossContext, targets: TargetObjects, comp: ComplementaryTerms | None
+                   ) -> dict[str, Tensor]:
+        w, t, x = cls.weights_of(ctx.options.host_weights), ctx.targets, targets.extras
+        mask_2d, mask_3d = t["mask_2d"], t["mask_3d"]  # [B, M]
+        n_2d, n_3d = ctx.norm(mask_2d.sum()), ctx.norm(mask_3d.sum())
+        losses: dict[str, Tensor] = {}
+
+        hm_sum, hm_pos = focal_loss(ctx.outputs["heatmap"], ctx.gt("heatmap"))
+        losses["hm_loss"] = w.hm * hm_sum / ctx.norm(hm_pos)
+
+        l1_off2d = (ctx.read("offset_2d", mask_2d) - t["offset_2d"]).abs().sum(-1)  # [B, M]
+        losses["offset2d_loss"] = w.offset2d * masked_sum(l1_off2d, mask_2d) / (2 * n_2d)
+        l1_size2d = (ctx.read("size_2d", mask_2d) - t["size_2d"]).abs().sum(-1)
+        losses["size2d_loss"] = w.size2d * masked_sum(l1_size2d, mask_2d) / (2 * n_2d)
+
+        off3d = x["offset_3d"]
+        losses["offset3d_loss"] = w.offset3d * masked_sum((off3d - ctx.gt("offset_3d")).abs().sum(-1), mask_3d) / (2 * n_3d)
+
+        raw_depth, z_gt = x["raw_depth"], ctx.gt("depth")
+        losses["depth_loss"] = w.depth * masked_sum(laplacian_depth_loss(x["z"], raw_depth[..., 1], z_gt), mask_3d) / n_3d
+
+        dims_gt = ctx.gt("dims")
+        dim_safe = torch.where(mask_3d[..., None], dims_gt, torch.ones_like(dims_gt)).clamp(min=1e-3)  # [B, M, 3]
+        err = (x["raw_size"] - t["size_3d"]).abs()  # [B, M, 3]
+        m3 = mask_3d[..., None].expand_as(err)
+        scaled = err / dim_safe
+        with torch.no_grad():
+            num, den = masked_sum(err, m3), masked_sum(scaled, m3)
+            compensation = torch.where(den > 0, num / den.clamp(min=1e-12), torch.ones_like(den))
+        losses["size3d_loss"] = w.size3d * compensation * masked_sum(scaled, m3) / (3 * n_3d)
+
+        heading = ctx.read("heading", mask_2d)  # [B, M, 24]
+        ce = F.cross_entropy(heading[..., :NUM_HEADING_BINS].flatten(0, 1), t["heading_bin"].flatten(),
+                             reduction="none").view_as(mask_2d)
+        res = heading[..., NUM_HEADING_BINS:].gather(-1, t["heading_bin"][..., None])[..., 0]
+        losses["heading_loss"] = w.heading * masked_sum(ce + (res - t["heading_res"]).abs(), mask_2d) / n_2d
+        return losses
+
+    # -- decode ---------------------------------------------------------------------------------------------------
+    @classmethod
+    def host_objects(cls, outputs: dict[str, Tensor], *, index: Tensor, classes: Tensor, pad: Tensor, P2: Tensor,
+                     image_size: Tensor | None, options: DecodeOptions) -> HostObjects:
+        """The contract record of the objects at ``index`` (``[B, N]``), from the predictions alone.
+
+        ``ground_uv`` (where ``y_glo`` is read) is the bottom-face centre: the projected 3D centre unprojected
+        at the direct depth, moved down by h/2 and projected again (full ``P2``). For a box at its true depth
+        this is exactly its bottom centre, and a depth error moves it only along the object's vertical, which
+        changes ``y_glo`` only through the road's tilt. The 2D box bottom, the other candidate, is the lowest
+        projected corner, not the bottom centre (tens of pixels below it for a near car), and is cut by
+        truncation and occlusion. ``seg_valid [B, N, 1]``: the 3D centre projects inside the image.
+        """
+        o = options
+        Wo = outputs["heatmap"].shape[-1]
+        pix = index.to(torch.long)
+        peak = pixel_xy(pix, Wo)  # [B, N, 2] out px
+
+        def at(key: str) -> Tensor:
+            return gather_at(outputs[key].float(), pix)
+
+        raw_depth = at("depth")
+        z = decode_direct_depth(raw_depth[..., 0], o.depth_range)  # [B, N]
+        h = decode_dims(at("size_3d"), classes, o.dim_mean, cls.options_of(o.host_options).size_residual)[..., 0]
+        center_uv = out_to_img(peak + at("offset_3d"), pad.to(peak)[:, None, :], o.down_ratio)  # [B, N, 2] img px
+        bottom_uv = bottom_center_uv(center_uv, z, h, Calibration(P2.to(peak)[:, None]))
+        seg_valid = None
+        if image_size is not None:
+            lim = (image_size.to(peak) - 1)[:, None, :]  # [B, 1, 2]
+            seg_valid = ((center_uv >= 0) & (center_uv <= lim)).all(-1, keepdim=True)  # [B, N, 1]
+        return monodle_objects(z, raw_depth[..., 1], h, center_uv[..., 1], bottom_uv, seg_valid)
+
+    @classmethod
+    def peak_objects(cls, ctx: PeakContext) -> PeakObjects:
+        o = ctx.options
+        B, K = ctx.pix.shape
+        centre_2d = out_to_img(ctx.peak + ctx.at("offset_2d"), ctx.pad[:, None, :], o.down_ratio)  # [B, K, 2] img px
+        half = ctx.at("size_2d") * (o.down_ratio / 2)
+        lim = (ctx.image_size.to(centre_2d.dtype) - 1)[:, None, :].repeat(1, 1, 2)  # [B, 1, 4]
+        box2d = torch.minimum(torch.cat((centre_2d - half, centre_2d + half), -1).clamp(min=0), lim)
+        dims = decode_dims(ctx.at("size_3d"), ctx.cls, o.dim_mean, cls.options_of(o.host_options).size_residual)
+        objects = cls.host_objects(ctx.outputs, index=ctx.pix, classes=ctx.cls, pad=ctx.pad, P2=ctx.P2,
+                                   image_size=ctx.image_size, options=o)
+        assert objects.seg_valid is not None
+        return PeakObjects(
+            objects=objects, own_valid=torch.ones_like(objects.seg_valid),
+            center_uv=out_to_img(ctx.peak + ctx.at("offset_3d"), ctx.pad[:, None, :], o.down_ratio), dims=dims,
+            alpha=heading_from_bins(ctx.at("heading")), box2d=box2d,
+            keypoints=torch.zeros(B, K, 0, 2, device=box2d.device, dtype=box2d.dtype))
+
+    @classmethod
+    def confidence(cls, heat: Tensor, sigma: Tensor) -> Tensor:
+        """The release's ``heat * exp(-c)`` with ``c = log(sqrt(2) sigma)`` (sigma the merged Laplace scale)."""
+        return heat * torch.exp(-(torch.log(sigma) + LOG_SQRT2))
+
+
+def monodle_losses(outputs: dict[str, Tensor], batch: dict[str, Tensor], *, size_residual: bool = False,
+                   **options) -> dict[str, Tensor]:
+    """:meth:`MonoDLEHost.losses` in keyword form (``options``: the fields of ``LossOptions``)."""
+    return MonoDLEHost.losses(outputs, batch, LossOptions(host_options=MonoDLEOptions(size_residual), **options))
+
+
+def decode_monodle(outputs: dict[str, Tensor], *, P2: Tensor, pad: Tensor, image_size: Tensor,
+                   size_residual: bool = False, plane: Tensor | None = None, indices: Tensor | None = None,
+                   index_cls: Tensor | None = None, **options) -> dict[str, Tensor]:
+    """:meth:`MonoDLEHost.decode` in keyword form (``options``: the fields of ``DecodeOptions``)."""
+    return MonoDLEHost.decode(outputs, P2=P2, pad=pad, image_size=image_size, plane=plane, indices=indices,
+                              index_cls=index_cls,
+                              options=DecodeOptions(host_options=MonoDLEOptions(size_residual), **options))
+
+
+def monodle_host_objects(outputs: dict[str, Tensor], *, index: Tensor, cls: Tensor, pad: Tensor, P2: Tensor,
+                         image_size: Tensor | None = None, size_residual: bool = False, **options) -> HostObjects:
+    """:meth:`MonoDLEHost.host_objects` in keyword form."""
+    return MonoDLEHost.host_objects(outputs, index=index, classes=cls, pad=pad, P2=P2, image_size=image_size,
+                                    options=DecodeOptions(host_options=MonoDLEOptions(size_residual), **options))

@@ -11,7 +11,8 @@ import torch
 from monocd.geometry import Calibration, box_center, box_corners, flat_plane
 from monocd.models.complementary import ComplementaryBranch, complementary_depths_for, ground_height
 from monocd.models.hosts import monocon as mc
-from monocd.models.losses import LossWeights
+from monocd.models.hosts.base import ComplementaryWeights as LossWeights
+from monocd.models.hosts.base import LossOptions
 from tests.models.helpers import SCENE_BOXES, SCENE_BOXES_2, make_scene
 
 OUT = (96, 320)  # (Ho, Wo) of make_scene's 1280 x 384 canvas
@@ -373,8 +374,8 @@ def test_complementary_adds_only_its_two_terms(flat_scene):
     out = _random_outputs(t, seed=5)
     plain = mc.compute_losses(out, flat_scene)
     out_c = _with_comp(out, t, 0.0)
-    with_c = mc.compute_losses(out_c, flat_scene, complementary=True, weights=LossWeights(), y_source="plane")
-    assert list(with_c) == list(mc.LOSS_NAMES)
+    with_c = mc.compute_losses(out_c, flat_scene, complementary=True, comp_weights=LossWeights(), y_source="plane")
+    assert list(with_c) == [*mc.LOSS_NAMES, "compensated_depth_loss", "horizon_hm_loss"]
     for name, value in plain.items():
         assert torch.equal(with_c[name], value), name
     # compensated depth loss by hand: |z_comp - z*| e^-u + u over valid groups, weight 0.1 (u = 0)
@@ -422,7 +423,7 @@ def test_host_module_with_its_branch(flat_scene):
     assert "kpt_heatmap" in out
     with pytest.raises(Exception, match="3 complementary depths"):
         mc.MonoConHost(in_channels=8, complementary=ComplementaryBranch(8, 8, own_stems=True, num_depths=1))
-    terms = host.losses(out, flat_scene, complementary=True, weights=LossWeights())
+    terms = host.losses(out, flat_scene, LossOptions(complementary=True, comp_weights=LossWeights()))
     sum(terms.values()).backward()
     assert all(p.grad is not None for p in host.parameters())
 
@@ -484,7 +485,7 @@ def test_monocd_train_with_the_monocon_host(tmp_path, capsys, complementary):
 def test_ablation_switches_horizon_only_and_local_y(flat_scene):
     t = encode(flat_scene)
     out = _with_comp(_random_outputs(t, seed=7), t, 0.0)
-    kw = dict(complementary=True, weights=LossWeights())
+    kw = dict(complementary=True, comp_weights=LossWeights())
     full = mc.compute_losses(out, flat_scene, y_source="plane", **kw)
     control = mc.compute_losses(out, flat_scene, horizon_only=True, **kw)
     assert "compensated_depth_loss" not in control and torch.equal(control["horizon_hm_loss"], full["horizon_hm_loss"])

@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from monocd.models.hosts.base import LossOptions
 from monocd.models.hosts.monodle import (
     HEATMAP_BIAS,
     LOSS_NAMES,
@@ -413,14 +414,14 @@ def test_complementary_on_off_changes_only_what_it_should():
 
 
 def test_complementary_terms_against_the_hand_computation():
-    from monocd.models.losses import LossWeights
+    from monocd.models.hosts.base import ComplementaryWeights as LossWeights
 
     batch = small_scene()
     batch["trunc"] = batch["trunc"].clone()
     batch["trunc"][0, 1] = True  # its complementary depth only pushes its sigma up
     out = with_branch_outputs(random_outputs(batch, seed=8, scale=0.5), seed=9)
     weights = LossWeights(compensated_depth=0.3, horizon_hm=0.7)
-    got = monodle_losses(out, batch, dim_mean=MEAN, complementary=True, y_source="fixed", weights=weights)
+    got = monodle_losses(out, batch, dim_mean=MEAN, complementary=True, y_source="fixed", comp_weights=weights)
     fy, cy, ty, tz = (batch["P2"][0, 1, 1].item(), batch["P2"][0, 1, 2].item(), batch["P2"][0, 1, 3].item(),
                       batch["P2"][0, 2, 3].item())
     good, bad, n_good, n_bad = 0.0, 0.0, 0, 0
@@ -490,7 +491,7 @@ def test_a_few_training_steps_lower_the_loss():
     opt = torch.optim.Adam(net.parameters(), lr=2e-3)
     history = []
     for _ in range(5):
-        losses = net.host.losses(net(image), batch, dim_mean=MEAN, complementary=True)
+        losses = net.host.losses(net(image), batch, LossOptions(dim_mean=MEAN, complementary=True))
         total = sum(losses.values())
         assert torch.isfinite(total)
         opt.zero_grad()
@@ -547,7 +548,7 @@ def test_local_y_gives_back_the_direct_depth():
 
 
 def test_horizon_only_control_and_comp_loss_sum():
-    from monocd.models.losses import LossWeights
+    from monocd.models.hosts.base import ComplementaryWeights as LossWeights
 
     net = tiny_net(True)
     from monocd.models.detector import MonoCD
@@ -566,7 +567,7 @@ def test_horizon_only_control_and_comp_loss_sum():
     batch["trunc"] = batch["trunc"].clone()
     batch["trunc"][0, :2] = True
     w = LossWeights(compensated_depth=1.0)
-    kw = dict(dim_mean=MEAN, complementary=True, y_source="fixed", weights=w)
+    kw = dict(dim_mean=MEAN, complementary=True, y_source="fixed", comp_weights=w)
     mean = monodle_losses(out, batch, **kw)["compensated_depth_loss"]
     summed = monodle_losses(out, batch, comp_loss_sum=True, **kw)["compensated_depth_loss"]
     valid_only = monodle_losses(out, dict(batch, mask=batch["mask"] & ~batch["trunc"]), **kw)["compensated_depth_loss"]

@@ -9,18 +9,19 @@ import torch
 from monocd.errors import MonocdError
 from monocd.models.detector import MonoCD
 from monocd.models.hosts import HOSTS, Host, MonoConHost, MonoDLEHost, MonoFlexHost, host_class
+from monocd.models.hosts.base import DecodeOptions
 from tests.models.helpers import DIM_MEAN, SCENE_BOXES, SCENE_BOXES_2, make_scene, targets_to_outputs
 
 
-def test_registry_names_every_host():
-    assert HOSTS == {"monoflex": MonoFlexHost, "monodle": MonoDLEHost, "monocon": MonoConHost}
+def test_registry_holds_the_three_table2_hosts():
+    assert {"monoflex": MonoFlexHost, "monodle": MonoDLEHost, "monocon": MonoConHost}.items() <= HOSTS.items()
     assert host_class("monoflex") is MonoFlexHost
-    with pytest.raises(MonocdError, match="model.host must be one of monoflex, monodle, monocon, got 'centernet'"):
+    with pytest.raises(MonocdError, match=f"model.host must be one of {', '.join(HOSTS)}, got 'centernet'"):
         host_class("centernet")
 
 
 def test_monoflex_host_contract():
-    net = MonoCD(backbone="resnet18", pretrained=False, neck="plain", head_conv=8, edge_fusion=False).eval()
+    net = MonoCD(backbone="resnet18", pretrained=False, neck="plain", head_conv=8, host_options={"edge_fusion": False}).eval()
     assert isinstance(net.host, MonoFlexHost) and isinstance(net.host, Host)
     assert net.host is net.heads and not any(k.startswith("host.") for k in net.state_dict())
     assert net.heads.complementary.num_depths == MonoFlexHost.num_comp_depths == 3
@@ -35,14 +36,15 @@ def test_host_objects_match_the_decoder():
     out = targets_to_outputs(scene, dim_mean=mean)
     Wo = out["heatmap"].shape[-1]
     idx = scene["center"][..., 1] * Wo + scene["center"][..., 0]  # [B, M]
-    obj = MonoFlexHost.host_objects(out, index=idx, cls=scene["cls"], pad=scene["pad"], dim_mean=mean,
-                                    down_ratio=4, P2=scene["P2"], image_size=scene["image_size"])
+    obj = MonoFlexHost.host_objects(out, index=idx, classes=scene["cls"], pad=scene["pad"], P2=scene["P2"],
+                                    image_size=scene["image_size"], options=DecodeOptions(dim_mean=mean, down_ratio=4))
     B, M = idx.shape
     assert obj.depths.shape == (B, M, 4) and obj.log_sigmas.shape == (B, M, 4)
     assert obj.seg_v.shape == (B, M, 5, 2) and obj.groups == ((0,), (1, 2), (3, 4))
     assert obj.ground_uv.shape == (B, M, 2) and obj.height.shape == (B, M) and obj.seg_valid.shape == (B, M, 3)
     dec = MonoFlexHost.decode(out, P2=scene["P2"], pad=scene["pad"], image_size=scene["image_size"],
-                              dim_mean=mean, complementary=True, indices=idx, index_cls=scene["cls"])
+                              options=DecodeOptions(dim_mean=mean, complementary=True), indices=idx,
+                              index_cls=scene["cls"])
     m = scene["mask"]
     torch.testing.assert_close(obj.depths[m], dec["depths"][..., :4][m])
     torch.testing.assert_close(obj.ground_uv[m], dec["keypoints"][..., 8, :][m])
@@ -54,9 +56,9 @@ def test_host_objects_match_the_decoder():
 
 def test_complementary_off_changes_only_the_branch():
     torch.manual_seed(0)
-    on = MonoCD(backbone="resnet18", pretrained=False, neck="plain", head_conv=8, edge_fusion=False).eval()
+    on = MonoCD(backbone="resnet18", pretrained=False, neck="plain", head_conv=8, host_options={"edge_fusion": False}).eval()
     torch.manual_seed(0)
-    off = MonoCD(backbone="resnet18", pretrained=False, neck="plain", head_conv=8, edge_fusion=False,
+    off = MonoCD(backbone="resnet18", pretrained=False, neck="plain", head_conv=8, host_options={"edge_fusion": False},
                  complementary=False).eval()
     extra = set(on.state_dict()) - set(off.state_dict())
     assert extra and all(k.startswith("heads.complementary.") for k in extra)
