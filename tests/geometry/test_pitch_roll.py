@@ -40,7 +40,7 @@ def test_plane_pitch_roll_inverts_it_batched():
 
 
 def test_plane_pitch_roll_clamps_the_lower_end_too():
-    """kills plane_pitch_roll mutants 9 and 15 (lower clamp dropped or at -2): a = -1 - 1e-12 from
-    rounding gives roll = asin(-1) = -pi/2, not NaN."""
+    """The asin argument is clamped below too: a = -1 - 1e-12 from rounding gives roll = asin(-1) = -pi/2,
+    not NaN."""
     _, r = plane_pitch_roll(torch.tensor([-1.0 - 1e-12, -0.0, 0.0, 1.0], dtype=torch.float64))
     assert r.item() == -math.pi / 2

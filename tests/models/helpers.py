@@ -307,3 +307,42 @@ def encoded_scene(frames, *, P2=KITTI_P2, plane=None, image_size=(1242, 375), ca
         t["frame_id"] = f"synthetic{i}"
         samples.append(t)
     return collate(samples)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the RANSAC horizon fit by hand (tests of monocd.models.horizon_fit and of decode)
+# ------------------------------------------------------------------------------------------------------------
+def first_pair(weight_row, B, row, S, seed):
+    """Indices of the two points of the first non-degenerate RANSAC hypothesis of ``row``: the draws are
+    ``torch.rand((B, S, 2))`` of a generator seeded with ``seed``; draw d picks the floor(d n)-th valid
+    point (weight > 0) in column order."""
+    draws = torch.rand((B, S, 2), generator=torch.Generator().manual_seed(seed))[row]
+    cols = (weight_row > 0).nonzero()[:, 0]
+    j = (draws * len(cols)).floor().long()
+    for a, b in j.tolist():
+        if a != b:
+            return int(cols[a]), int(cols[b])
+    raise AssertionError("no distinct pair drawn")
+
+
+def line_through(u, v, a, b):
+    """Slope and intercept of the line through points a and b (float64)."""
+    k = (float(v[b]) - float(v[a])) / (float(u[b]) - float(u[a]))
+    return k, float(v[a]) - k * float(u[a])
+
+
+def max_pair_score(u, v, weight, thr):
+    """Largest number of valid points within orthogonal distance thr of a line through two distinct valid
+    points (brute force, float64)."""
+    ok = weight > 0
+    pu, pv = u[ok].double(), v[ok].double()
+    du = pu[None, :] - pu[:, None]
+    dv = pv[None, :] - pv[:, None]
+    norm = torch.sqrt(du * du + dv * dv)
+    # distance of point m to line (i, j): |dv_ij (u_m - u_i) - du_ij (v_m - v_i)| / norm_ij
+    dist = (dv[:, :, None] * (pu[None, None, :] - pu[:, None, None])
+            - du[:, :, None] * (pv[None, None, :] - pv[:, None, None])).abs() / norm[:, :, None]
+    score = (dist <= thr).sum(dim=2)
+    score[norm == 0] = 0
+    return int(score.max())
+

@@ -1,4 +1,5 @@
-"""Peaks in the padding of the canvas are no detections (a small image on a large canvas)."""
+"""Peaks in the padding of the canvas are no detections (a small image on a large canvas); the integer bounds
+of ``valid_region_mask`` by hand."""
 
 from __future__ import annotations
 
@@ -69,3 +70,28 @@ def test_reading_at_given_indices_is_unchanged():
                  pad=torch.tensor([[30, 23]]), image_size=torch.tensor([[100, 50]]), dim_mean=DIM_MEAN[:1],
                  complementary=True, indices=torch.tensor([[3 * 40 + 2]]), score_threshold=0.5)
     assert dec["valid"].tolist() == [[True]]
+
+
+# ------------------------------------------------------------------------------------------------------------
+# valid_region_mask: the integer bounds of the real image on the output map
+# ------------------------------------------------------------------------------------------------------------
+def test_valid_region_mask_upper_bound_small():
+    """x from ceil(pad_x/r) to floor((pad_x+W-1)/r): pad 0, W 8, r 4 -> x 0..1 (floor(7/4) = 1)."""
+    # y: pad 0, H 4 -> 0 .. floor(3/4) = 0
+    mask = valid_region_mask(pad=torch.tensor([[0.0, 0.0]]), image_size=torch.tensor([[8, 4]]), down_ratio=4,
+                             out_size=(4, 2))
+    expected = torch.tensor([[[True, True, False, False], [False, False, False, False]]])
+    assert torch.equal(mask, expected)
+
+
+def test_valid_region_mask_integer_bounds_at_float32_limit():
+    """Bounds are integer ceil/floor, not float32 quotients (which round at 2**24)."""
+    wo = 2**24 + 1  # x = 0 .. 16777216
+    # pad 0, W 2**25: hi = floor((2**25 - 1)/2) = 16777215 -> 16777216 cells (float32 gives 16777216 -> one more)
+    m = valid_region_mask(pad=torch.tensor([[0.0, 0.0]]), image_size=torch.tensor([[2**25, 1]]), down_ratio=2,
+                          out_size=(wo, 1))
+    assert int(m.sum()) == 2**24
+    # pad 2**25 + 1, W 1: lo = ceil(16777216.5) = 16777217 > hi = floor(16777216.5) = 16777216 -> empty
+    m = valid_region_mask(pad=torch.tensor([[float(2**25 + 1), 0.0]], dtype=torch.float64),
+                          image_size=torch.tensor([[1, 1]]), down_ratio=2, out_size=(wo, 1))
+    assert int(m.sum()) == 0

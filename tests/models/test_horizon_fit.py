@@ -1,6 +1,6 @@
-"""Hand-computed checks of the horizon fit (monocd/models/horizon_fit.py): column ranges, column maxima,
-total least squares with its slope clamp, RANSAC draws, thresholds and fallbacks, and fit_horizon's
-argument plumbing."""
+"""The horizon fit (monocd.models.horizon_fit) against hand computations: column ranges, column maxima,
+total least squares with its slope clamp, RANSAC draws, thresholds and fallbacks, and ``fit_horizon``'s
+argument plumbing. The RANSAC draws are replayed by hand with ``tests.models.helpers.first_pair``."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from monocd.models.horizon_fit import (
     released_columns,
     valid_columns,
 )
+from tests.models.helpers import first_pair, line_through, max_pair_score
 
 
 def tls64(u, v, w):
@@ -29,41 +30,6 @@ def tls64(u, v, w):
     s_uu, s_vv, s_uv = (w * du * du).sum(), (w * dv * dv).sum(), (w * du * dv).sum()
     k = math.tan(0.5 * math.atan2(2 * s_uv, s_uu - s_vv))
     return k, mu_v - k * mu_u
-
-
-def first_pair(weight_row, B, row, S, seed):
-    """Indices of the two points of the first non-degenerate RANSAC hypothesis of ``row``: the draws are
-    ``torch.rand((B, S, 2))`` of a generator seeded with ``seed``; draw d picks the floor(d n)-th valid
-    point (weight > 0) in column order."""
-    draws = torch.rand((B, S, 2), generator=torch.Generator().manual_seed(seed))[row]
-    cols = (weight_row > 0).nonzero()[:, 0]
-    j = (draws * len(cols)).floor().long()
-    for a, b in j.tolist():
-        if a != b:
-            return int(cols[a]), int(cols[b])
-    raise AssertionError("no distinct pair drawn")
-
-
-def line_through(u, v, a, b):
-    """Slope and intercept of the line through points a and b (float64)."""
-    k = (float(v[b]) - float(v[a])) / (float(u[b]) - float(u[a]))
-    return k, float(v[a]) - k * float(u[a])
-
-
-def max_pair_score(u, v, weight, thr):
-    """Largest number of valid points within orthogonal distance thr of a line through two distinct valid
-    points (brute force, float64)."""
-    ok = weight > 0
-    pu, pv = u[ok].double(), v[ok].double()
-    du = pu[None, :] - pu[:, None]
-    dv = pv[None, :] - pv[:, None]
-    norm = torch.sqrt(du * du + dv * dv)
-    # distance of point m to line (i, j): |dv_ij (u_m - u_i) - du_ij (v_m - v_i)| / norm_ij
-    dist = (dv[:, :, None] * (pu[None, None, :] - pu[:, None, None])
-            - du[:, :, None] * (pv[None, None, :] - pv[:, None, None])).abs() / norm[:, :, None]
-    score = (dist <= thr).sum(dim=2)
-    score[norm == 0] = 0
-    return int(score.max())
 
 
 # ---------------------------------------------------------------- valid_columns / released_columns
@@ -157,7 +123,34 @@ def test_tls_steep_slopes_clamp_to_plus_and_minus_1e6():
     torch.testing.assert_close(b, torch.tensor([2.7, 2.7]), atol=1e-3, rtol=0)
 
 
+def test_tls_recovers_lines_and_handles_vertical_and_degenerate_points():
+    u = torch.arange(0.0, 50.0).expand(3, 50)
+    v = torch.stack((0.1 * u[0] + 7.0, -0.3 * u[0] + 40.0, torch.full((50,), 3.0)))
+    k, b = fit_line_tls(u, v, torch.ones(3, 50))
+    torch.testing.assert_close(k, torch.tensor([0.1, -0.3, 0.0]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(b, torch.tensor([7.0, 40.0, 3.0]), atol=1e-4, rtol=0)
+    # every point in one column (vertical) and a single point: finite
+    k, b = fit_line_tls(torch.full((2, 50), 10.0), torch.stack((torch.arange(50.0), torch.zeros(50))),
+                        torch.stack((torch.ones(50), torch.nn.functional.one_hot(torch.tensor(3), 50).float())))
+    assert torch.isfinite(k).all() and torch.isfinite(b).all()
+
+
 # ---------------------------------------------------------------- fit_line_ransac
+
+
+def test_ransac_ignores_outlier_columns_and_repeats():
+    g = torch.Generator().manual_seed(0)
+    u = torch.arange(0.0, 80.0).expand(2, 80).clone()
+    v = 0.05 * u + 20.0
+    v[:, 10:30] = 70.0 + torch.rand(2, 20, generator=g)  # a quarter of the columns see clutter
+    w = torch.ones(2, 80)
+    k_ls, b_ls = fit_line_tls(u, v, w)
+    k_r, b_r = fit_line_ransac(u, v, w, seed=3)
+    assert (k_ls - 0.05).abs().max() > 0.1  # least squares is pulled away
+    torch.testing.assert_close(k_r, torch.full((2,), 0.05), atol=1e-5, rtol=0)
+    torch.testing.assert_close(b_r, torch.full((2,), 20.0), atol=1e-4, rtol=0)
+    k_again, _ = fit_line_ransac(u, v, w, seed=3)
+    assert torch.equal(k_r, k_again)
 
 
 def general_points(B=2, N=120, seed=5):
@@ -257,6 +250,20 @@ def test_ransac_fallback_is_per_row():
 # ---------------------------------------------------------------- fit_horizon
 
 
+def test_horizon_fit_uses_only_unpadded_columns():
+    pad = torch.tensor([[8, 0]])
+    size = torch.tensor([[100, 64]])
+    cols = valid_columns(pad, size, 40, 4)
+    assert cols[0].nonzero()[[0, -1], 0].tolist() == [2, 26]  # ceil(8/4) .. (8 + 99)//4
+    hz = torch.full((1, 1, 16, 40), -5.0)
+    hz[0, 0, 5, :] = 5.0  # the line v_out = 5
+    hz[0, 0, 15, :2] = 9.0  # padded columns hold garbage
+    hz[0, 0, 0, 27:] = 9.0
+    k, b_h = fit_horizon(hz, pad=pad, image_size=size, down_ratio=4)
+    torch.testing.assert_close(k, torch.zeros(1), atol=1e-6, rtol=0)
+    torch.testing.assert_close(b_h, torch.tensor([20.0]), atol=1e-4, rtol=0)  # 4 * 5 - pad_y
+
+
 def horizon_scene(seed=0):
     """Heatmap [2, 1, 1000, 40] with one peak per column at a random integer row; pads (8, 3) and (4, 0),
     W = 100, so the valid columns are 2..26 and 1..25."""
@@ -329,15 +336,14 @@ def test_fit_horizon_float64_pad_gives_float32_line():
 
 
 def test_ransac_zero_threshold_keeps_a_single_exact_inlier():
-    """kills fit_line_ransac__mutmut_175 (degenerate hypotheses scored +1 instead of -1) and 190 (the
-    fallback taken when the best score is 1 instead of 0). With ``inlier_threshold=0`` only points at an
+    """A degenerate hypothesis scores -1 and the fallback needs a best score of 0. With ``inlier_threshold=0`` only points at an
     orthogonal distance of exactly 0 in float32 count; for these three points (found by search) the 8
     hypotheses of seed 2 keep at most one exact inlier each (float32 rounding leaves each pair's own
     points off their line by ~1e-6), and some draws repeat a point (a degenerate hypothesis). The best
     usable hypothesis scores 1 and its one inlier is point 2, so the fit is TLS on that point alone:
-    centroid = the point, s_uv = s_uu - s_vv = 0, theta = atan2(0, 0) / 2 = 0, k = 0, b = v_2. The
-    mutants let a degenerate hypothesis win (every point at distance 0 of its null line) or fall back:
-    both fit all three points (k = 2.04 in float64 TLS)."""
+    centroid = the point, s_uv = s_uu - s_vv = 0, theta = atan2(0, 0) / 2 = 0, k = 0, b = v_2. Scoring a
+    degenerate hypothesis +1 (every point is at distance 0 of its null line) or falling back at a best
+    score of 1 would fit all three points instead (k = 2.04 in float64 TLS)."""
     u = torch.tensor([[51.85218048095703, 69.76676177978516, 80.00113677978516]])
     v = torch.tensor([[16.10294532775879, 28.226858139038086, 68.16085815429688]])
     w = torch.ones(1, 3)
