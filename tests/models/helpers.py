@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -40,6 +41,14 @@ def eq14_by_hand(v_b: float, v_t: float, H: float, y_glo: float, P2: Tensor = KI
     fy, cy, ty, tz = float(P2[1, 1]), float(P2[1, 2]), float(P2[1, 3]), float(P2[2, 3])
     v_m = (v_b + v_t) / 2
     return (fy * (y_glo - H / 2) + ty - v_m * tz) / (v_m - cy)
+
+
+def unproject_by_hand(P, u: float, v: float, z: float):
+    """The camera point ``(x, y, z)`` (numpy float64) of pixel (u, v) at depth z, solved from
+    ``P[:, :3] (x, y, z) + P[:, 3] = w (u, v, 1)`` for (x, y, w) with numpy: the tests' hand unprojection."""
+    A = np.array([[P[0, 0], P[0, 1], -u], [P[1, 0], P[1, 1], -v], [P[2, 0], P[2, 1], -1.0]])
+    x, y, _ = np.linalg.solve(A, -(P[:, 2] * z + P[:, 3]))
+    return np.array([x, y, z])
 
 
 def tilted_plane(a: float = 0.012, c: float = 0.025, d: float = 1.65) -> Tensor:

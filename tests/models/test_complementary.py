@@ -1,35 +1,52 @@
 """The complementary branch as a component (monocd.models.complementary): each form and the merge against
-the paper's formulas computed by hand, one-segment hosts, the loss terms."""
+the paper's formulas computed by hand, one-segment hosts, the loss terms; then each function in a section of
+its own: NaN / inf at the range ends, the planes and lines of ``ground_planes``, the local ground height,
+defaults, gradients and error messages.
+
+The hand formulas on the KITTI ``P2`` (float64): Eq. 14 at the segment's midpoint row ``v_m = (v_b + v_t) / 2``,
+``z = (fy (y_glo - H/2) + ty - v_m tz) / (v_m - cy)`` (``tests.models.helpers.eq14_by_hand``); the horizon of a
+plane ``(a, b, c, d)`` is ``k = a fy / (fx F)``, ``b_h = c fy / F + cy - k cx`` with ``F = -b``."""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
+from torch import Tensor
 
 from monocd.geometry import Calibration
 from monocd.models.complementary import (
     ComplementaryBranch,
     HostObjects,
+    clamp_depth,
     compensated_depth_loss,
     complementary_depths_for,
     ground_height,
+    ground_planes,
+    grouped_depths,
+    local_ground_height,
     merge_depths,
     out_to_img,
 )
-from tests.models.helpers import KITTI_P2
+from tests.models.helpers import KITTI_P2, eq14_by_hand, unproject_by_hand
 
 _P = KITTI_P2.double()
+FX, CX = float(_P[0, 0]), float(_P[0, 2])
 FY, CY, TY, TZ = float(_P[1, 1]), float(_P[1, 2]), float(_P[1, 3]), float(_P[2, 3])
 
 
-def _objects(seg_v, groups, height=1.5):
-    seg_v = torch.tensor(seg_v, dtype=torch.float64)[None]  # [1, S, 2]
-    n = seg_v.shape[:-2]
-    return HostObjects(depths=torch.ones(*n, 1, dtype=torch.float64), log_sigmas=torch.zeros(*n, 1, dtype=torch.float64),
-                       height=torch.full(n, height, dtype=torch.float64), seg_v=seg_v, groups=groups,
-                       ground_uv=torch.zeros(*n, 2, dtype=torch.float64))
+def _objects(seg_v=((0.0, 0.0),), groups=((0,),), height=1.5, *, depths=(1.0,), log_sigmas=(0.0,),
+             ground_uv=(0.0, 0.0), depth_valid=None) -> HostObjects:
+    """One host object in float64: its segments ``[1, S, 2]`` (v_b, v_t), groups and 3D height, and for the
+    local ground height its host depths, their log-sigmas (and validity) and the bottom pixel (u, v)."""
+    def f64(values) -> torch.Tensor:
+        return torch.tensor([values], dtype=torch.float64)
+
+    return HostObjects(depths=f64(depths), log_sigmas=f64(log_sigmas), height=torch.full((1,), height, dtype=torch.float64),
+                       seg_v=f64(seg_v), groups=groups, ground_uv=f64(ground_uv),
+                       depth_valid=None if depth_valid is None else torch.tensor([depth_valid]))
 
 
 def _z(y, v):  # paper Eq. 10 inverted by hand: v = (fy y + cy z + ty) / (z + tz)
@@ -124,3 +141,259 @@ def test_branch_with_own_stems_and_one_depth():
     out = branch(torch.randn(2, 16, 6, 10))
     assert out["comp_log_sigma"].shape == (2, 1, 6, 10)
     assert out["horizon"].shape == (2, 1, 6, 10)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# clamp_depth: NaN and inf to the range ends
+# ------------------------------------------------------------------------------------------------------------
+def test_clamp_depth_sends_nan_and_inf_to_the_range_ends() -> None:
+    """On (0.1, 100),
+    ``[nan, inf, -inf, 5, 0.01, 200] -> [hi, hi, lo, 5, lo, hi]``."""
+    z = torch.tensor([math.nan, math.inf, -math.inf, 5.0, 0.01, 200.0], dtype=torch.float64)
+    assert clamp_depth(z, (0.1, 100.0)).tolist() == [100.0, 100.0, 0.1, 5.0, 0.1, 100.0]
+
+
+def test_clamp_depth_keeps_infinity_on_an_open_ended_range() -> None:
+    """With an infinite end, +inf (and NaN) go to ``hi = inf`` and
+    -inf to ``lo = -inf``, not to the dtype's largest finite value (1.8e308 in float64) that ``nan_to_num``
+    gives without ``posinf`` / ``neginf``; finite depths pass unchanged."""
+    z = torch.tensor([math.nan, math.inf, -math.inf, 5.0], dtype=torch.float64)
+    assert clamp_depth(z, (0.1, math.inf)).tolist() == [math.inf, math.inf, 0.1, 5.0]
+    assert clamp_depth(z, (-math.inf, 100.0)).tolist() == [100.0, 100.0, -math.inf, 5.0]
+
+
+# ------------------------------------------------------------------------------------------------------------
+# ground_planes: the horizon fit's options, on a small camera
+# ------------------------------------------------------------------------------------------------------------
+SMALL_P2 = torch.tensor([[[20.0, 0.0, 10.0, 0.5], [0.0, 21.0, 6.0, -0.1], [0.0, 0.0, 1.0, 0.01]]], dtype=torch.float64)
+SMALL_PAD = torch.tensor([[2.0, 3.0]])
+SMALL_IMAGE_SIZE = torch.tensor([[20, 12]])
+HO, WO = 5, 6
+
+
+def horizon_planes(horizon: Tensor, *, down_ratio: int = 4, camera_height: float = 1.65,
+                   image_size: Tensor = SMALL_IMAGE_SIZE, **kw) -> tuple[Tensor, Tensor]:
+    """``(line [1, 2], plane [1, 4])`` of ``ground_planes`` on the small camera with ``y_source='horizon'``."""
+    line, plane = ground_planes({"horizon": horizon}, Calibration(SMALL_P2), pad=SMALL_PAD, image_size=image_size,
+                                down_ratio=down_ratio, camera_height=camera_height, y_source="horizon",
+                                plane=None, **kw)
+    return line, plane
+
+
+def straight(row: int) -> Tensor:
+    h = torch.full((1, 1, HO, WO), -8.0)
+    h[..., row, :] = 8.0
+    return h
+
+
+def tie_heatmap() -> Tensor:
+    """Peaks on row 1, but column 2 saturates on rows 1 (logit 20) and 3 (logit 30): the released fit (clamped
+    probabilities, first maximum) sees a straight line, the plain fit (logits) one point on row 3."""
+    h = straight(1)
+    h[..., 1, :] = 30.0
+    h[..., 1, 2] = 20.0
+    h[..., 3, 2] = 30.0
+    return h
+
+
+def flat_line_plane(b_h: float, camera_height: float) -> np.ndarray:
+    """Eq. 11 for k = 0: ``n = (b_h - cy) / fy``, ``F = (1 + n^2)^-1/2``, plane ``(0, -F, n F, h)``."""
+    fy, cy = float(SMALL_P2[0, 1, 1]), float(SMALL_P2[0, 1, 2])
+    n = (b_h - cy) / fy
+    F = 1 / math.sqrt(1 + n * n)
+    return np.array([0.0, -F, n * F, camera_height])
+
+
+@pytest.mark.parametrize("down_ratio", [2, 4])
+def test_straight_horizon_line_and_plane(down_ratio: int) -> None:
+    """A straight peak row r: ``k = 0``, ``b_h = r * down_ratio + k pad_x - pad_y`` (img px) and the plane of
+    Eq. 11 at ``camera_height`` (1.2 m), with the default (least-squares) fit."""
+    line, plane = horizon_planes(straight(1), down_ratio=down_ratio, camera_height=1.2)
+    b_h = 1 * down_ratio - float(SMALL_PAD[0, 1])
+    assert line[0].tolist() == pytest.approx([0.0, b_h], abs=1e-6)
+    assert plane[0].tolist() == pytest.approx(flat_line_plane(b_h, 1.2).tolist(), abs=1e-6)
+
+
+def test_released_fit_reaches_ground_planes() -> None:
+    """``released=True``: the clamped probabilities tie on column 2 and the first row wins, so the line is
+    the straight ``k = 0, b_h = 4 * 1 - pad_y``; the default (plain) fit is tilted by row 3."""
+    line, plane = horizon_planes(tie_heatmap(), released=True)
+    assert line[0].tolist() == pytest.approx([0.0, 4.0 - float(SMALL_PAD[0, 1])], abs=1e-6)
+    assert plane[0].tolist() == pytest.approx(flat_line_plane(4.0 - float(SMALL_PAD[0, 1]), 1.65).tolist(), abs=1e-6)
+    default, explicit = horizon_planes(tie_heatmap())[0], horizon_planes(tie_heatmap(), released=False)[0]
+    torch.testing.assert_close(default, explicit, rtol=0, atol=0)
+    assert abs(float(default[0, 0])) > 1e-3  # the plain fit follows row 3
+
+
+def test_ransac_seed_defaults_to_0_and_reaches_the_fit() -> None:
+    """Two straight rows (5 and 20) with 29 columns each tie under RANSAC; the seeded draws pick one: each
+    result is the flat line ``k = 0, b_h = 4 r - pad_y`` of its row, r = 20 for seed 0 (the default) and
+    r = 5 for seed 1."""
+    horizon = torch.full((1, 1, 30, 60), -8.0)
+    horizon[..., 5, 0::2] = 8.0
+    horizon[..., 20, 1::2] = 8.0
+    kw = {"horizon_fit": "ransac", "image_size": torch.tensor([[232, 116]])}  # columns 1 .. 58 on the image
+    pad_y = float(SMALL_PAD[0, 1])
+    for line in (horizon_planes(horizon, **kw)[0], horizon_planes(horizon, ransac_seed=0, **kw)[0]):
+        assert line[0].tolist() == pytest.approx([0.0, 4 * 20 - pad_y], abs=1e-6)
+    assert horizon_planes(horizon, ransac_seed=1, **kw)[0][0].tolist() == pytest.approx([0.0, 4 * 5 - pad_y], abs=1e-6)
+
+
+def test_unknown_y_source_names_the_choices() -> None:
+    """The error lists the valid ``y_source`` values."""
+    with pytest.raises(ValueError, match=r"y_source must be one of \('horizon', 'fixed', 'plane', 'local'\), got 'x'"):
+        ground_planes({}, Calibration(SMALL_P2), pad=SMALL_PAD, image_size=SMALL_IMAGE_SIZE, down_ratio=4,
+                      camera_height=1.65, y_source="x", plane=None)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# ground_planes: fixed and given planes, on the KITTI camera
+# ------------------------------------------------------------------------------------------------------------
+def planes_of(y_source: str, plane: torch.Tensor | None, B: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
+    return ground_planes({}, Calibration(_P[None]), pad=torch.zeros(B, 2), image_size=torch.tensor([[1242, 375]] * B),
+                         down_ratio=4, camera_height=1.65, y_source=y_source, plane=plane)
+
+
+def test_fixed_plane_is_in_the_calibration_dtype() -> None:
+    """The fixed plane is exactly the float64 ``(0, -1, 0, 1.65)`` for every image, and its horizon
+    is ``k = 0``, ``b_h = cy``."""
+    line, plane = planes_of("fixed", None)
+    assert plane.dtype == torch.float64 and line.dtype == torch.float64
+    assert plane.tolist() == [[0.0, -1.0, 0.0, 1.65]] * 2
+    torch.testing.assert_close(line, torch.tensor([[0.0, CY]] * 2, dtype=torch.float64), rtol=0, atol=1e-12)
+
+
+def test_given_planes_give_one_line_row_per_image() -> None:
+    """Two different planes give the
+    rows ``(k_i, b_h_i)`` with ``k = a fy / (fx F)``, ``b_h = c fy / F + cy - k cx``, ``F = -b``; the given
+    float32 planes come back in P's float64."""
+    given = torch.tensor([[0.02, -0.99, 0.03, 1.6], [-0.01, -0.98, -0.05, 1.7]])
+    line, plane = planes_of("plane", given)
+    assert plane.dtype == torch.float64
+    torch.testing.assert_close(plane, given.double(), rtol=0, atol=0)
+    expected = []
+    for a, b, c, _ in given.double().tolist():
+        F = -b
+        k = a * FY / (FX * F)
+        expected.append([k, c * FY / F + CY - k * CX])
+    assert line.shape == (2, 2)
+    torch.testing.assert_close(line, torch.tensor(expected, dtype=torch.float64), rtol=1e-12, atol=1e-9)
+
+
+def test_plane_source_without_a_plane_says_what_it_needs() -> None:
+    """The error message in full."""
+    with pytest.raises(ValueError, match=r"^y_source='plane' needs a ground plane \[B, 4\]$"):
+        planes_of("plane", None)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# ground_height
+# ------------------------------------------------------------------------------------------------------------
+def test_ground_heights_keep_infinity_on_an_open_ended_range():
+    """+-inf stay +-inf before the clamp (not +-float max, as ``nan_to_num`` without ``posinf`` / ``neginf``
+    gives). On the 45-degree plane -y + z + d = 0 the ray through row v = cy + fy has direction (., 1, 1) (dy = (v - cy) / fy = 1
+    exactly), parallel to the plane (n . dir = -1 + 1 = 0), so Eq. 12's t = -(n . o + d) / 0 is -inf for
+    d = 1.65 and +inf for d = -1.65, and so is y. These go to the range's far ends:
+    (-2.14, 4.09) on the default range, +-inf themselves on (-inf, inf)."""
+    P = KITTI_P2[None].to(torch.float64)
+    calib = Calibration(P[:, None])
+    cy, fy = float(P[0, 1, 2]), float(P[0, 1, 1])
+    uv = torch.tensor([[[600.0, cy + fy]]], dtype=torch.float64)
+    two_planes = torch.tensor([[0.0, -1.0, 1.0, 1.65], [0.0, -1.0, 1.0, -1.65]], dtype=torch.float64)
+    open_range = (-math.inf, math.inf)
+    for plane, end, default_end in ((two_planes[:1], -math.inf, -2.14), (two_planes[1:], math.inf, 4.09)):
+        assert ground_height(plane, calib, uv, y_range=open_range).item() == end
+        assert ground_height(plane, calib, uv).item() == default_end
+
+
+# ------------------------------------------------------------------------------------------------------------
+# local_ground_height
+# ------------------------------------------------------------------------------------------------------------
+def test_local_height_merges_only_the_valid_depths_on_a_general_camera() -> None:
+    """``y = y(unproject(u, v, z))`` with ``z = sum_valid z_i e^-u_i / sum_valid e^-u_i``, on a camera whose
+    rows mix x into v (P[1, 0] != 0), so u and v both matter; clamped to (-5, 5)."""
+    P = SMALL_P2.clone()
+    P[0, 1, 0] = 4.0
+    calib = Calibration(P)
+    depths, sig, valid, uv = [8.0, 12.0, 20.0], [0.1, -0.3, 0.5], [True, True, False], (14.0, 9.0)
+    z = sum(zi * math.exp(-si) for zi, si, ok in zip(depths, sig, valid) if ok) / \
+        sum(math.exp(-si) for si, ok in zip(sig, valid) if ok)
+    expected = float(unproject_by_hand(P[0].numpy(), *uv, z)[1])
+    assert -5 < expected < 5
+    y = local_ground_height(_objects(depths=depths, log_sigmas=sig, ground_uv=uv, depth_valid=valid), calib, (-5.0, 5.0))
+    assert float(y[0]) == pytest.approx(expected, rel=1e-9)
+
+
+@pytest.mark.parametrize(("depth", "uv", "end"), [(math.nan, (14.0, 9.0), 1), (math.inf, (14.0, 2.0), 0),
+                                                 (math.inf, (6.0, 9.0), 1)])
+def test_local_height_sends_nan_and_inf_to_the_range_ends(depth: float, uv: tuple[float, float], end: int) -> None:
+    """NaN y -> the far end ``y_range[1]``; at z = inf, on the camera with P[1, 0] = 4,
+    ``y = (a00 r1 - r0 a10) / det`` with ``r0 ~ (u - cx) z``, ``r1 ~ (v - cy) z``: -inf (u > cx, v < cy) ->
+    ``y_range[0]``, +inf (u < cx, v > cy) -> ``y_range[1]``."""
+    P = SMALL_P2.clone()
+    P[0, 1, 0] = 4.0
+    y_range = (-2.0, 3.0)
+    y = local_ground_height(_objects(depths=[depth], log_sigmas=[0.0], ground_uv=uv), Calibration(P), y_range)
+    assert float(y[0]) == y_range[end]
+
+
+# ------------------------------------------------------------------------------------------------------------
+# grouped_depths, complementary_depths_for, merge_depths
+# ------------------------------------------------------------------------------------------------------------
+SEGS = [(260.0, 200.0), (250.0, 195.0), (262.0, 204.0)]
+
+
+def test_grouped_depths_default_to_eq14() -> None:
+    """Without ``form`` the
+    groups ``(0,), (1, 2)`` are Eq. 14 of segment 0 and the mean of Eq. 14 of segments 1 and 2."""
+    seg_v = torch.tensor([SEGS], dtype=torch.float64)  # [1, 3, 2]
+    z = grouped_depths(seg_v, torch.tensor([1.5], dtype=torch.float64), ((0,), (1, 2)),
+                       torch.tensor([1.7], dtype=torch.float64), Calibration(_P))
+    expected = [eq14_by_hand(*SEGS[0], 1.5, 1.7),
+                (eq14_by_hand(*SEGS[1], 1.5, 1.7) + eq14_by_hand(*SEGS[2], 1.5, 1.7)) / 2]
+    assert z[0].tolist() == pytest.approx(expected, rel=1e-12)
+
+
+def test_grouped_depths_unknown_form_names_the_choices() -> None:
+    """The error message names the forms."""
+    with pytest.raises(ValueError, match=r"^comp_form must be one of \('eq14', 'z_glo', 'eq15'\), got 'x'$"):
+        grouped_depths(torch.zeros(1, 1, 2), torch.ones(1), ((0,),), torch.ones(1), Calibration(_P), form="x")
+
+
+def test_complementary_depths_keep_their_gradient_by_default() -> None:
+    """Eq. 14's derivatives,
+    ``dz/dH = -fy / 2 / (v_m - cy)`` and ``dz/dv_b = dz/dv_t = -(fy (y - H/2) + ty - cy tz) / (v_m - cy)^2 / 2``,
+    reach ``height`` and ``seg_v`` (the depth is inside the default range, so the clamp passes them)."""
+    v_b, v_t, H, y = 250.0, 200.0, 1.5, 1.65
+    seg = torch.tensor([[[v_b, v_t]]], dtype=torch.float64, requires_grad=True)
+    h = torch.tensor([H], dtype=torch.float64, requires_grad=True)
+    obj = HostObjects(depths=torch.ones(1, 1, dtype=torch.float64), log_sigmas=torch.zeros(1, 1, dtype=torch.float64),
+                      height=h, seg_v=seg, groups=((0,),), ground_uv=torch.zeros(1, 2, dtype=torch.float64))
+    z = complementary_depths_for(obj, torch.tensor([y], dtype=torch.float64), Calibration(_P))
+    assert float(z.detach()[0, 0]) == pytest.approx(eq14_by_hand(v_b, v_t, H, y), rel=1e-12)
+    z.sum().backward()
+    v_m = (v_b + v_t) / 2
+    dz_dv = -(FY * (y - H / 2) + TY - CY * TZ) / (v_m - CY) ** 2 / 2
+    assert float(h.grad[0]) == pytest.approx(-FY / 2 / (v_m - CY), rel=1e-10)
+    assert seg.grad[0, 0].tolist() == pytest.approx([dz_dv, dz_dv], rel=1e-10)
+
+
+def test_merge_without_comp_sigmas_says_what_it_needs() -> None:
+    """The error message in full."""
+    with pytest.raises(ValueError, match=r"^merge_depths: comp_depths need comp_log_sigmas$"):
+        merge_depths(torch.ones(1, 2), torch.zeros(1, 2), torch.ones(1, 1))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# compensated_depth_loss
+# ------------------------------------------------------------------------------------------------------------
+def test_compensated_depth_loss_averages_the_invalid_groups_by_default() -> None:
+    """``w (sum_valid |z - z*| e^-u + u) / n_valid + w (sum_invalid |z - z*| e^-u) / n_invalid``."""
+    z = torch.tensor([[[7.0, 9.0, 4.0]]])
+    u = torch.tensor([[[0.2, -0.1, 0.4]]])
+    z_gt = torch.tensor([[8.0]])
+    valid = torch.tensor([[[True, False, False]]])
+    got = compensated_depth_loss(z, u, z_gt, group_valid=valid, group_invalid=~valid, n_valid=torch.tensor(1.0),
+                                 n_invalid=torch.tensor(2.0), weight=0.1)
+    expected = 0.1 * ((1.0 * math.exp(-0.2) + 0.2) + (1.0 * math.exp(0.1) + 4.0 * math.exp(-0.4)) / 2)
+    assert float(got) == pytest.approx(expected, rel=1e-6)

@@ -290,7 +290,7 @@ def test_y_range_reaches_the_plane_height():
 
 
 def test_y_range_reaches_the_local_height():
-    """Y_source 'local' unprojects the bottom centre (78, 56) at the merged host depth
+    """``y_source="local"`` unprojects the bottom centre (78, 56) at the merged host depth
     (20 + 3 * 11.45) / 4 (equal sigmas): y = (56 - 40) z / 150 = 1.449, clamped by y_range (-1, 1) to 1."""
     z = (Z_DIR + 3 * Z_KP) / 4
     y_local = (V_BOTTOM - SMALL_CY) * z / SMALL_FY

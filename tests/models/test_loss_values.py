@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from monocd.models.losses import LOSS_NAMES, LossWeights, compute_losses
-from tests.models.helpers import DIM_MEAN, encoded_scene, targets_to_outputs
+from tests.models.helpers import DIM_MEAN, encoded_scene, targets_to_outputs, unproject_by_hand
 
 # the weights of spec §5's table, written out (not read from LossWeights)
 W = {"hm_loss": 1.0, "bbox_loss": 1.0, "depth_loss": 1.0, "offset_loss": 0.5, "orien_loss": 1.0,
@@ -56,13 +56,6 @@ def giou_loss(raw, tgt):
     iou = (inter + 1) / (union + 1)
     enclose = (max(pr, tr) - min(-pl, -tl)) * (max(pb, tb) - min(-pt, -tt)) + 1e-7
     return 1 - (iou - (enclose - union) / enclose) + np.maximum(-raw, 0.0).sum()
-
-
-def unproject(P, u, v, z):
-    # P[:, :3] @ (x, y, z) + P[:, 3] = w (u, v, 1), solved for (x, y, w)
-    A = np.array([[P[0, 0], P[0, 1], -u], [P[1, 0], P[1, 1], -v], [P[2, 0], P[2, 1], -1.0]])
-    x, y, _ = np.linalg.solve(A, -(P[:, 2] * z + P[:, 3]))
-    return np.array([x, y, z])
 
 
 def ray_plane_y(P, plane, u, v):
@@ -174,7 +167,7 @@ def reference_losses(outputs, batch, dim_mean, *, complementary=True):
         acc["soft"] += abs(z_soft - z_gt)
 
         uv = (np.array([cx, cy]) + at("offset_3d")) * DOWN - pad
-        centre = unproject(P, uv[0], uv[1], z_soft)
+        centre = unproject_by_hand(P, uv[0], uv[1], z_soft)
         k = int(np.argmax(logits[:, 1] - logits[:, 0]))
         alpha = wrap(math.atan2(pairs[k, 0], pairs[k, 1]) + BIN_CENTRES[k])
         ry = wrap(alpha + math.atan2(centre[0], centre[2]))
