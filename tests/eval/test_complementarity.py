@@ -1,8 +1,11 @@
-"""Complementarity metrics on hand-made arrays."""
+"""Complementarity metrics (monocd.eval.complementarity) on hand-made arrays; then each metric's inputs, edge
+cases, result types and error messages in a section of its own."""
 
 from __future__ import annotations
 
 import math
+import re
+import warnings
 
 import numpy as np
 import pytest
@@ -112,3 +115,148 @@ def test_robustness_table_bins_by_y_error_with_shares():
     assert out["overall"]["depth_mae"] == pytest.approx(20.0 / 8)
     empty = robustness_table([], [], [], [])
     assert math.isnan(empty["overall"]["depth_mae"])
+
+
+# ------------------------------------------------------------------------------------------------------------
+# depth_mae, y_glo_mae: inputs, one object, empty sets and result types
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_maes_detach_a_tensor_that_requires_grad():
+    """A torch tensor with requires_grad is detached before conversion: MAE = (1 + 2 + 0) / 3 = 1."""
+    z = torch.tensor([11.0, 18.0, 30.0], requires_grad=True)
+    gt = torch.tensor([10.0, 20.0, 30.0])
+    # |11-10| = 1, |18-20| = 2, |30-30| = 0 -> 3 / 3 = 1.0
+    assert depth_mae(z, gt) == pytest.approx(1.0)
+    assert y_glo_mae(z, gt) == pytest.approx(1.0)
+
+
+def test_single_object_is_averaged_not_nan():
+    """One object is a non-empty set: its MAE is its own error and ESOP is 0 or 100."""
+    # |12 - 10| = 2
+    assert depth_mae([12.0], [10.0]) == pytest.approx(2.0)
+    # errors +1 and -1: opposite -> 100 %
+    assert esop([11.0], [9.0], [10.0]) == pytest.approx(100.0)
+    # two branches, one object: [|11-10|, |7-10|] = [1, 3]
+    np.testing.assert_allclose(depth_mae(np.array([[11.0, 7.0]]), np.array([10.0])), [1.0, 3.0])
+
+
+def test_empty_multi_branch_mae_is_a_nan_per_branch():
+    """``[0, K]`` predictions give a float64 array of K nans (one per branch), not a scalar nan."""
+    out = depth_mae(np.zeros((0, 3)), np.zeros(0))
+    assert isinstance(out, np.ndarray)
+    assert out.shape == (3,)
+    assert out.dtype == np.float64
+    assert np.isnan(out).all()
+
+
+def test_scalar_results_are_python_floats():
+    """Scalar means (empty or not) come back as plain Python floats, not numpy scalars or 0-d arrays."""
+    empty = depth_mae([], [])
+    assert type(empty) is float
+    assert math.isnan(empty)
+    # |11-10| = 1, |9-10| = 1 -> 2 / 2 = 1.0
+    one = depth_mae([11.0, 9.0], [10.0, 10.0])
+    assert type(one) is float
+    assert one == 1.0
+    # |1.5 - 1.25| = 0.25 (exact in binary)
+    y = y_glo_mae([1.5], [1.25])
+    assert type(y) is float
+    assert y == 0.25
+
+
+# ------------------------------------------------------------------------------------------------------------
+# flip_depths
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_flip_of_integer_depths_is_float_and_not_truncated():
+    """Integer depths are converted to float64 first, so the reflection 2 z* - z keeps its fraction."""
+    z = [10, 20]  # Python ints
+    gt = [10.25, 19.5]
+    flipped, mask = flip_depths(z, gt, 1.0)
+    # 2 * 10.25 - 10 = 10.5, 2 * 19.5 - 20 = 19.0
+    assert mask.tolist() == [True, True]
+    assert flipped.dtype == np.float64
+    np.testing.assert_array_equal(flipped, [10.5, 19.0])
+
+
+def test_flip_default_seed_is_zero():
+    """Without ``seed`` the objects are drawn by ``default_rng(0)``: its permutation of 4 starts with 2."""
+    z = np.array([11.0, 12.0, 13.0, 14.0])
+    gt = np.full(4, 10.0)
+    # k = round(0.25 * 4) = 1; default_rng(0).permutation(4) = [2, 0, 1, 3] -> object 2 is flipped
+    flipped, mask = flip_depths(z, gt, 0.25)
+    assert mask.tolist() == [False, False, True, False]
+    # 2 * 10 - 13 = 7
+    np.testing.assert_array_equal(flipped, [11.0, 12.0, 7.0, 14.0])
+
+
+def test_flip_fraction_out_of_range_message():
+    """A fraction outside [0, 1] raises ValueError quoting the range and the given value."""
+    with pytest.raises(ValueError, match=re.escape("fraction must be in [0, 1], got 1.5")):
+        flip_depths([10.0], [10.0], 1.5)
+    with pytest.raises(ValueError, match=re.escape("fraction must be in [0, 1], got -0.1")):
+        flip_depths([10.0], [10.0], -0.1)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# esop_table
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_esop_table_unknown_reference_raises_key_error_naming_branches():
+    """A missing reference raises KeyError naming it and listing the branches, comma separated."""
+    gt = [10.0]
+    with pytest.raises(KeyError, match=re.escape("reference branch 'ref' not among dir, comp")):
+        esop_table({"dir": [11.0], "comp": [9.0]}, "ref", gt)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# mae_by_distance
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_mae_by_distance_overall_entry_has_count():
+    """The ``overall`` entry holds the MAE over all objects and their count."""
+    gt = np.array([5.0, 25.0, 50.0])
+    pred = np.array([6.0, 23.0, 53.0])
+    # errors 1, 2, 3 -> bins 0-20: 1, 20-40: 2, 40+: 3; overall 6 / 3 = 2
+    out = mae_by_distance(pred, gt)
+    assert out["0-20"] == {"mae": pytest.approx(1.0), "count": 1}
+    assert out["overall"] == {"mae": pytest.approx(2.0), "count": 3}
+
+
+# ------------------------------------------------------------------------------------------------------------
+# robustness_table
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_robustness_errors_on_a_bin_edge_fall_in_the_upper_bin():
+    """Bins are ``[lo, hi)``: a y error exactly 0, 0.1, 0.2 or 0.4 lands in the bin it opens, once."""
+    y_gt = np.zeros(4)
+    y = np.array([0.0, 0.1, 0.2, 0.4])  # |y - 0| is exactly the edge literal
+    z_gt = np.full(4, 20.0)
+    z = z_gt + np.array([1.0, 2.0, 3.0, 4.0])
+    out = robustness_table(z, z_gt, y, y_gt)
+    # one object each in 0-0.1, 0.1-0.2, 0.2-0.3, 0.4+; share = 100 * 1 / 4 = 25
+    assert out["0-0.1"] == {"share": pytest.approx(25.0), "count": 1, "depth_mae": pytest.approx(1.0)}
+    assert out["0.1-0.2"] == {"share": pytest.approx(25.0), "count": 1, "depth_mae": pytest.approx(2.0)}
+    assert out["0.2-0.3"] == {"share": pytest.approx(25.0), "count": 1, "depth_mae": pytest.approx(3.0)}
+    assert out["0.3-0.4"]["count"] == 0
+    assert out["0.3-0.4"]["share"] == pytest.approx(0.0)
+    assert math.isnan(out["0.3-0.4"]["depth_mae"])
+    assert out["0.4+"] == {"share": pytest.approx(25.0), "count": 1, "depth_mae": pytest.approx(4.0)}
+    # overall: share 100, count 4, MAE (1 + 2 + 3 + 4) / 4 = 2.5
+    assert out["overall"] == {"share": 100.0, "count": 4, "depth_mae": pytest.approx(2.5)}
+
+
+def test_robustness_empty_gives_nan_shares_without_warnings():
+    """No samples: every share and MAE is nan, counts are 0, and no numpy warning is raised."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = robustness_table([], [], [], [])
+    for key in ["0-0.1", "0.1-0.2", "0.2-0.3", "0.3-0.4", "0.4+", "overall"]:
+        assert out[key]["count"] == 0
+        assert math.isnan(out[key]["share"])
+        assert math.isnan(out[key]["depth_mae"])
