@@ -197,8 +197,8 @@ SQUARE = np.array([[[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]]])  # [0, 2] 
 
 
 def test_bev_corners_of_a_single_box_and_of_a_batch():
-    """The +-l/2 and +-w/2 offsets are stacked on the last axis, so a
-    single box ``[5]`` gives ``[4, 2]`` and a ``[2, 1, 5]`` batch ``[2, 1, 4, 2]``."""
+    """The +-l/2 and +-w/2 offsets are stacked on the last axis, so a single box ``[5]`` gives ``[4, 2]`` and a
+    ``[2, 1, 5]`` batch ``[2, 1, 4, 2]``."""
     # (x, z, w, l, ry) = (1, 2, 2, 4, 0): x +- l/2 = -1, 3; z +- w/2 = 1, 3 -> corners 3, 2, 1, 0 of the box
     one = bev_corners_np(np.array([1.0, 2.0, 2.0, 4.0, 0.0]))
     np.testing.assert_array_equal(one, [[-1, 3], [-1, 1], [3, 1], [3, 3]])
@@ -210,8 +210,8 @@ def test_bev_corners_of_a_single_box_and_of_a_batch():
 
 
 def test_bev_corners_of_float32_boxes_are_float64():
-    """Float32 boxes are converted first; at x = 2**24 float32 has a
-    spacing of 2, so x + l/2 = 2**24 + 1 would round to 2**24 in float32."""
+    """Float32 boxes are converted first; at x = 2**24 float32 has a spacing of 2, so x + l/2 = 2**24 + 1 would
+    round to 2**24 in float32."""
     box = np.array([[2.0**24, 0.0, 2.0, 2.0, 0.0]], dtype=np.float32)
     c = bev_corners_np(box)
     assert c.dtype == np.float64
@@ -224,8 +224,8 @@ def test_bev_corners_of_float32_boxes_are_float64():
 
 
 def test_polygon_area_of_float32_vertices_is_computed_in_float64():
-    """The right triangle with legs 4097 has area 4097**2 / 2 =
-    8392704.5; with the cross product formed in float32 it would be 16785408 / 2 = 8392704."""
+    """The right triangle with legs 4097 has area 4097**2 / 2 = 8392704.5; with the cross product formed in
+    float32 it would be 16785408 / 2 = 8392704."""
     tri = np.array([[[0.0, 0.0], [4097.0, 0.0], [0.0, 4097.0]]], dtype=np.float32)
     area = polygon_area(tri)
     assert area.dtype == np.float64
@@ -233,8 +233,8 @@ def test_polygon_area_of_float32_vertices_is_computed_in_float64():
 
 
 def test_polygon_area_ignores_the_vertices_after_count():
-    """Only the ``count`` leading vertices are read; NaN padding after them
-    must not reach the sum (with ``idx <= count`` the padding vertex enters as NaN * 0 = NaN)."""
+    """Only the ``count`` leading vertices are read; NaN padding after them must not reach the sum
+    (with ``idx <= count`` the padding vertex enters as NaN * 0 = NaN)."""
     nan = [np.nan, np.nan]
     poly = np.array([
         [[0, 0], [2, 0], [2, 2], [0, 2], nan],  # 2 x 2 square: 4
@@ -247,10 +247,9 @@ def test_polygon_area_ignores_the_vertices_after_count():
 
 
 def test_clip_line_through_two_vertices_keeps_each_once():
-    """The square [0, 2]^2 clipped to x + y <= 2 (the line
-    from (2, 0) towards (0, 2)) is the triangle (0, 0), (2, 0), (0, 2) with 3 vertices. The two corners on
-    the line are kept as vertices; an edge touching the line at one end is not a crossing (a crossing there
-    would emit the same corner a second time: 4 vertices)."""
+    """The square [0, 2]^2 clipped to x + y <= 2 (the line from (2, 0) towards (0, 2)) is the triangle (0, 0),
+    (2, 0), (0, 2) with 3 vertices. The two corners on the line are kept as vertices; an edge touching the line
+    at one end is not a crossing (a crossing there would emit the same corner a second time: 4 vertices)."""
     # signed distances 2 (2 - x - y): (0,0) 4, (2,0) 0, (2,2) -4, (0,2) 0
     out, count = _clip_half_plane(SQUARE, np.array([4]), np.array([[2.0, 0.0]]), np.array([[-2.0, 2.0]]))
     np.testing.assert_array_equal(count, [3])
@@ -258,8 +257,8 @@ def test_clip_line_through_two_vertices_keeps_each_once():
 
 
 def test_clip_output_is_as_wide_as_the_largest_polygon():
-    """The output has max(largest count, 1) vertex slots: one for
-    a square clipped away entirely (y >= 3), and an empty batch (P = 0) works (``max(initial=0)``)."""
+    """The output has max(largest count, 1) vertex slots: one for a square clipped away entirely (y >= 3), and
+    an empty batch (P = 0) works (``max(initial=0)``)."""
     # y >= 3 (left of the line through (0, 3) with direction (1, 0)): d = y - 3 < 0 for every corner
     out, count = _clip_half_plane(SQUARE, np.array([4]), np.array([[0.0, 3.0]]), np.array([[1.0, 0.0]]))
     np.testing.assert_array_equal(count, [0])
@@ -271,8 +270,8 @@ def test_clip_output_is_as_wide_as_the_largest_polygon():
 
 
 def test_clip_with_an_infinite_direction_gives_nan_crossings_silently():
-    """The crossing parameter t = d / (d - d_next) is inf / inf when
-    the signed distances are infinite; the helper returns NaN crossing points without a RuntimeWarning."""
+    """The crossing parameter t = d / (d - d_next) is inf / inf when the signed distances are infinite; the
+    helper returns NaN crossing points without a RuntimeWarning."""
     # line y = 1 with direction (inf, 0): d = inf * (y - 1) = -inf, -inf, inf, inf for the 4 corners;
     # (2, 2) and (0, 2) are kept, edges 1 -> 2 and 3 -> 0 cross with t = nan
     with warnings.catch_warnings():
@@ -293,8 +292,8 @@ def test_convex_intersection_of_an_empty_batch_is_empty():
 
 
 def test_convex_intersection_with_a_degenerate_b_is_zero_without_warnings():
-    """B collapsed to the segment y = 1 (orientation 0) gives
-    area 0, and the clip directions are multiplied by that orientation, never divided (no 0 / 0)."""
+    """B collapsed to the segment y = 1 (orientation 0) gives area 0, and the clip directions are multiplied by
+    that orientation, never divided (no 0 / 0)."""
     seg = np.array([[[0.0, 1.0], [2.0, 1.0], [2.0, 1.0], [0.0, 1.0]]])  # zero-width rectangle
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -303,9 +302,8 @@ def test_convex_intersection_with_a_degenerate_b_is_zero_without_warnings():
 
 
 def test_convex_intersection_offsets_a_float32_b_in_float64():
-    """B's vertices are taken relative to its first vertex
-    in float64. B = [0.5, 2**24] x [0.5, 2**24] (float32-exact); in float32, 2**24 - 0.5 would round to 2**24,
-    moving B's right edge out by 0.5."""
+    """B's vertices are taken relative to its first vertex in float64. B = [0.5, 2**24] x [0.5, 2**24]
+    (float32-exact); in float32, 2**24 - 0.5 would round to 2**24, moving B's right edge out by 0.5."""
     b = np.array([[[0.5, 0.5], [2.0**24, 0.5], [2.0**24, 2.0**24], [0.5, 2.0**24]]], dtype=np.float32)
     # A = [2**24 - 1, 2**24 + 1] x [1, 2] sticks out of B's right edge x = 2**24: A & B = [2**24 - 1, 2**24] x
     # [1, 2], area 1 x 1 = 1 (1.5 x 1 with the edge at 2**24 + 0.5)
@@ -314,10 +312,10 @@ def test_convex_intersection_offsets_a_float32_b_in_float64():
 
 
 def test_convex_intersection_rounds_a_longdouble_a_to_float64_first():
-    """Inputs are float64 ("everything is float64"): a wider
-    A is rounded on entry, not after its offset from B is taken. float64's spacing at 2**53 is 2, so
-    2**53 + 0.5 -> 2**53 and 2**53 + 1.5 -> 2**53 + 2: A = [2**53 + 0.5, 2**53 + 1.5] x [1, 2] becomes
-    [2**53, 2**53 + 2] x [1, 2], inside B = [2**53, 2**53 + 8] x [0, 8]: area 2 x 1 = 2 (1 if offset first)."""
+    """Inputs are float64 ("everything is float64"): a wider A is rounded on entry, not after its offset from B
+    is taken. float64's spacing at 2**53 is 2, so 2**53 + 0.5 -> 2**53 and 2**53 + 1.5 -> 2**53 + 2: A =
+    [2**53 + 0.5, 2**53 + 1.5] x [1, 2] becomes [2**53, 2**53 + 2] x [1, 2], inside B = [2**53, 2**53 + 8] x
+    [0, 8]: area 2 x 1 = 2 (1 if offset first)."""
     big = np.longdouble(2**53)
     x0, x1 = big + np.longdouble(0.5), big + np.longdouble(1.5)
     a = np.array([[[x0, 1], [x1, 1], [x1, 2], [x0, 2]]], dtype=np.longdouble)
@@ -331,19 +329,18 @@ def test_convex_intersection_rounds_a_longdouble_a_to_float64_first():
 
 
 def test_bev_intersection_offsets_a_float32_a_in_float64():
-    """The centre of a is taken relative to b's in float64. a =
-    (3, 0, w 4, l 4) spans x in [1, 5], z in [-2, 2]; b = (2**-24, 0, 2, 2) spans x in [2**-24 - 1, 2**-24 + 1],
-    z in [-1, 1]: overlap 2**-24 x 2 = 2**-23. In float32, 3 - 2**-24 rounds to 3 (spacing 2**-22), which
-    would make the boxes only touch (area 0)."""
+    """The centre of a is taken relative to b's in float64. a = (3, 0, w 4, l 4) spans x in [1, 5], z in
+    [-2, 2]; b = (2**-24, 0, 2, 2) spans x in [2**-24 - 1, 2**-24 + 1], z in [-1, 1]: overlap 2**-24 x 2 =
+    2**-23. In float32, 3 - 2**-24 rounds to 3 (spacing 2**-22), which would make the boxes only touch (area 0)."""
     a = np.array([[3.0, 0.0, 4.0, 4.0, 0.0]], dtype=np.float32)
     b = np.array([[2.0**-24, 0.0, 2.0, 2.0, 0.0]])
     assert bev_intersection_pairs(a, b)[0] == 2.0**-23  # exact: every coordinate is a dyadic fraction
 
 
 def test_bev_intersection_keeps_thin_corner_overlaps():
-    """The bounding-circle pre-test must not drop a
-    real overlap. Two 3 x 3 squares overlapping by e x e at a corner have centres sqrt(2) (3 - e) apart,
-    only sqrt(2) e inside the sum of their radii 3 sqrt(2) / 2 + 3 sqrt(2) / 2.
+    """The bounding-circle pre-test must not drop a real overlap. Two 3 x 3 squares overlapping by e x e at a
+    corner have centres sqrt(2) (3 - e) apart, only sqrt(2) e inside the sum of their radii 3 sqrt(2) / 2 + 3
+    sqrt(2) / 2.
 
     * e = 2**-32: the circles overlap by e / 3 = 7.8e-11 of their radius sum, inside the 1e-9 tolerance:
       area e**2;
@@ -358,9 +355,9 @@ def test_bev_intersection_keeps_thin_corner_overlaps():
 
 
 def test_bev_intersection_skips_far_pairs_without_arithmetic():
-    """Pairs whose bounding circles (radius half the
-    diagonal, 1e-9 tolerance) are apart are not clipped. Two 1e200 squares 2e200 apart (radius sum sqrt(2)
-    1e200 = 1.41e200) have intersection 0, computed silently; clipping them would overflow (1e200**2)."""
+    """Pairs whose bounding circles (radius half the diagonal, 1e-9 tolerance) are apart are not clipped. Two
+    1e200 squares 2e200 apart (radius sum sqrt(2) 1e200 = 1.41e200) have intersection 0, computed silently;
+    clipping them would overflow (1e200**2)."""
     a = np.array([[0.0, 0.0, 1e200, 1e200, 0.0]])
     b = np.array([[2e200, 0.0, 1e200, 1e200, 0.0]])
     with warnings.catch_warnings():
@@ -387,17 +384,16 @@ def test_ratio_is_zero_for_a_non_positive_union_and_silent_on_inf():
 
 
 def test_bev_iou_of_a_float32_box_with_itself_is_one():
-    """A 4097 x 4097 box against itself has intersection = union
-    = 16785409 and IoU 1 with either side in float32 (the float32 area 16785408 would give 1 + 6e-8)."""
+    """A 4097 x 4097 box against itself has intersection = union = 16785409 and IoU 1 with either side in
+    float32 (the float32 area 16785408 would give 1 + 6e-8)."""
     box = np.array([[0.0, 0.0, 4097.0, 4097.0, 0.0]])
     for a, b in ((box.astype(np.float32), box), (box, box.astype(np.float32))):
         assert bev_iou_pairs(a, b)[0] == 1.0
 
 
 def test_iou3d_of_a_float32_box_with_itself_is_one():
-    """A box of h 1,
-    w 4097, l 4097 against itself has volume 16785409 on both sides of the ratio: BEV and 3D IoU 1 with
-    either side in float32 (the float32 volume / area 16785408 would give 1 + 6e-8)."""
+    """A box of h 1, w 4097, l 4097 against itself has volume 16785409 on both sides of the ratio: BEV and 3D
+    IoU 1 with either side in float32 (the float32 volume / area 16785408 would give 1 + 6e-8)."""
     box = np.array([[0.0, 1.0, 0.0, 1.0, 4097.0, 4097.0, 0.0]])
     for a, b in ((box.astype(np.float32), box), (box, box.astype(np.float32))):
         assert iou3d_pairs(a, b)[0] == 1.0
@@ -406,8 +402,8 @@ def test_iou3d_of_a_float32_box_with_itself_is_one():
 
 
 def test_box2d_overlap_of_a_float32_box_with_itself_is_one():
-    """The 4097 x 4097 image box against itself: IoU and
-    intersection / area of a are 16785409 / 16785409 = 1 with either side in float32."""
+    """The 4097 x 4097 image box against itself: IoU and intersection / area of a are 16785409 / 16785409 = 1
+    with either side in float32."""
     box = np.array([[0.0, 0.0, 4097.0, 4097.0]])
     for a, b in ((box.astype(np.float32), box), (box, box.astype(np.float32))):
         assert box2d_overlap_pairs(a, b, "union")[0] == 1.0
@@ -419,8 +415,8 @@ def test_box2d_overlap_of_a_float32_box_with_itself_is_one():
 
 def test_iou3d_of_boxes_stacked_face_to_face_skips_the_bev_clip():
     """Only pairs with a positive vertical overlap are clipped. Two needles
-    (h 1, w 1e-160, l 1e160, yaw 0.3, volume 1) stacked face to face (y spans [-1, 0] and [-2, -1]) have
-    IoU 0 / (1 + 1 - 0) = 0, computed silently; their footprint corners (~1e160) would overflow when clipped."""
+    (h 1, w 1e-160, l 1e160, yaw 0.3, volume 1) stacked face to face (y spans [-1, 0] and [-2, -1]) have IoU 0 /
+    (1 + 1 - 0) = 0, computed silently; their footprint corners (~1e160) would overflow when clipped."""
     a = np.array([[0.0, 0.0, 0.0, 1.0, 1e-160, 1e160, 0.3]])
     b = np.array([[0.0, -1.0, 0.0, 1.0, 1e-160, 1e160, 0.3]])
     with warnings.catch_warnings():
@@ -433,8 +429,8 @@ def test_iou3d_of_boxes_stacked_face_to_face_skips_the_bev_clip():
 
 
 def test_box2d_touching_boxes_of_infinite_extent_have_overlap_zero():
-    """Boxes that only touch have overlap 0 even when the other
-    side is infinite: intersection width 0 x height inf is not formed (it would be NaN, and NaN / area a)."""
+    """Boxes that only touch have overlap 0 even when the other side is infinite: intersection width 0 x height
+    inf is not formed (it would be NaN, and NaN / area a)."""
     a = np.array([[0.0, 0.0, 1.0, np.inf], [0.0, 0.0, np.inf, 1.0]])
     b = np.array([[1.0, 0.0, 2.0, np.inf], [0.0, 1.0, np.inf, 2.0]])  # touch at x = 1, at y = 1
     with np.errstate(invalid="ignore"):  # the discarded product 0 * inf

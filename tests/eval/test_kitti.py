@@ -379,8 +379,8 @@ def test_error_messages_name_the_bad_argument_and_the_choices():
 
 
 def test_num_frames_and_seconds():
-    """``num_frames`` is the number of ground-truth frames (3, one without
-    detections) and seconds is a duration measured inside the call (not the sum of two clock readings)."""
+    """``num_frames`` is the number of ground-truth frames (3, one without detections) and seconds is a duration
+    measured inside the call (not the sum of two clock readings)."""
     gt = easy_objects(3)
     dt = {k: gt[k] for k in ("000000", "000001")}
     t_a = time.perf_counter()
@@ -395,8 +395,8 @@ ALPHA_FLAG = "some detections have alpha = -10 (no orientation): AOS is not mean
 
 
 def test_alpha_minus_ten_flag_and_aos_computed_anyway():
-    """The flag appears exactly when some
-    detection has alpha = -10, with its text; AOS is still computed with the 10 rad error."""
+    """The flag appears exactly when some detection has alpha = -10, with its text; AOS is still computed with
+    the 10 rad error."""
     gt = {"0": arrays(["Car"], [[100, 100, 200, 150]], loc=[LOC], alpha=[0.0])}
     good = {"0": arrays(["Car"], [[100, 100, 200, 150]], loc=[LOC], alpha=[0.3], score=[0.5])}
     res = evaluate(gt, good, classes=("Car",), sampling="recall")
@@ -501,8 +501,8 @@ def test_point_with_no_tp_and_no_fp_is_zero_and_flagged():
 
 
 def test_point_with_no_tp_and_no_fp_does_not_divide_by_zero():
-    """At the tp + fp = 0 point the precision and AOS are set to 0 without
-    computing 0 / 0 (which numpy reports as a RuntimeWarning 'invalid value encountered in divide')."""
+    """At the tp + fp = 0 point the precision and AOS are set to 0 without computing 0 / 0
+    (which numpy reports as a RuntimeWarning 'invalid value encountered in divide')."""
     gt, dt = van_takes_the_valid_detection()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -512,9 +512,8 @@ def test_point_with_no_tp_and_no_fp_does_not_divide_by_zero():
 
 
 def test_recall_at_the_curve_thresholds():
-    """Recall = tp / (tp + fn)
-    at each threshold. Devkit sampling; two easy Cars, one detected (score 0.9): one threshold, tp = 1,
-    fn = 1, recall 1/2; one Car detected: recall 1/1."""
+    """Recall = tp / (tp + fn) at each threshold. Devkit sampling; two easy Cars, one detected (score 0.9): one
+    threshold, tp = 1, fn = 1, recall 1/2; one Car detected: recall 1/1."""
     gt = {"0": arrays(["Car", "Car"], [[100, 100, 200, 150], [300, 100, 400, 150]], loc=[LOC, FAR])}
     dt = {"0": arrays(["Car"], [[100, 100, 200, 150]], loc=[LOC], score=[0.9])}
     res = evaluate(gt, dt, classes=("Car",), settings=("strict",))
@@ -528,9 +527,8 @@ def test_recall_at_the_curve_thresholds():
 
 
 def test_small_set_and_empty_class_flags():
-    """The 'no valid ground
-    truth' flag for n = 0, the 'only n' flag for 0 < n < 41 with devkit sampling only, its R40 figure
-    100 (n - 1) / 40 (n = 10: 22.50, which is what a perfect detector scores)."""
+    """The 'no valid ground truth' flag for n = 0, the 'only n' flag for 0 < n < 41 with devkit sampling only,
+    its R40 figure 100 (n - 1) / 40 (n = 10: 22.50, which is what a perfect detector scores)."""
     van = {"0": arrays(["Van"], [[100, 100, 200, 150]], loc=[LOC])}
     res = evaluate(van, {}, classes=("Car",), settings=("strict",))
     assert [f for f in res.flags if "valid" in f] == [
@@ -549,8 +547,8 @@ def test_small_set_and_empty_class_flags():
 
 
 def test_detection_exactly_40px_is_valid_for_easy():
-    """A detection exactly 40 px high is not below the easy minimum, so it
-    is valid: a TP on a 50 px Car (2D IoU 40 * 100 / 5000 = 0.8), and a FP when it matches nothing.
+    """A detection exactly 40 px high is not below the easy minimum, so it is valid: a TP on a 50 px Car
+    (2D IoU 40 * 100 / 5000 = 0.8), and a FP when it matches nothing.
 
     Recall sampling, one object: 41 points at the TP score 0.5. Alone: precision 1 (AP 100); with the
     unmatched 40 px detection scoring 0.9 above it: 1 / (1 + 1) = 0.5 at every point (AP 50)."""
@@ -568,9 +566,9 @@ def test_detection_exactly_40px_is_valid_for_easy():
 
 
 def test_dontcare_overlap_exactly_at_threshold_does_not_absorb():
-    """A FP [300, 100, 400, 150] (area 5000) meets the DontCare region
-    [330, 90, 500, 200] in 70 x 50 = 3500: 3500 / 5000 = 0.7, not above the Car threshold 0.7, so it stays a
-    2D FP (bbox precision 1 / 2 at every point, AP 50); at the loose 0.5 it is absorbed (AP 100)."""
+    """A FP [300, 100, 400, 150] (area 5000) meets the DontCare region [330, 90, 500, 200] in 70 x 50 = 3500:
+    3500 / 5000 = 0.7, not above the Car threshold 0.7, so it stays a 2D FP
+    (bbox precision 1 / 2 at every point, AP 50); at the loose 0.5 it is absorbed (AP 100)."""
     gt = {"0": arrays(["Car", "DontCare"], [[100, 100, 200, 150], [330, 90, 500, 200]],
                       loc=[LOC, [-1000, -1000, -1000]], dims=[[1.5, 1.6, 3.9], [-1, -1, -1]])}
     dt = {"0": arrays(["Car", "Car"], [[100, 100, 200, 150], [300, 100, 400, 150]], loc=[LOC, FAR],
@@ -583,11 +581,10 @@ def test_dontcare_overlap_exactly_at_threshold_does_not_absorb():
 
 
 def test_iou_exactly_at_threshold_is_not_a_match():
-    """Detection [100, 100, 170, 150] inside the Car [100, 100, 200, 150]:
-    2D IoU 3500 / 5000 = 0.7, not above 0.7. Two Cars, the other detected exactly (score 0.9), this one
-    scoring 0.8: strict 2D has one TP of two (recall sampling: points 0..20 = 1, 21..40 = 0 -> R40 50) and
-    the 0.7 box is a FP below every threshold; loose 2D (0.5) and strict 3D (exact 3D boxes) have both
-    (AP 100)."""
+    """Detection [100, 100, 170, 150] inside the Car [100, 100, 200, 150]: 2D IoU 3500 / 5000 = 0.7, not above
+    0.7. Two Cars, the other detected exactly (score 0.9), this one scoring 0.8: strict 2D has one TP of two
+    (recall sampling: points 0..20 = 1, 21..40 = 0 -> R40 50) and the 0.7 box is a FP below every threshold;
+    loose 2D (0.5) and strict 3D (exact 3D boxes) have both (AP 100)."""
     gt = {"0": arrays(["Car", "Car"], [[100, 100, 200, 150], [300, 100, 400, 150]], loc=[LOC, FAR])}
     dt = {"0": arrays(["Car", "Car"], [[300, 100, 400, 150], [100, 100, 170, 150]], loc=[FAR, LOC],
                       score=[0.9, 0.8])}
@@ -599,9 +596,9 @@ def test_iou_exactly_at_threshold_is_not_a_match():
 
 
 def test_class_without_neighbour_ignores_no_other_type():
-    """Cyclist has no neighbouring class, so no other object type (here
-    'XXXX' and the empty type '') is ignored: a Cyclist detection on either is a FP. One Cyclist detected
-    at 0.5, FPs at 0.9 and 0.8 on the two other objects: precision 1 / 3 at all 41 points (AP 33.33)."""
+    """Cyclist has no neighbouring class, so no other object type (here 'XXXX' and the empty type '') is
+    ignored: a Cyclist detection on either is a FP. One Cyclist detected at 0.5, FPs at 0.9 and 0.8 on the two
+    other objects: precision 1 / 3 at all 41 points (AP 33.33)."""
     boxes = [[100, 100, 200, 150], [300, 100, 400, 150], [500, 100, 600, 150]]
     locs = [LOC, FAR, [-10.0, 1.6, 40.0]]
     gt = {"0": arrays(["Cyclist", "XXXX", ""], boxes, loc=locs)}
@@ -649,9 +646,9 @@ def test_second_pass_counts_matched_objects_for_recall():
 
 
 def test_detection_scoring_the_no_detection_sentinel_is_never_matched():
-    """As in the devkit (``thresh > valid_detection``, which starts at
-    -10000000), a detection scoring exactly -10000000 is no true positive in the first pass, so no threshold
-    exists and every point is 0 - frame 0 on the simple path, frame 1 (two candidates) on the step path."""
+    """As in the devkit (``thresh > valid_detection``, which starts at -10000000), a detection scoring exactly
+    -10000000 is no true positive in the first pass, so no threshold exists and every point is 0 - frame 0 on
+    the simple path, frame 1 (two candidates) on the step path."""
     gt = {"0": _cars((BIG_BOX, 20)), "1": _cars((BIG_BOX, 30))}
     dt = {"0": _cars((BIG_BOX, 20, -1e7)),
           "1": _cars((BIG_BOX, 30, -1e7), (BIG_BOX, 30, -1e7))}
@@ -680,8 +677,8 @@ def _small_result() -> KittiEvalResult:
 
 
 def test_format_table_exact_text():
-    """Every line written out, a
-    metric missing from the result (aos, bev) is skipped but the following one (3d) still printed."""
+    """Every line written out, a metric missing from the result (aos, bev) is skipped but the following one (3d)
+    still printed."""
     expected = "\n".join([
         "Car AP_R40@0.70, 0.60, 0.55 (strict):",
         "bbox AP:90.0000, 45.0000, 22.5000",
@@ -703,8 +700,7 @@ def test_format_table_exact_text():
 
 
 def test_to_json_indents_by_two_by_default():
-    """The default indent is 2; ``indent=None`` gives one
-    line."""
+    """The default indent is 2; ``indent=None`` gives one line."""
     res = KittiEvalResult(ap={"Car": {"strict": {"3d": {"R40": {"easy": 12.5}}}}}, seconds=0.25)
     assert res.to_json() == ('{\n  "Car": {\n    "strict": {\n      "3d": {\n        "R40": {\n'
                              '          "easy": 12.5\n        }\n      }\n    }\n  },\n  "seconds": 0.25\n}')
@@ -712,8 +708,7 @@ def test_to_json_indents_by_two_by_default():
 
 
 def test_ap_summary_defaults_are_car_3d_strict_r40():
-    """The defaults select ap["Car"]["strict"]["3d"]["R40"], returned as a
-    copy."""
+    """The defaults select ap["Car"]["strict"]["3d"]["R40"], returned as a copy."""
     res = _small_result()
     out = ap_summary(res)
     assert out == {"easy": 50.0, "moderate": 25.0, "hard": 12.5}
@@ -743,8 +738,8 @@ def test_flatten_of_frames_without_objects_is_empty():
 
 
 def test_flatten_missing_scores_become_one():
-    """A frame whose score does not hold one value per object (here none, as
-    for ground truth) scores 1.0; the next frame keeps its own score."""
+    """A frame whose score does not hold one value per object (here none, as for ground truth) scores 1.0; the
+    next frame keeps its own score."""
     a = arrays(["Car", "Van"], [[0, 0, 10, 50], [20, 0, 30, 50]])
     a.score = np.zeros(0)
     b = arrays(["Car"], [[0, 0, 10, 50]], score=[0.3])
@@ -754,8 +749,8 @@ def test_flatten_missing_scores_become_one():
 
 
 def test_flatten_accepts_a_flat_field_of_one_object():
-    """Fields that cannot be stacked along axis 0 ((1, 3) and (3,) dims)
-    are raveled in object order; the size check then accepts them (3 + 3 = 2 objects x 3)."""
+    """Fields that cannot be stacked along axis 0 ((1, 3) and (3,) dims) are raveled in object order; the size
+    check then accepts them (3 + 3 = 2 objects x 3)."""
     a = arrays(["Car"], [[0, 0, 10, 50]], dims=[[1.0, 2.0, 3.0]])
     b = arrays(["Car"], [[0, 0, 10, 50]], dims=[[4.0, 5.0, 6.0]])
     b.dims = np.array([4.0, 5.0, 6.0])
@@ -814,9 +809,9 @@ def test_devkit_thresholds_without_ground_truth_are_empty():
 
 
 def test_recall_thresholds_hand_computed():
-    """Point k takes the ceil(k n / 40)-th best score
-    (point 0 the best). n = 4, scores 0.9 > 0.8 > 0.7 > 0.6 (given unsorted): ceil(4k/40) = 1 for k = 0..10
-    (k = 0 clamped), 2 for k = 11..20, 3 for k = 21..30, 4 for k = 31..40."""
+    """Point k takes the ceil(k n / 40)-th best score (point 0 the best). n = 4, scores 0.9 > 0.8 > 0.7 > 0.6
+    (given unsorted): ceil(4k/40) = 1 for k = 0..10 (k = 0 clamped), 2 for k = 11..20, 3 for k = 21..30, 4 for k
+    = 31..40."""
     out = _recall_thresholds(np.array([0.7, 0.9, 0.6, 0.8]), 4)
     np.testing.assert_array_equal(out, [0.9] * 11 + [0.8] * 10 + [0.7] * 10 + [0.6] * 10)
 
@@ -837,8 +832,8 @@ def test_recall_thresholds_unreachable_points_and_edge_cases():
 # _steps
 # ------------------------------------------------------------------------------------------------------------
 def test_steps_rank_competing_objects_per_frame():
-    """Only objects sharing a candidate are ranked, per frame, so the
-    steps are as many as the most competing objects of one frame (2), not their total (4).
+    """Only objects sharing a candidate are ranked, per frame, so the steps are as many as the most competing
+    objects of one frame (2), not their total (4).
 
     Frame 0: objects 0 and 1 share detection 0; object 2 has two candidates of its own (1, 2). Frame 1:
     objects 3 and 4 share detection 3, object 4 also has detection 4; object 5 has detection 5 only (simple).
@@ -871,10 +866,9 @@ def _folders(tmp_path, gt_files: dict, pred_files: dict):
 
 
 def test_evaluate_folders_defaults(tmp_path):
-    """Every ``*.txt`` of the ground
-    truth (15 fields, no score) is a frame; devkit sampling by default.
-    Car: 2 easy objects detected exactly (0.9, 0.7): thresholds [0.9, 0.7], precision [1, 1, 0, ...] ->
-    R40 = 1/40 = 2.5 %, R11 = point 0 only = 100/11 %. Pedestrian: 1 object -> R40 0, R11 100/11."""
+    """Every ``*.txt`` of the ground truth (15 fields, no score) is a frame; devkit sampling by default. Car: 2
+    easy objects detected exactly (0.9, 0.7): thresholds [0.9, 0.7], precision [1, 1, 0, ...] -> R40 = 1/40 =
+    2.5 %, R11 = point 0 only = 100/11 %. Pedestrian: 1 object -> R40 0, R11 100/11."""
     gt, pred = _folders(tmp_path, {"a.txt": [CAR_A, PED], "b.txt": [CAR_B], "notes.md": ["x"]},
                         {"a.txt": [CAR_A + " 0.9", PED + " 0.8"], "b.txt": [CAR_B + " 0.7"]})
     res = evaluate_folders(gt, pred)
@@ -889,10 +883,9 @@ def test_evaluate_folders_defaults(tmp_path):
 
 
 def test_evaluate_folders_passes_its_arguments_and_reports_missing_results(tmp_path):
-    """Split order kept
-    (repeats dropped), a missing result file (first in the split) means no detections and is reported;
-    classes, metrics, settings, overlaps and sampling reach :func:`evaluate` (recall sampling: 1 object found
-    = 100)."""
+    """Split order kept (repeats dropped), a missing result file (first in the split) means no detections and is
+    reported; classes, metrics, settings, overlaps and sampling reach :func:`evaluate`
+    (recall sampling: 1 object found = 100)."""
     gt, pred = _folders(tmp_path, {"a.txt": [CAR_A, PED], "b.txt": [CAR_B]}, {"a.txt": [PED + " 0.8"]})
     res = evaluate_folders(gt, pred, ["b", "a", "b"], classes=("Pedestrian",), metrics=("3d",),
                            settings=("loose",), overlaps={"loose": {"Pedestrian": 0.1}}, sampling="recall")
@@ -915,9 +908,8 @@ def test_read_folder_returns_frames_and_missing_ids(tmp_path):
 
 
 def test_evaluate_folders_errors(tmp_path):
-    """The
-    exact messages of missing folders, an empty ground truth, an unmatched result file and a missing label
-    file; a result line without a score is an error."""
+    """The exact messages of missing folders, an empty ground truth, an unmatched result file and a missing
+    label file; a result line without a score is an error."""
     gt, pred = _folders(tmp_path, {"a.txt": [CAR_A]}, {"a.txt": [CAR_A + " 0.9"], "z.txt": []})
     no = re.escape(str(tmp_path / "no"))
     with pytest.raises(MonocdError, match=rf"^{no}: ground-truth folder not found$"):

@@ -147,16 +147,15 @@ def test_branch_with_own_stems_and_one_depth():
 # clamp_depth: NaN and inf to the range ends
 # ------------------------------------------------------------------------------------------------------------
 def test_clamp_depth_sends_nan_and_inf_to_the_range_ends() -> None:
-    """On (0.1, 100),
-    ``[nan, inf, -inf, 5, 0.01, 200] -> [hi, hi, lo, 5, lo, hi]``."""
+    """On (0.1, 100), ``[nan, inf, -inf, 5, 0.01, 200] -> [hi, hi, lo, 5, lo, hi]``."""
     z = torch.tensor([math.nan, math.inf, -math.inf, 5.0, 0.01, 200.0], dtype=torch.float64)
     assert clamp_depth(z, (0.1, 100.0)).tolist() == [100.0, 100.0, 0.1, 5.0, 0.1, 100.0]
 
 
 def test_clamp_depth_keeps_infinity_on_an_open_ended_range() -> None:
-    """With an infinite end, +inf (and NaN) go to ``hi = inf`` and
-    -inf to ``lo = -inf``, not to the dtype's largest finite value (1.8e308 in float64) that ``nan_to_num``
-    gives without ``posinf`` / ``neginf``; finite depths pass unchanged."""
+    """With an infinite end, +inf (and NaN) go to ``hi = inf`` and -inf to ``lo = -inf``, not to the dtype's
+    largest finite value (1.8e308 in float64) that ``nan_to_num`` gives without ``posinf`` / ``neginf``; finite
+    depths pass unchanged."""
     z = torch.tensor([math.nan, math.inf, -math.inf, 5.0], dtype=torch.float64)
     assert clamp_depth(z, (0.1, math.inf)).tolist() == [math.inf, math.inf, 0.1, 5.0]
     assert clamp_depth(z, (-math.inf, 100.0)).tolist() == [100.0, 100.0, -math.inf, 5.0]
@@ -264,9 +263,8 @@ def test_fixed_plane_is_in_the_calibration_dtype() -> None:
 
 
 def test_given_planes_give_one_line_row_per_image() -> None:
-    """Two different planes give the
-    rows ``(k_i, b_h_i)`` with ``k = a fy / (fx F)``, ``b_h = c fy / F + cy - k cx``, ``F = -b``; the given
-    float32 planes come back in P's float64."""
+    """Two different planes give the rows ``(k_i, b_h_i)`` with ``k = a fy / (fx F)``,
+    ``b_h = c fy / F + cy - k cx``, ``F = -b``; the given float32 planes come back in P's float64."""
     given = torch.tensor([[0.02, -0.99, 0.03, 1.6], [-0.01, -0.98, -0.05, 1.7]])
     line, plane = planes_of("plane", given)
     assert plane.dtype == torch.float64
@@ -344,8 +342,8 @@ SEGS = [(260.0, 200.0), (250.0, 195.0), (262.0, 204.0)]
 
 
 def test_grouped_depths_default_to_eq14() -> None:
-    """Without ``form`` the
-    groups ``(0,), (1, 2)`` are Eq. 14 of segment 0 and the mean of Eq. 14 of segments 1 and 2."""
+    """Without ``form`` the groups ``(0,), (1, 2)`` are Eq. 14 of segment 0 and the mean of Eq. 14 of segments 1
+    and 2."""
     seg_v = torch.tensor([SEGS], dtype=torch.float64)  # [1, 3, 2]
     z = grouped_depths(seg_v, torch.tensor([1.5], dtype=torch.float64), ((0,), (1, 2)),
                        torch.tensor([1.7], dtype=torch.float64), Calibration(_P))
@@ -361,9 +359,9 @@ def test_grouped_depths_unknown_form_names_the_choices() -> None:
 
 
 def test_complementary_depths_keep_their_gradient_by_default() -> None:
-    """Eq. 14's derivatives,
-    ``dz/dH = -fy / 2 / (v_m - cy)`` and ``dz/dv_b = dz/dv_t = -(fy (y - H/2) + ty - cy tz) / (v_m - cy)^2 / 2``,
-    reach ``height`` and ``seg_v`` (the depth is inside the default range, so the clamp passes them)."""
+    """Eq. 14's derivatives, ``dz/dH = -fy / 2 / (v_m - cy)`` and
+    ``dz/dv_b = dz/dv_t = -(fy (y - H/2) + ty - cy tz) / (v_m - cy)^2 / 2``, reach ``height`` and ``seg_v``
+    (the depth is inside the default range, so the clamp passes them)."""
     v_b, v_t, H, y = 250.0, 200.0, 1.5, 1.65
     seg = torch.tensor([[[v_b, v_t]]], dtype=torch.float64, requires_grad=True)
     h = torch.tensor([H], dtype=torch.float64, requires_grad=True)

@@ -249,16 +249,16 @@ def test_default_max_detections_is_50():
 
 
 def test_threshold_keeps_a_score_equal_to_it():
-    """Logit 0 gives heat sigmoid(0) = 0.5 exactly; threshold 0.5 keeps it
-    (heat >= threshold), the other peaks (heat clamped to 1e-4) are not valid."""
+    """Logit 0 gives heat sigmoid(0) = 0.5 exactly; threshold 0.5 keeps it (heat >= threshold), the other peaks
+    (heat clamped to 1e-4) are not valid."""
     d = dec(one_object(logit=0.0), score_threshold=0.5, max_detections=5)
     assert d["heat"][0, 0].item() == 0.5
     assert d["valid"][0].tolist() == [True, False, False, False, False]
 
 
 def test_given_indices_read_their_classes():
-    """At pix 12 * 40 + 20 = 500 with index_cls 2 the heat is class 2's
-    sigmoid(2) (class 0 holds -1), cls is 2 and dims are DIM_MEAN[2] (raw 0)."""
+    """At pix 12 * 40 + 20 = 500 with index_cls 2 the heat is class 2's sigmoid(2) (class 0 holds -1), cls is 2
+    and dims are DIM_MEAN[2] (raw 0)."""
     out = one_object(logit=-1.0)
     out["heatmap"][0, 2, PEAK[1], PEAK[0]] = 2.0
     d = dec(out, indices=torch.tensor([[500]]), index_cls=torch.tensor([[2]]), y_source="fixed")
@@ -320,9 +320,9 @@ def test_baseline_without_plane_reports_nan_float32_lines_and_four_branches():
 
 
 def test_float64_camera_inputs_give_float32_detections():
-    """P2, pad and image_size in float64 still decode in float32:
-    keypoints (78, 56) / (78, 36) img px, location (0, 0.04 z + H/2, z) with z the mean of the 7 depths
-    (equal sigmas), box (19 * 4 - 2, 11 * 4 - 2, 120 * 4 - 2, 112 * 4 - 2) clamped to (W - 1, H - 1) = (155, 91)."""
+    """P2, pad and image_size in float64 still decode in float32: keypoints (78, 56) / (78, 36) img px, location
+    (0, 0.04 z + H/2, z) with z the mean of the 7 depths (equal sigmas), box
+    (19 * 4 - 2, 11 * 4 - 2, 120 * 4 - 2, 112 * 4 - 2) clamped to (W - 1, H - 1) = (155, 91)."""
     out = one_object()
     out["box2d"][0, :, PEAK[1], PEAK[0]] = torch.tensor([1.0, 1.0, 100.0, 100.0])
     cam = {k: v.to(torch.float64) for k, v in small_camera(1).items()}
@@ -339,9 +339,8 @@ def test_float64_camera_inputs_give_float32_detections():
 
 
 def test_score_switch_and_sigma_lower_clamp():
-    """Score = heat (1 - clamp(sigma, 0.01, 1)) or, with
-    uncertainty_as_confidence=False, heat. All 7 sigmas 0.5: score heat / 2, or heat when off; all 7 sigmas
-    0.001: sigma clamped to 0.01, score 0.99 heat."""
+    """Score = heat (1 - clamp(sigma, 0.01, 1)) or, with uncertainty_as_confidence=False, heat. All 7 sigmas
+    0.5: score heat / 2, or heat when off; all 7 sigmas 0.001: sigma clamped to 0.01, score 0.99 heat."""
     heat = 1 / (1 + math.exp(-2.0))
     out = one_object(log_sigma=math.log(0.5))
     d = dec(out, y_source="fixed", max_detections=1)
@@ -368,9 +367,9 @@ def test_released_semantics_fit_the_clamped_horizon():
 
 
 def test_horizon_fit_method_reaches_the_fit():
-    """Columns 1..29 of the real image (pad 2, W 156: columns 1..39) have their
-    horizon maximum at row 5, columns 30..39 at row 20. RANSAC keeps the 29 row-5 columns: k = 0,
-    b_h = 4 * 5 - 2 = 18 (least squares is pulled to a slope)."""
+    """Columns 1..29 of the real image (pad 2, W 156: columns 1..39) have their horizon maximum at row 5,
+    columns 30..39 at row 20. RANSAC keeps the 29 row-5 columns: k = 0, b_h = 4 * 5 - 2 = 18
+    (least squares is pulled to a slope)."""
     out = one_object()
     out["horizon"][:] = -5.0
     out["horizon"][0, 0, 5, :30] = 5.0
@@ -382,10 +381,10 @@ def test_horizon_fit_method_reaches_the_fit():
 
 
 def test_ransac_seed_reaches_the_fit():
-    """Three column maxima (0, 0), (1, 10), (2, 3) (out px; maps 12 x 3, pad 0,
-    W 12: all 3 columns real), no three within 1 px of a line, so every hypothesis scores 2 and RANSAC returns
-    the line through the first distinct drawn pair of torch.rand((1, 256, 2)) seeded with the seed: seed 0
-    (default) pair (1, 2): k = -7, b_h = 4 * 17 = 68; seed 3 pair (1, 0): k = 10, b_h = 0."""
+    """Three column maxima (0, 0), (1, 10), (2, 3) (out px; maps 12 x 3, pad 0, W 12: all 3 columns real), no
+    three within 1 px of a line, so every hypothesis scores 2 and RANSAC returns the line through the first
+    distinct drawn pair of torch.rand((1, 256, 2)) seeded with the seed: seed 0 (default) pair (1, 2): k = -7,
+    b_h = 4 * 17 = 68; seed 3 pair (1, 0): k = 10, b_h = 0."""
     out = blank_outputs(B=1, C=1, Ho=12, Wo=3)
     out["horizon"][:] = -5.0
     rows = torch.tensor([0.0, 10.0, 3.0])
@@ -535,8 +534,8 @@ def tensors():
 
 
 def test_keypoint_segments_order_and_shape():
-    """Segments ``[N, 5, 2]`` = (v_b, v_t) of (8, 9), (0, 4), (2, 6),
-    (1, 5), (3, 7) for ``kp_v [N, 10]`` (stacking on dim +2 would give ``[N, 2, 5]``)."""
+    """Segments ``[N, 5, 2]`` = (v_b, v_t) of (8, 9), (0, 4), (2, 6), (1, 5), (3, 7) for ``kp_v [N, 10]``
+    (stacking on dim +2 would give ``[N, 2, 5]``)."""
     kp_v = torch.arange(20.0).reshape(2, 10)  # row n holds 10 n + i at keypoint i
     expected = torch.tensor([[[8.0, 9.0], [0.0, 4.0], [2.0, 6.0], [1.0, 5.0], [3.0, 7.0]]])
     expected = torch.cat((expected, expected + 10))
@@ -556,8 +555,8 @@ def test_compensated_depths_forms_by_hand(form, fn):
 
 
 def test_compensated_depths_default_form_is_eq14_unclamped():
-    """Without ``form`` the depths are Eq. 14's; a ground height of
-    -1 m (above the camera) gives negative depths, returned unclamped."""
+    """Without ``form`` the depths are Eq. 14's; a ground height of -1 m (above the camera) gives negative
+    depths, returned unclamped."""
     kp_v, h, _, calib = tensors()
     yg = torch.tensor([1.65, -1.0], dtype=torch.float64)
     expected = torch.tensor([grouped(eq14, KP_V[0], 1.5, 1.65), grouped(eq14, KP_V[1], 1.6, -1.0)],
@@ -583,8 +582,7 @@ def test_branch_depths_with_complementary_depths_by_hand():
 
 
 def test_branch_depths_concatenates_on_the_last_dim_of_a_batch():
-    """The decoder's
-    ``[B, M, 10]`` rows give ``[B, M, 6]``, the hand-computed rows of the test above for B = 1."""
+    """The decoder's ``[B, M, 10]`` rows give ``[B, M, 6]``, the hand-computed rows of the test above for B = 1."""
     kp_v, h, yg, calib = tensors()
     lo, hi = 0.1, 35.0
     out = branch_depths(kp_v[None], h[None], calib, y_ground=yg[None], depth_range=(lo, hi))
@@ -603,8 +601,8 @@ def test_branch_depths_passes_comp_form(form, fn):
 
 
 def test_min_segment_height_raises_only_segments_below_one_thousandth_px():
-    """A 0.5 px segment keeps its height (z = fy H / 0.5 - tz), a
-    0 px and a -2 px one are raised to 1e-3 px (z = fy H / 1e-3 - tz); depth range (0.1, 1e7)."""
+    """A 0.5 px segment keeps its height (z = fy H / 0.5 - tz), a 0 px and a -2 px one are raised to 1e-3 px
+    (z = fy H / 1e-3 - tz); depth range (0.1, 1e7)."""
     v = [100.0] * 10
     v[8], v[9] = 100.5, 100.0  # centre: 0.5 px
     v[0], v[4] = 100.0, 100.0  # corners 0/2: 0 px and 5 px
@@ -646,9 +644,8 @@ def test_keypoint_group_visible_edges_are_inclusive():
 
 
 def test_keypoint_group_visible_needs_every_segment_of_a_group():
-    """A corner group is visible only when both its
-    segments have an end on the image: segment (2, 6) of group 1 entirely off the image hides group 1,
-    segment (1, 5) half on it keeps group 2."""
+    """A corner group is visible only when both its segments have an end on the image: segment (2, 6) of group 1
+    entirely off the image hides group 1, segment (1, 5) half on it keeps group 2."""
     kp = torch.full((1, 10, 2), 3.0)
     kp[0, 2] = torch.tensor([-1.0, 3.0])
     kp[0, 6] = torch.tensor([3.0, 9.0])
@@ -657,9 +654,9 @@ def test_keypoint_group_visible_needs_every_segment_of_a_group():
 
 
 def test_keypoint_group_visible_bounds_in_the_keypoints_dtype():
-    """W - 1 and H - 1 are computed in the keypoints' dtype.
-    With a bfloat16 image size (512, 384), W - 1 = 511 and H - 1 = 383 are exact in float32 (but round to 512
-    and 384 in bfloat16), so u = 511.5 and v = 383.5 are off the image, u = 511 and v = 383 on it."""
+    """W - 1 and H - 1 are computed in the keypoints' dtype. With a bfloat16 image size (512, 384), W - 1 = 511
+    and H - 1 = 383 are exact in float32 (but round to 512 and 384 in bfloat16), so u = 511.5 and v = 383.5 are
+    off the image, u = 511 and v = 383 on it."""
     size = torch.tensor([512.0, 384.0], dtype=torch.bfloat16)
     out = _visible([(511.5, 3.0), (3.0, 383.5), (511.0, 383.0)], size)
     assert out[:, 0].tolist() == [False, False, True]
@@ -679,9 +676,8 @@ def _sigmoid_at(c: int, p: int) -> float:
 
 @pytest.mark.parametrize("index_dtype", [torch.float32, torch.int32])
 def test_heat_peaks_at_given_indices_clamps_pixels_and_classes(index_dtype):
-    """The flat pixels are
-    clamped to [0, Ho Wo - 1] = [0, 5] and the classes to [0, C - 1] = [0, 1], both as int64 (float or int32
-    inputs), and the heat read at class c, pixel p (sigmoid of 0.1 (6 c + p) - 0.5)."""
+    """The flat pixels are clamped to [0, Ho Wo - 1] = [0, 5] and the classes to [0, C - 1] = [0, 1], both as
+    int64 (float or int32 inputs), and the heat read at class c, pixel p (sigmoid of 0.1 (6 c + p) - 0.5)."""
     indices = torch.tensor([[-1, 0, 1, 4, 5, 6, 100]], dtype=index_dtype)
     index_cls = torch.tensor([[1, -1, 0, 1, 2, 1, 0]], dtype=index_dtype)
     pix_exp = [0, 0, 1, 4, 5, 5, 5]
@@ -696,8 +692,7 @@ def test_heat_peaks_at_given_indices_clamps_pixels_and_classes(index_dtype):
 
 
 def test_heat_peaks_at_given_indices_default_class_zero():
-    """Without classes: class 0
-    everywhere, pixels clamped to [0, 5]."""
+    """Without classes: class 0 everywhere, pixels clamped to [0, 5]."""
     indices = torch.tensor([[5.0, -3.0, 0.0, 4.0, 7.0]])
     heat, cls, pix, _ = heat_peaks(_heat_logits(), 50, indices)
     assert pix.dtype == torch.long and pix.tolist() == [[5, 0, 0, 4, 5]]
@@ -727,8 +722,7 @@ def _decoded() -> dict[str, torch.Tensor]:
 
 
 def test_to_kitti_objects_in_decreasing_score_with_zero_truncation_and_occlusion():
-    """Image 0's
-    valid slots 2 (score 0.75) then 0 (0.25)."""
+    """Image 0's valid slots 2 (score 0.75) then 0 (0.25)."""
     objs = to_kitti_objects(_decoded(), 0, ("Car", "Pedestrian"))
     assert objs == [
         KittiObject(type="Pedestrian", truncated=0.0, occluded=0, alpha=-1.25, box2d=(1.0, 2.0, 3.0, 4.0),
@@ -739,8 +733,7 @@ def test_to_kitti_objects_in_decreasing_score_with_zero_truncation_and_occlusion
 
 
 def test_result_lines_of_one_image():
-    """The lines of image 0 only (its 2 valid objects, not image 1's), with
-    the score as the 16th field."""
+    """The lines of image 0 only (its 2 valid objects, not image 1's), with the score as the 16th field."""
     lines = result_lines(_decoded(), 0, ("Car", "Pedestrian"))
     assert lines == [
         "Pedestrian 0.00 0 -1.25 1.00 2.00 3.00 4.00 1.75 0.62 0.88 -2.50 1.75 12.50 -1.50 0.7500",
