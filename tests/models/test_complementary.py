@@ -44,8 +44,9 @@ def _objects(seg_v=((0.0, 0.0),), groups=((0,),), height=1.5, *, depths=(1.0,), 
     def f64(values) -> torch.Tensor:
         return torch.tensor([values], dtype=torch.float64)
 
-    return HostObjects(depths=f64(depths), log_sigmas=f64(log_sigmas), height=torch.full((1,), height, dtype=torch.float64),
-                       seg_v=f64(seg_v), groups=groups, ground_uv=f64(ground_uv),
+    return HostObjects(depths=f64(depths), log_sigmas=f64(log_sigmas),
+                       height=torch.full((1,), height, dtype=torch.float64), seg_v=f64(seg_v), groups=groups,
+                       ground_uv=f64(ground_uv),
                        depth_valid=None if depth_valid is None else torch.tensor([depth_valid]))
 
 

@@ -566,8 +566,9 @@ def test_compensated_depths_default_form_is_eq14_unclamped():
 
 
 def test_branch_depths_with_complementary_depths_by_hand():
-    """The complementary part (default form Eq. 14): ``[N, 6]`` = 3 keypoint depths (Eq. 13), then 3 Eq. 14 depths, each clamped to
-    ``depth_range`` (here (0.1, 35): object 1's keypoint and Eq. 14 depths, 38.7 .. 41.1 m, go to 35)."""
+    """The complementary part (default form Eq. 14): ``[N, 6]`` = 3 keypoint depths (Eq. 13), then 3 Eq. 14
+    depths, each clamped to ``depth_range`` (here (0.1, 35): object 1's keypoint and Eq. 14 depths,
+    38.7 .. 41.1 m, go to 35)."""
     kp_v, h, yg, calib = tensors()
     lo, hi = 0.1, 35.0
     out = branch_depths(kp_v, h, calib, y_ground=yg, depth_range=(lo, hi))
