@@ -338,9 +338,8 @@ def test_fit_horizon_float64_pad_gives_float32_line():
 def test_ransac_zero_threshold_keeps_a_single_exact_inlier():
     """A degenerate hypothesis scores -1 and the fallback needs a best score of 0. With ``inlier_threshold=0``
     only points at an orthogonal distance of exactly 0 in float32 count; for these three points (found by
-    search) the 8
-    hypotheses of seed 2 keep at most one exact inlier each (float32 rounding leaves each pair's own
-    points off their line by ~1e-6), and some draws repeat a point (a degenerate hypothesis). The best
+    search) the 8 hypotheses of seed 2 keep at most one exact inlier each (float32 rounding leaves each pair's
+    own points off their line by ~1e-6), and some draws repeat a point (a degenerate hypothesis). The best
     usable hypothesis scores 1 and its one inlier is point 2, so the fit is TLS on that point alone:
     centroid = the point, s_uv = s_uu - s_vv = 0, theta = atan2(0, 0) / 2 = 0, k = 0, b = v_2. Scoring a
     degenerate hypothesis +1 (every point is at distance 0 of its null line) or falling back at a best
