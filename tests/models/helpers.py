@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -40,6 +41,14 @@ def eq14_by_hand(v_b: float, v_t: float, H: float, y_glo: float, P2: Tensor = KI
     fy, cy, ty, tz = float(P2[1, 1]), float(P2[1, 2]), float(P2[1, 3]), float(P2[2, 3])
     v_m = (v_b + v_t) / 2
     return (fy * (y_glo - H / 2) + ty - v_m * tz) / (v_m - cy)
+
+
+def unproject_by_hand(P, u: float, v: float, z: float):
+    """The camera point ``(x, y, z)`` (numpy float64) of pixel (u, v) at depth z, solved from
+    ``P[:, :3] (x, y, z) + P[:, 3] = w (u, v, 1)`` for (x, y, w) with numpy: the tests' hand unprojection."""
+    A = np.array([[P[0, 0], P[0, 1], -u], [P[1, 0], P[1, 1], -v], [P[2, 0], P[2, 1], -1.0]])
+    x, y, _ = np.linalg.solve(A, -(P[:, 2] * z + P[:, 3]))
+    return np.array([x, y, z])
 
 
 def tilted_plane(a: float = 0.012, c: float = 0.025, d: float = 1.65) -> Tensor:
@@ -307,3 +316,42 @@ def encoded_scene(frames, *, P2=KITTI_P2, plane=None, image_size=(1242, 375), ca
         t["frame_id"] = f"synthetic{i}"
         samples.append(t)
     return collate(samples)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the RANSAC horizon fit by hand (tests of monocd.models.horizon_fit and of decode)
+# ------------------------------------------------------------------------------------------------------------
+def first_pair(weight_row, B, row, S, seed):
+    """Indices of the two points of the first non-degenerate RANSAC hypothesis of ``row``: the draws are
+    ``torch.rand((B, S, 2))`` of a generator seeded with ``seed``; draw d picks the floor(d n)-th valid
+    point (weight > 0) in column order."""
+    draws = torch.rand((B, S, 2), generator=torch.Generator().manual_seed(seed))[row]
+    cols = (weight_row > 0).nonzero()[:, 0]
+    j = (draws * len(cols)).floor().long()
+    for a, b in j.tolist():
+        if a != b:
+            return int(cols[a]), int(cols[b])
+    raise AssertionError("no distinct pair drawn")
+
+
+def line_through(u, v, a, b):
+    """Slope and intercept of the line through points a and b (float64)."""
+    k = (float(v[b]) - float(v[a])) / (float(u[b]) - float(u[a]))
+    return k, float(v[a]) - k * float(u[a])
+
+
+def max_pair_score(u, v, weight, thr):
+    """Largest number of valid points within orthogonal distance thr of a line through two distinct valid
+    points (brute force, float64)."""
+    ok = weight > 0
+    pu, pv = u[ok].double(), v[ok].double()
+    du = pu[None, :] - pu[:, None]
+    dv = pv[None, :] - pv[:, None]
+    norm = torch.sqrt(du * du + dv * dv)
+    # distance of point m to line (i, j): |dv_ij (u_m - u_i) - du_ij (v_m - v_i)| / norm_ij
+    dist = (dv[:, :, None] * (pu[None, None, :] - pu[:, None, None])
+            - du[:, :, None] * (pv[None, None, :] - pv[:, None, None])).abs() / norm[:, :, None]
+    score = (dist <= thr).sum(dim=2)
+    score[norm == 0] = 0
+    return int(score.max())
+
