@@ -9,6 +9,14 @@ What it guarantees:
   ``solver.max_bad_steps`` in a row training stops with a clear message.
 - **DDP**: ``DistributedSampler``-style sharding of each global batch, optional SyncBatchNorm, positive
   counts averaged across ranks inside the loss, rank-0 logging and checkpointing.
+
+How it is put together: :func:`train` is a small loop over :func:`train_step` (forward, loss, backward, clip,
+optimizer step on one batch; returns the named losses) and hooks with one job each: :func:`setup_runtime`,
+:func:`wrap_model`, :func:`grad_scaler` / :func:`autocast` (DDP and AMP set-up), :class:`TrainLog`
+(``metrics.jsonl``, ``log.txt`` through :class:`~monocd.engine.progress.RunLog`, TensorBoard, the bar),
+:class:`PeriodicEvaluation` (``eval.interval``) and :class:`Checkpointer` (``last.pth`` / ``best.pth`` with
+the RNG states, and resume). The loop owns the order of events: the RNG consumption and the files written
+are those of the single function this replaced.
 """
 
 from __future__ import annotations
@@ -132,23 +140,6 @@ def set_train_mode(model: torch.nn.Module, freeze_bn: bool) -> None:
                 m.eval()
 
 
-def _autocast(device: torch.device, amp: str):
-    if amp == "off":
-        return nullcontext()
-    return torch.autocast(device_type=device.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16)
-
-
-def _to_device(batch: dict, device: torch.device, channels_last: bool) -> dict:
-    out = {}
-    for k, v in batch.items():
-        if isinstance(v, torch.Tensor):
-            v = v.to(device, non_blocking=True)
-            if k == "image" and channels_last:
-                v = v.contiguous(memory_format=torch.channels_last)
-        out[k] = v
-    return out
-
-
 def warm_start(model: torch.nn.Module, path: Path, device: torch.device, only: tuple[str, ...] = ()) -> list[str]:
     """``solver.init_weights``: load a checkpoint of a possibly smaller network (see
     :func:`~monocd.engine.checkpoint.warm_start_weights`); the checkpoint's fused-stem branch order comes from
@@ -165,6 +156,325 @@ def warm_start(model: torch.nn.Module, path: Path, device: torch.device, only: t
     return warm_start_weights(model, ckpt, path, source_stems=source_stems, only=tuple(only))
 
 
+# -- DDP / AMP set-up ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Runtime:
+    """Where this process runs: its device and its place among the ``torchrun`` processes (1 without)."""
+
+    device: torch.device
+    rank: int
+    world_size: int
+
+    @property
+    def main(self) -> bool:
+        """Rank 0: the one process that logs and writes checkpoints."""
+        return self.rank == 0
+
+
+def setup_runtime(device: str, *, batch_size: int, seed: int, deterministic: bool) -> tuple[Runtime, int]:
+    """Join the process group (under ``torchrun``), seed this process and split the global batch.
+
+    Returns the runtime and the per-process batch size. Each rank is seeded with ``seed + rank`` so the
+    ranks' augmentations differ while one rank's run is reproducible.
+    """
+    dev = distributed.init_distributed(device)
+    run = Runtime(device=dev, rank=distributed.rank(), world_size=distributed.world_size())
+    if batch_size % run.world_size:
+        raise MonocdError(f"solver.batch_size={batch_size} is not divisible by {run.world_size} processes")
+    seed_everything(seed + run.rank, deterministic)
+    return run, batch_size // run.world_size
+
+
+def wrap_model(model: torch.nn.Module, run: Runtime, *, channels_last: bool, sync_bn: bool
+               ) -> tuple[torch.nn.Module, torch.nn.Module]:
+    """``(model, net)``: the network on its device (channels-last, SyncBatchNorm under DDP when asked) and
+    the module the loop calls, ``DistributedDataParallel(model)`` with several processes, else ``model``.
+
+    Weights are saved, evaluated and clipped through ``model`` (no ``module.`` prefix in checkpoints).
+    """
+    model = model.to(run.device)
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    if run.world_size > 1 and sync_bn:
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    if run.world_size == 1:
+        return model, model
+    ids = [run.device.index] if run.device.type == "cuda" else None
+    return model, torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+
+
+def grad_scaler(device: torch.device, amp: str) -> torch.amp.GradScaler:
+    """The loss scaler: active for ``fp16`` only (bf16 has float32's range and needs none); with ``off``
+    and ``bf16`` it is a pass-through whose (disabled) state is still checkpointed."""
+    return torch.amp.GradScaler(device.type, enabled=amp == "fp16")
+
+
+def autocast(device: torch.device, amp: str):
+    """The forward pass's mixed-precision context for ``solver.amp`` (``off``, ``bf16`` or ``fp16``)."""
+    if amp == "off":
+        return nullcontext()
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16 if amp == "bf16" else torch.float16)
+
+
+def _to_device(batch: dict, device: torch.device, channels_last: bool) -> dict:
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            v = v.to(device, non_blocking=True)
+            if k == "image" and channels_last:
+                v = v.contiguous(memory_format=torch.channels_last)
+        out[k] = v
+    return out
+
+
+# -- one step ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class StepResult:
+    """What one :func:`train_step` did.
+
+    ``losses``: the named loss terms of this process (0-d tensors, graph already freed by backward);
+    ``total``: their sum averaged over the processes; ``stepped``: False when the total was non-finite on
+    some process, in which case no process changed its weights.
+    """
+
+    losses: dict[str, torch.Tensor]
+    total: float
+    stepped: bool
+
+    def non_finite(self) -> list[str]:
+        """Names of this process's non-finite loss terms (for the skip message)."""
+        return [k for k, v in self.losses.items() if not torch.isfinite(v)]
+
+
+def train_step(net: torch.nn.Module, batch: dict, *, loss_fn: Callable[[dict, dict], dict],
+               optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler, device: torch.device,
+               amp: str = "off", channels_last: bool = False, grad_clip: float = 0.0, world_size: int = 1
+               ) -> StepResult:
+    """Forward, loss, backward, gradient clipping and optimizer step on one (per-process) batch.
+
+    The sum of the named losses and its finiteness are averaged over the processes in ONE collective, so
+    every process sees the same total and skips a non-finite step together (no rank left waiting in the
+    gradient all-reduce of another's backward). ``grad_clip > 0`` clips the global gradient norm after
+    unscaling. The learning-rate schedule is stepped by the caller (it advances on skipped steps too).
+    """
+    batch = _to_device(batch, device, channels_last)
+    with autocast(device, amp):
+        outputs = net(batch["image"], batch["edge_indices"], batch["edge_len"])
+    losses = loss_fn(outputs, batch)
+    total = sum(losses.values())
+    # [loss, finite] averaged over ranks: one sync per step, and every rank skips together
+    stat = torch.stack((total.detach().float(), torch.isfinite(total.detach()).float()))
+    stat = distributed.all_reduce_mean(torch.nan_to_num(stat, nan=0.0, posinf=0.0, neginf=0.0)
+                                       if world_size > 1 else stat)
+    mean_loss, finite = stat.tolist()
+    optimizer.zero_grad(set_to_none=True)
+    stepped = not finite < 1.0
+    if stepped:
+        scaler.scale(total).backward()
+        if grad_clip > 0:
+            scaler.unscale_(optimizer)
+            torch.nn.utils.clip_grad_norm_(net.parameters(), grad_clip)
+        scaler.step(optimizer)
+        scaler.update()
+    return StepResult(losses=losses, total=mean_loss, stepped=stepped)
+
+
+# -- hooks ---------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainState:
+    """The loop's counters that a checkpoint carries besides the module states (resume restores them)."""
+
+    iteration: int = 0
+    best_score: float = -math.inf
+    history: list[dict] = field(default_factory=list)  # one entry per evaluation (rank 0)
+    skipped: int = 0  # non-finite steps skipped so far
+
+
+class Checkpointer:
+    """``last.pth`` / ``best.pth`` of a run folder: rank 0 writes them atomically, every rank resumes.
+
+    A checkpoint holds the model, optimizer, scheduler and scaler states, the :class:`TrainState` counters
+    (``iteration``, ``epoch``, ``best_score``, ``history``, ``skipped_steps``), every rank's RNG state
+    (``rng``: a list indexed by rank) and the resolved config. Everything that reads or writes the run
+    folder's checkpoints goes through here (a run-folder lock belongs here too).
+    """
+
+    def __init__(self, out_dir: Path, *, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
+                 scheduler: torch.optim.lr_scheduler.LRScheduler, scaler: torch.amp.GradScaler,
+                 iters_per_epoch: int, config: dict, main: bool) -> None:
+        self.out_dir = out_dir
+        self.model, self.optimizer, self.scheduler, self.scaler = model, optimizer, scheduler, scaler
+        self.iters_per_epoch = iters_per_epoch
+        self.config = config
+        self.main = main
+
+    @staticmethod
+    def gather_rng() -> list:
+        """Every rank's RNG state, in rank order. A collective: every rank calls it before :meth:`save`."""
+        return distributed.all_gather_objects(rng_state())
+
+    def save(self, name: str, state: TrainState, rngs: list) -> None:
+        """Write ``out_dir/name`` (rank 0 only; the others return)."""
+        if not self.main:
+            return
+        atomic_save({"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                     "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
+                     "iteration": state.iteration, "epoch": state.iteration // self.iters_per_epoch,
+                     "best_score": state.best_score, "history": state.history, "skipped_steps": state.skipped,
+                     "rng": rngs, "config": self.config}, self.out_dir / name)
+
+    def resume(self, *, device: torch.device, rank: int, cfg: Config) -> TrainState:
+        """Load ``out_dir/last.pth`` into the modules, set this rank's RNG state and return the counters.
+
+        ``cfg`` only words the error when the weights do not fit this network.
+        """
+        path = self.out_dir / "last.pth"
+        ckpt = load_checkpoint(path, map_location=device)
+        load_model_weights(self.model, ckpt, path, cfg=cfg)
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        self.scaler.load_state_dict(ckpt["scaler"])
+        state = TrainState(iteration=ckpt["iteration"], best_score=ckpt.get("best_score", -math.inf),
+                           history=ckpt.get("history", []), skipped=ckpt.get("skipped_steps", 0))
+        set_rng_state(ckpt["rng"][rank] if isinstance(ckpt["rng"], list) else ckpt["rng"])
+        return state
+
+
+class TrainLog:
+    """Rank 0's record of a run: ``metrics.jsonl``, TensorBoard scalars, the progress bar and the messages.
+
+    ``log`` is the run's message function (a :class:`RunLog` appending to ``log.txt`` on rank 0). On other
+    ranks every method is a no-op. Everything that appends to ``metrics.jsonl`` goes through here (so a
+    resume that truncates the file to the checkpoint's iteration belongs here too).
+    """
+
+    def __init__(self, out_dir: Path, *, log: Callable[[str], None], main: bool, progress: bool, total: int,
+                 initial: int, iters_per_epoch: int, log_interval: int) -> None:
+        self.metrics_path = out_dir / "metrics.jsonl"
+        self.log = log
+        self.main = main
+        self.iters_per_epoch = iters_per_epoch
+        self.log_interval = log_interval
+        self.end = total
+        self.last: dict[str, float] = {}  # the losses of the last train line
+        self.t_start = time.time()
+        self.writer = build.make_writer(out_dir / "tb") if main else None
+        self.bar = None
+        if main and progress:
+            self.bar = progress_bar(total=total, initial=initial, desc="train")
+            if isinstance(log, RunLog):
+                log.bar = self.bar
+
+    def start(self) -> None:
+        """Start the clock of the ``seconds`` field (just before the first step)."""
+        self.t_start = time.time()
+
+    def _append(self, row: dict) -> None:
+        with self.metrics_path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    def step(self, iteration: int, step: StepResult, lr: float) -> None:
+        """After step ``iteration`` (1-based): a ``train`` line every ``log_interval`` steps and at the end,
+        and the bar advanced."""
+        if self.main and (iteration % self.log_interval == 0 or iteration == self.end):
+            last = {k: float(v.detach()) for k, v in step.losses.items()}
+            last["total"] = step.total
+            self.last = last
+            self._append({"kind": "train", "iteration": iteration, "epoch": iteration / self.iters_per_epoch,
+                          "lr": lr, "losses": last, "seconds": round(time.time() - self.t_start, 2)})
+            if self.writer is not None:
+                for k, v in last.items():
+                    self.writer.add_scalar(f"loss/{k}", v, iteration)
+                self.writer.add_scalar("lr", lr, iteration)
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(loss=f"{step.total:.3f}", refresh=False)
+
+    def skipped(self, iteration: int, step: StepResult) -> None:
+        if self.main:
+            self.log(f"iteration {iteration}: non-finite loss ({', '.join(step.non_finite())}); step skipped")
+
+    def val(self, metrics: dict) -> None:
+        """A ``val`` line and the AP / depth scalars of one evaluation (``metrics`` has ``iteration``)."""
+        self._append({"kind": "val", **metrics})
+        if self.writer is not None:
+            build.log_metrics(self.writer, metrics, metrics["iteration"])
+
+    def close(self) -> None:
+        """End the bar's line (before any error message or the summary) and flush TensorBoard."""
+        if self.bar is not None:
+            self.bar.close()
+        if isinstance(self.log, RunLog):
+            self.log.bar = None
+        if self.writer is not None:
+            self.writer.close()
+
+    def summary(self, iteration: int, out_dir: Path, history: list[dict], select_metric: str) -> None:
+        """The closing lines: iterations and time; with evaluations, the last and the best score."""
+        if not self.main:
+            return
+        self.log(f"trained {iteration} iterations in {time.time() - self.t_start:.0f} s; checkpoints in {out_dir}")
+        if history:
+            best = max(history, key=lambda m: build.select_score(m, select_metric))
+            self.log(f"{select_metric}: last epoch ({history[-1]['epoch']}) "
+                     f"{build.select_score(history[-1], select_metric):.2f}; best on val (epoch {best['epoch']}, "
+                     f"best.pth, selected on the validation split) {build.select_score(best, select_metric):.2f}")
+
+
+class PeriodicEvaluation:
+    """``eval.interval``: score the model on the validation split every that many epochs and at the last.
+
+    Holds the config because the evaluator and the TensorBoard pictures are built from it
+    (:func:`reporting.evaluate_model` decodes and scores with the config's settings).
+    """
+
+    def __init__(self, cfg: Config, *, model: torch.nn.Module, device: torch.device, main: bool) -> None:
+        self.cfg = cfg
+        self.model, self.device, self.main = model, device, main
+        self.interval = cfg.eval.interval
+        self.select_metric = cfg.eval.select_metric
+
+    def due(self, epoch: int, *, last: bool) -> bool:
+        return bool(self.interval) and (epoch % self.interval == 0 or last)
+
+    def __call__(self, epoch: int, state: TrainState, train_log: TrainLog) -> bool:
+        """Evaluate (every rank takes part), record it in ``state.history`` and the logs (rank 0); True when
+        the score beats ``state.best_score`` (which it then updates), i.e. when ``best.pth`` is due."""
+        metrics = reporting.evaluate_model(self.cfg, self.model, self.device, split=self.cfg.data.val_split)
+        if not self.main:
+            return False
+        metrics["epoch"], metrics["iteration"] = epoch, state.iteration
+        state.history.append(metrics)
+        score = build.select_score(metrics, self.select_metric)
+        train_log.val(metrics)
+        if train_log.writer is not None:
+            reporting.log_images(train_log.writer, self.cfg, self.model, self.device, state.iteration)
+        train_log.log(reporting.format_metrics(metrics, title=f"epoch {epoch}: last model on val"))
+        if score > state.best_score:
+            state.best_score = score
+            return True
+        return False
+
+
+def _check_splits(cfg: Config) -> None:
+    """``data.check``: refuse a training (and, with periodic evaluation, a validation) split with problems."""
+    from monocd.data.check import require_clean_split
+
+    root = build.ensure_data(cfg)
+    require_clean_split(root, cfg.data.train_split, what="training")
+    if cfg.eval.interval:
+        require_clean_split(root, cfg.data.val_split, what="validation")
+
+
+# -- the loop ------------------------------------------------------------------------------------------------
+
+
 def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str = "auto",
           stop_at: int | None = None, log: Callable[[str], None] = say, progress: bool = True) -> TrainResult:
     """Train ``cfg`` into ``out_dir`` (``config.yaml``, ``last.pth``, ``best.pth``, ``metrics.jsonl``, ``log.txt``,
@@ -178,190 +488,98 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
     ``last.pth``); used by tests and time-boxed runs. ``resume``: continue from ``out_dir/last.pth``.
     """
     out_dir = Path(out_dir)
-    dev = distributed.init_distributed(device)
-    rank, world = distributed.rank(), distributed.world_size()
-    main = distributed.is_main()
-    if cfg.solver.batch_size % world:
-        raise MonocdError(f"solver.batch_size={cfg.solver.batch_size} is not divisible by {world} processes")
-    per_rank_batch = cfg.solver.batch_size // world
-    seed_everything(cfg.seed + rank, cfg.deterministic)
-
-    if main:
+    s = cfg.solver
+    run, per_rank_batch = setup_runtime(device, batch_size=s.batch_size, seed=cfg.seed,
+                                        deterministic=cfg.deterministic)
+    if run.main:
         out_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, out_dir / "config.yaml")
         log = RunLog(out_dir / "log.txt", echo=log)
     if cfg.data.check:
-        from monocd.data.check import require_clean_split
-
-        root = build.ensure_data(cfg)
-        require_clean_split(root, cfg.data.train_split, what="training")
-        if cfg.eval.interval:
-            require_clean_split(root, cfg.data.val_split, what="validation")
+        _check_splits(cfg)
 
     train_set = build.build_dataset(cfg, split=cfg.data.train_split, train=True)
-    sampler = EpochSampler(len(train_set), batch_size=per_rank_batch, seed=cfg.seed, rank=rank, world_size=world)
+    sampler = EpochSampler(len(train_set), batch_size=per_rank_batch, seed=cfg.seed, rank=run.rank,
+                           world_size=run.world_size)
     iters_per_epoch = sampler.batches_per_epoch()
     if iters_per_epoch == 0:
         split_file = train_set.root / "ImageSets" / f"{cfg.data.train_split}.txt"
         raise MonocdError(f"the training split {split_file} has {len(train_set)} frames, fewer than one batch "
-                          f"(solver.batch_size={cfg.solver.batch_size} over {world} process(es)); lower "
+                          f"(solver.batch_size={cfg.solver.batch_size} over {run.world_size} process(es)); lower "
                           "solver.batch_size or list more frames")
-    total_iters = iters_per_epoch * cfg.solver.epochs
+    total_iters = iters_per_epoch * s.epochs
+    end = total_iters if stop_at is None else min(stop_at, total_iters)
 
-    model = build.build_model(cfg).to(dev)
-    if cfg.solver.channels_last:
-        model = model.to(memory_format=torch.channels_last)
-    if world > 1 and cfg.solver.sync_bn:
-        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
-    net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None) \
-        if world > 1 else model
-
-    s = cfg.solver
+    model, net = wrap_model(build.build_model(cfg), run, channels_last=s.channels_last, sync_bn=s.sync_bn)
     optimizer = make_optimizer(model, lr=s.lr, weight_decay=s.weight_decay, bias_lr_factor=s.bias_lr_factor,
                                betas=s.betas, kind=s.optimizer, bias_weight_decay=s.bias_weight_decay)
     scheduler = make_scheduler(optimizer, s, iters_per_epoch=iters_per_epoch, total_iters=total_iters)
-    scaler = torch.amp.GradScaler(dev.type, enabled=s.amp == "fp16")
-    loss_fn = build.build_loss(cfg, reducer=distributed.all_reduce_sum if world > 1 else None, num_replicas=world)
+    scaler = grad_scaler(run.device, s.amp)
+    loss_fn = build.build_loss(cfg, reducer=distributed.all_reduce_sum if run.world_size > 1 else None,
+                               num_replicas=run.world_size)
+    checkpoints = Checkpointer(out_dir, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler,
+                               iters_per_epoch=iters_per_epoch, config=build.config_dict(cfg), main=run.main)
 
-    iteration, best_score, history, skipped = 0, -math.inf, [], 0
+    state = TrainState()
     if s.init_weights and not resume:
-        fresh = warm_start(model, Path(s.init_weights), dev, s.init_only)
-        if main:
+        fresh = warm_start(model, Path(s.init_weights), run.device, s.init_only)
+        if run.main:
             scope = f" (only {', '.join(s.init_only)})" if s.init_only else ""
             log(f"started from the weights of {s.init_weights}{scope}; {len(fresh)} tensors of this network are not in "
                 f"it and keep their initialisation: {', '.join(fresh) if fresh else 'none'}")
     if resume:
-        ckpt = load_checkpoint(out_dir / "last.pth", map_location=dev)
-        load_model_weights(model, ckpt, out_dir / "last.pth", cfg=cfg)
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        scaler.load_state_dict(ckpt["scaler"])
-        iteration, best_score = ckpt["iteration"], ckpt.get("best_score", -math.inf)
-        history, skipped = ckpt.get("history", []), ckpt.get("skipped_steps", 0)
-        set_rng_state(ckpt["rng"][rank] if isinstance(ckpt["rng"], list) else ckpt["rng"])
-        if main:
-            log(f"resumed from {out_dir / 'last.pth'} at iteration {iteration}")
+        state = checkpoints.resume(device=run.device, rank=run.rank, cfg=cfg)
+        if run.main:
+            log(f"resumed from {out_dir / 'last.pth'} at iteration {state.iteration}")
 
-    writer = build.make_writer(out_dir / "tb") if main else None
-
-    def save(name: str, rngs: list) -> None:
-        """Rank 0 writes; ``rngs`` = every rank's RNG state (gathered by all ranks beforehand)."""
-        if main:
-            atomic_save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                         "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
-                         "iteration": iteration, "epoch": iteration // iters_per_epoch,
-                         "best_score": best_score, "history": history, "skipped_steps": skipped,
-                         "rng": rngs, "config": build.config_dict(cfg)}, out_dir / name)
-
-    bar = None
-    if main and progress:
-        bar = progress_bar(total=total_iters if stop_at is None else min(stop_at, total_iters), initial=iteration,
-                           desc="train")
-        if isinstance(log, RunLog):
-            log.bar = bar
+    train_log = TrainLog(out_dir, log=log, main=run.main, progress=progress, total=end, initial=state.iteration,
+                         iters_per_epoch=iters_per_epoch, log_interval=cfg.log_interval)
+    evaluation = PeriodicEvaluation(cfg, model=model, device=run.device, main=run.main)
+    loss_history: list[float] = []
     try:
         bad_in_row = 0
-        last: dict[str, float] = {}
-        loss_history: list[float] = []
-        end = total_iters if stop_at is None else min(stop_at, total_iters)
-        t_start = time.time()
+        train_log.start()
         set_train_mode(net, s.freeze_bn)
-        while iteration < end:
-            epoch, start_batch = divmod(iteration, iters_per_epoch)
+        while state.iteration < end:
+            epoch, start_batch = divmod(state.iteration, iters_per_epoch)
             sampler.set_epoch(epoch, start_batch)
             if hasattr(train_set, "set_epoch"):
                 train_set.set_epoch(epoch)
             loader = DataLoader(train_set, batch_size=per_rank_batch, sampler=sampler, drop_last=True,
                                 num_workers=cfg.data.num_workers, collate_fn=build.collate,
-                                pin_memory=dev.type == "cuda", persistent_workers=False)
+                                pin_memory=run.device.type == "cuda", persistent_workers=False)
             for batch in loader:
-                batch = _to_device(batch, dev, s.channels_last)
-                with _autocast(dev, s.amp):
-                    outputs = net(batch["image"], batch["edge_indices"], batch["edge_len"])
-                losses = loss_fn(outputs, batch)
-                total = sum(losses.values())
-                # [loss, finite] averaged over ranks: one sync per step, and every rank skips together
-                stat = torch.stack((total.detach().float(), torch.isfinite(total.detach()).float()))
-                stat = distributed.all_reduce_mean(torch.nan_to_num(stat, nan=0.0, posinf=0.0, neginf=0.0)
-                                                   if world > 1 else stat)
-                mean_loss, finite = stat.tolist()
-                loss_history.append(mean_loss)
-                optimizer.zero_grad(set_to_none=True)
-                if finite < 1.0:
-                    skipped += 1
-                    bad_in_row += 1
-                    if main:
-                        log(f"iteration {iteration}: non-finite loss "
-                            f"({', '.join(k for k, v in losses.items() if not torch.isfinite(v))}); step skipped")
-                    if bad_in_row >= s.max_bad_steps:
-                        raise MonocdError(f"{bad_in_row} non-finite losses in a row at iteration {iteration}; "
-                                          "stopping (lower solver.lr, or try solver.amp=off)")
-                else:
+                step = train_step(net, batch, loss_fn=loss_fn, optimizer=optimizer, scaler=scaler,
+                                  device=run.device, amp=s.amp, channels_last=s.channels_last,
+                                  grad_clip=s.grad_clip, world_size=run.world_size)
+                loss_history.append(step.total)
+                if step.stepped:
                     bad_in_row = 0
-                    scaler.scale(total).backward()
-                    if s.grad_clip > 0:
-                        scaler.unscale_(optimizer)
-                        torch.nn.utils.clip_grad_norm_(model.parameters(), s.grad_clip)
-                    scaler.step(optimizer)
-                    scaler.update()
+                else:
+                    state.skipped += 1
+                    bad_in_row += 1
+                    train_log.skipped(state.iteration, step)
+                    if bad_in_row >= s.max_bad_steps:
+                        raise MonocdError(f"{bad_in_row} non-finite losses in a row at iteration {state.iteration}; "
+                                          "stopping (lower solver.lr, or try solver.amp=off)")
                 scheduler.step()
-                iteration += 1
-                if main and (iteration % cfg.log_interval == 0 or iteration == end):
-                    last = {k: float(v.detach()) for k, v in losses.items()}
-                    last["total"] = mean_loss
-                    with (out_dir / "metrics.jsonl").open("a") as f:
-                        f.write(json.dumps({"kind": "train", "iteration": iteration, "epoch": iteration / iters_per_epoch,
-                                            "lr": optimizer.param_groups[0]["lr"], "losses": last,
-                                            "seconds": round(time.time() - t_start, 2)}) + "\n")
-                    if writer is not None:
-                        for k, v in last.items():
-                            writer.add_scalar(f"loss/{k}", v, iteration)
-                        writer.add_scalar("lr", optimizer.param_groups[0]["lr"], iteration)
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{mean_loss:.3f}", refresh=False)
-                if iteration >= end or iteration % iters_per_epoch == 0:
+                state.iteration += 1
+                train_log.step(state.iteration, step, optimizer.param_groups[0]["lr"])
+                if state.iteration >= end or state.iteration % iters_per_epoch == 0:
                     break
-            epoch_done = iteration % iters_per_epoch == 0
-            if epoch_done or iteration >= end:
-                rngs = distributed.all_gather_objects(rng_state())  # collective: every rank
-            if epoch_done:
-                ep = iteration // iters_per_epoch
-                is_last = iteration >= total_iters
-                if cfg.eval.interval and (ep % cfg.eval.interval == 0 or is_last):
-                    metrics = reporting.evaluate_model(cfg, model, dev, split=cfg.data.val_split)
-                    if main:
-                        metrics["epoch"], metrics["iteration"] = ep, iteration
-                        history.append(metrics)
-                        score = build.select_score(metrics, cfg.eval.select_metric)
-                        with (out_dir / "metrics.jsonl").open("a") as f:
-                            f.write(json.dumps({"kind": "val", **metrics}) + "\n")
-                        if writer is not None:
-                            build.log_metrics(writer, metrics, iteration)
-                            reporting.log_images(writer, cfg, model, dev, iteration)
-                        log(reporting.format_metrics(metrics, title=f"epoch {ep}: last model on val"))
-                        if score > best_score:
-                            best_score = score
-                            save("best.pth", rngs)
+            epoch_done = state.iteration % iters_per_epoch == 0
+            if epoch_done or state.iteration >= end:
+                rngs = checkpoints.gather_rng()  # collective: every rank
+                ep = state.iteration // iters_per_epoch
+                if epoch_done and evaluation.due(ep, last=state.iteration >= total_iters):
+                    if evaluation(ep, state, train_log):
+                        checkpoints.save("best.pth", state, rngs)
                     set_train_mode(net, s.freeze_bn)
-                save("last.pth", rngs)
-            elif iteration >= end:
-                save("last.pth", rngs)
+                checkpoints.save("last.pth", state, rngs)
     finally:  # the bar's line is ended before any error message (or the summary) is printed
-        if bar is not None:
-            bar.close()
-        if isinstance(log, RunLog):
-            log.bar = None
-        if writer is not None:
-            writer.close()
+        train_log.close()
     distributed.barrier()
-    if main:
-        log(f"trained {iteration} iterations in {time.time() - t_start:.0f} s; checkpoints in {out_dir}")
-        if history:
-            best = max(history, key=lambda m: build.select_score(m, cfg.eval.select_metric))
-            log(f"{cfg.eval.select_metric}: last epoch ({history[-1]['epoch']}) "
-                f"{build.select_score(history[-1], cfg.eval.select_metric):.2f}; best on val (epoch {best['epoch']}, "
-                f"best.pth, selected on the validation split) {build.select_score(best, cfg.eval.select_metric):.2f}")
-    return TrainResult(out_dir=out_dir, iterations=iteration, epochs=iteration // iters_per_epoch,
-                       last_losses=last, history=history, skipped_steps=skipped, loss_history=loss_history,
-                       model=model)
+    train_log.summary(state.iteration, out_dir, state.history, cfg.eval.select_metric)
+    return TrainResult(out_dir=out_dir, iterations=state.iteration, epochs=state.iteration // iters_per_epoch,
+                       last_losses=train_log.last, history=state.history, skipped_steps=state.skipped,
+                       loss_history=loss_history, model=model)
