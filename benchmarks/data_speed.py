@@ -31,6 +31,7 @@ from monocd.data import dataset as ds_mod
 from monocd.data import targets as tg_mod
 from monocd.data.dataset import KittiDataset, collate
 from monocd.data.kitti import write_split
+from monocd.data.targets import TargetConfig
 
 FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "kitti"
 
@@ -80,7 +81,7 @@ def main() -> None:
     classes = tuple(c for c in args.classes.split(",") if c)
     with tempfile.TemporaryDirectory() as tmpdir:
         root, data_desc = make_data(args.data, args.frames, Path(tmpdir))
-        ds = KittiDataset(root, "trainval", classes=classes, train=True, flip_prob=0.5, seed=0,
+        ds = KittiDataset(root, "trainval", targets=TargetConfig(classes=classes), train=True, flip_prob=0.5, seed=0,
                           horizon_source=args.horizon_source)
         n = len(ds)
         for i in range(min(n, 3)):  # warm caches (imports, kernels)

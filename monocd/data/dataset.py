@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import random
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -26,7 +27,7 @@ from torch.utils.data import Dataset
 from monocd.data.augment import hflip_sample
 from monocd.data.horizon import HORIZON_SOURCES, ground_truth_plane
 from monocd.data.kitti import KITTI_TYPES, LabelArrays, objects_to_arrays, read_label, read_p2, read_split
-from monocd.data.targets import FilterConfig, canvas_layout, encode_targets
+from monocd.data.targets import FilterConfig, TargetConfig, canvas_layout, encode_targets
 from monocd.errors import FileFormatError, MonocdError
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -75,9 +76,9 @@ class KittiDataset(Dataset):
         root: the KITTI-format root.
         split: split-file name; ``'test'`` reads ``testing/`` (no labels), others ``training/``
             (override with ``subset``).
-        classes, canvas, down_ratio, max_objects, filters, heatmap_ratio, min_overlap,
-            adjust_boundary_heatmap, keypoint_visible_modify, horizon_radius: see
-            :class:`monocd.data.targets.TargetConfig`.
+        targets: what the targets encode (classes, canvas, down ratio, filters, heatmap radii, ...): a
+            :class:`monocd.data.targets.TargetConfig`, passed on as the target encoder's keywords, so a new
+            target setting is one field there and not a parameter here too. Default: ``TargetConfig()``.
         horizon_source: ``'planes'``, ``'labels'`` or ``'auto'`` (:mod:`monocd.data.horizon`).
         camera_height: the flat fallback plane's height (m).
         flip_prob: horizontal-flip probability, used only when ``train``.
@@ -88,6 +89,8 @@ class KittiDataset(Dataset):
         seed: when not None, the flip of sample ``i`` in epoch ``e`` (:meth:`set_epoch`) is drawn from
             ``Random((seed, e, i))``: reproducible whatever the number of workers, and different each epoch.
             ``None`` uses the process's ``random`` (DataLoader seeds each worker).
+        target_encoder: the host's per-image encoder (``Host.encode_targets``), called with
+            ``**targets.kwargs()``; default :func:`monocd.data.targets.encode_targets` (MonoFlex's).
     """
 
     def __init__(
@@ -95,16 +98,7 @@ class KittiDataset(Dataset):
         root: str | Path,
         split: str = "train",
         *,
-        classes: Sequence[str] = ("Car",),
-        canvas: tuple[int, int] = (1280, 384),
-        down_ratio: int = 4,
-        max_objects: int = 40,
-        filters: FilterConfig | None = None,
-        heatmap_ratio: float = 0.5,
-        min_overlap: float = 0.7,
-        adjust_boundary_heatmap: bool = True,
-        keypoint_visible_modify: bool = True,
-        horizon_radius: int = 2,
+        targets: TargetConfig | None = None,
         horizon_source: str = "auto",
         camera_height: float = 1.65,
         flip_prob: float = 0.5,
@@ -126,15 +120,16 @@ class KittiDataset(Dataset):
         self.base = self.root / self.subset
         self.has_labels = self.subset != "testing"
         self.ids = list(ids) if ids is not None else read_split(self.root / "ImageSets" / f"{split}.txt")
-        self.classes = tuple(classes)
-        self.canvas = (int(canvas[0]), int(canvas[1]))
-        self.target_kwargs = dict(
-            classes=self.classes, canvas=self.canvas, down_ratio=int(down_ratio), max_objects=int(max_objects),
-            filters=filters or FilterConfig(), heatmap_ratio=heatmap_ratio, min_overlap=min_overlap,
-            adjust_boundary_heatmap=adjust_boundary_heatmap, keypoint_visible_modify=keypoint_visible_modify,
-            horizon_radius=horizon_radius,
-        )
-        self.down_ratio = int(down_ratio)
+        targets = targets or TargetConfig()
+        # plain tuples / ints whatever the caller passed (YAML lists, numpy ints)
+        self.targets = replace(targets, classes=tuple(targets.classes),
+                               canvas=(int(targets.canvas[0]), int(targets.canvas[1])),
+                               down_ratio=int(targets.down_ratio), max_objects=int(targets.max_objects),
+                               filters=targets.filters or FilterConfig())
+        self.target_kwargs = self.targets.kwargs()
+        self.classes = self.targets.classes
+        self.canvas = self.targets.canvas
+        self.down_ratio = self.targets.down_ratio
         self.horizon_source = horizon_source
         self.camera_height = float(camera_height)
         self.flip_prob = float(flip_prob) if train else 0.0
@@ -143,7 +138,6 @@ class KittiDataset(Dataset):
         self.known_types = known_types
         self.seed = seed
         self.epoch = 0
-        # the host's per-image target encoder (``Host.encode_targets``; MonoFlex's ``encode_targets``)
         self.encode = target_encoder or encode_targets
 
     def set_epoch(self, epoch: int) -> None:

@@ -14,6 +14,7 @@ import torch
 
 from monocd.data.dataset import KittiDataset
 from monocd.data.dataset import collate as _collate
+from monocd.data.targets import TargetConfig
 from monocd.engine.config import Config, config_to_dict, load_config, replace
 from monocd.errors import MonocdError
 from monocd.models.detector import MonoCD
@@ -59,11 +60,12 @@ def ensure_data(cfg: Config, root: str | Path | None = None) -> Path:
 
 def build_dataset(cfg: Config, *, split: str, train: bool, root: str | Path | None = None) -> KittiDataset:
     d = cfg.data
+    targets = TargetConfig(classes=d.classes, canvas=d.canvas, down_ratio=d.down_ratio, max_objects=d.max_objects,
+                           filters=d.filters, horizon_radius=d.horizon_radius)
     return KittiDataset(
-        ensure_data(cfg, root), split, classes=d.classes, canvas=d.canvas, down_ratio=d.down_ratio,
-        max_objects=d.max_objects, filters=d.filters, horizon_radius=d.horizon_radius,
-        horizon_source=d.horizon_source, camera_height=d.camera_height, flip_prob=d.flip_prob, train=train,
-        seed=cfg.seed, target_encoder=host_class(cfg.model.host).encode_targets,
+        ensure_data(cfg, root), split, targets=targets, horizon_source=d.horizon_source,
+        camera_height=d.camera_height, flip_prob=d.flip_prob, train=train, seed=cfg.seed,
+        target_encoder=host_class(cfg.model.host).encode_targets,
     )
 
 

@@ -8,7 +8,7 @@ import torch
 from monocd.data.augment import flip_labels, flip_p2, flip_plane_np
 from monocd.data.dataset import IMAGENET_MEAN, IMAGENET_STD, KittiDataset, collate
 from monocd.data.kitti import objects_to_arrays, read_label, read_p2, read_plane, write_split
-from monocd.data.targets import FilterConfig, encode_targets
+from monocd.data.targets import FilterConfig, TargetConfig, encode_targets
 from monocd.errors import FileFormatError, MonocdError
 from tests.conftest import FIXTURE_IDS
 
@@ -70,8 +70,8 @@ def test_image_is_padded_and_normalised(kitti_root):
 def test_flip_applies_to_image_calibration_labels_and_plane(kitti_root):
     root = kitti_root / "training"
     kw = dict(classes=("Car", "Pedestrian", "Cyclist"), filters=FilterConfig.lenient())
-    s0 = fixture_ds(kitti_root, train=False, flip_prob=1.0, **kw)[1]  # eval: never flips
-    s1 = fixture_ds(kitti_root, train=True, flip_prob=1.0, **kw)[1]
+    s0 = fixture_ds(kitti_root, train=False, flip_prob=1.0, targets=TargetConfig(**kw))[1]  # eval: never flips
+    s1 = fixture_ds(kitti_root, train=True, flip_prob=1.0, targets=TargetConfig(**kw))[1]
     torch.testing.assert_close(s1["image"], s0["image"].flip(-1))  # 1280 - 1242 is even: the canvas mirrors
     P = read_p2(root / "calib" / "000001.txt")
     np.testing.assert_allclose(s0["P2"].numpy(), P, rtol=1e-6)
@@ -156,7 +156,7 @@ def test_malformed_inputs_name_the_file(kitti_root, tmp_path):
 
 
 def test_image_larger_than_canvas_says_what_to_set(kitti_root):
-    ds = fixture_ds(kitti_root, canvas=(1216, 384), train=False)
+    ds = fixture_ds(kitti_root, targets=TargetConfig(canvas=(1216, 384)), train=False)
     with pytest.raises(MonocdError, match=r"000001.png.*canvas.*1244x384"):
         ds[1]
 
@@ -172,7 +172,8 @@ def test_another_canvas_and_image_size(kitti_root, tmp_path):
     P[:2] *= 0.5
     text = [("P2: " + " ".join(f"{v:.12e}" for v in P.ravel())) if t.startswith("P2:") else t for t in text]
     (tr / "calib" / "000002.txt").write_text("\n".join(text) + "\n")
-    ds = KittiDataset(root, ids=["000002"], canvas=(640, 192), train=False, filters=FilterConfig(min_box_height=10))
+    ds = KittiDataset(root, ids=["000002"], targets=TargetConfig(canvas=(640, 192), filters=FilterConfig(min_box_height=10)),
+                      train=False)
     s = ds[0]
     assert s["image"].shape == (3, 192, 640) and s["heatmap"].shape == (1, 48, 160)
     assert s["pad"].tolist() == [9, 2] and s["mask"].sum() == 1
@@ -184,8 +185,8 @@ def test_synthetic_frames_pass_through_the_dataset(tmp_path):
     synthetic = pytest.importorskip("monocd.data.synthetic")
     root = tmp_path / "synth"
     synthetic.generate_dataset(root, frames=3, seed=5, size=(624, 188), val_fraction=0.34)
-    ds = KittiDataset(root, "trainval", canvas=(640, 192), classes=("Car", "Pedestrian", "Cyclist"),
-                      filters=FilterConfig.lenient(), train=True, seed=0)
+    targets = TargetConfig(canvas=(640, 192), classes=("Car", "Pedestrian", "Cyclist"), filters=FilterConfig.lenient())
+    ds = KittiDataset(root, "trainval", targets=targets, train=True, seed=0)
     batch = collate([ds[i] for i in range(len(ds))])
     assert batch["image"].shape == (3, 3, 192, 640)
     assert batch["plane_source"] == ["planes"] * 3
