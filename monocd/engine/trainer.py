@@ -329,7 +329,7 @@ class Checkpointer:
                      "best_score": state.best_score, "history": state.history, "skipped_steps": state.skipped,
                      "rng": rngs, "config": self.config}, self.out_dir / name)
 
-    def resume(self, *, device: torch.device, rank: int, cfg: Config) -> TrainState:
+    def resume(self, *, device: torch.device, rank: int, cfg: Config | None = None) -> TrainState:
         """Load ``out_dir/last.pth`` into the modules, set this rank's RNG state and return the counters.
 
         ``cfg`` only words the error when the weights do not fit this network.
