@@ -441,6 +441,8 @@ class PeriodicEvaluation:
         self.select_metric = cfg.eval.select_metric
 
     def due(self, epoch: int, *, last: bool) -> bool:
+        """After epoch ``epoch`` (1-based; ``last``: the run's final epoch): every ``interval`` epochs, and the
+        last one so the final weights are always scored; never with ``interval`` 0."""
         return bool(self.interval) and (epoch % self.interval == 0 or last)
 
     def __call__(self, epoch: int, state: TrainState, train_log: TrainLog) -> bool:
