@@ -86,7 +86,7 @@ def main() -> None:
         n = len(ds)
         for i in range(min(n, 3)):  # warm caches (imports, kernels)
             ds[i]
-        stages = {"read_image": (ds_mod, "read_image"), "encode_targets": (ds_mod, "encode_targets"),
+        stages = {"read_image": (ds_mod, "read_image"), "encode_targets": (ds, "encode"),
                   "normalize_and_pad": (ds_mod, "normalize_and_pad"), "horizon_heatmap": (tg_mod, "horizon_heatmap")}
         timers = {k: Timed(getattr(mod, name)) for k, (mod, name) in stages.items()}
         for k, (mod, name) in stages.items():
