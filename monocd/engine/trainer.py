@@ -192,7 +192,8 @@ def wrap_model(model: torch.nn.Module, run: Runtime, *, channels_last: bool, syn
     """``(model, net)``: the network on its device (channels-last, SyncBatchNorm under DDP when asked) and
     the module the loop calls, ``DistributedDataParallel(model)`` with several processes, else ``model``.
 
-    Weights are saved, evaluated and clipped through ``model`` (no ``module.`` prefix in checkpoints).
+    Weights are saved and evaluated through ``model`` (no ``module.`` prefix in checkpoints); DDP's
+    ``net.parameters()`` are the same tensors in the same order.
     """
     model = model.to(run.device)
     if channels_last:
@@ -236,7 +237,7 @@ def _to_device(batch: dict, device: torch.device, channels_last: bool) -> dict:
 class StepResult:
     """What one :func:`train_step` did.
 
-    ``losses``: the named loss terms of this process (0-d tensors, graph already freed by backward);
+    ``losses``: the named loss terms of this process (0-d tensors);
     ``total``: their sum averaged over the processes; ``stepped``: False when the total was non-finite on
     some process, in which case no process changed its weights.
     """
