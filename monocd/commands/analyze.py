@@ -38,23 +38,24 @@ def run(args: argparse.Namespace) -> int:
     from monocd.engine import analysis, build
     from monocd.engine.checkpoint import load_checkpoint, load_model_weights
     from monocd.engine.predictor import build_without_pretrained
-    from monocd.paths import check_output
+    from monocd.engine.rundir import RunFolder
 
     cfg = config_from_args(args)
-    out = check_output(args.out or Path(args.ckpt).parent / "analysis", flag="--out")
-    model = build.build_model(build_without_pretrained(cfg))
-    load_model_weights(model, load_checkpoint(args.ckpt), args.ckpt, cfg=cfg, config_name=args.config)
-    device = torch.device(args.device)
-    split = args.split or cfg.data.val_split
-    if cfg.data.check:
-        require_clean_split(build.ensure_data(cfg), split, what=split)
-    res = analysis.analyze(cfg, model.to(device), device, split=split, metric=args.metric, seed=args.seed,
-                           max_frames=args.max_frames, log=lambda m: print(m, flush=True))
-    out.mkdir(parents=True, exist_ok=True)
-    text = analysis.format_markdown(res)
-    (out / "analysis.md").write_text(text + "\n")
-    (out / "analysis.json").write_text(json.dumps(dataclasses.asdict(res), indent=1, default=float))
-    analysis.plot_flip(res, out / "flip.png")
+    out = Path(args.out or Path(args.ckpt).parent / "analysis")
+    with RunFolder(out, job="analyze") as run:  # locked; a failed start removes what it created
+        model = build.build_model(build_without_pretrained(cfg))
+        load_model_weights(model, load_checkpoint(args.ckpt), args.ckpt, cfg=cfg, config_name=args.config)
+        device = torch.device(args.device)
+        split = args.split or cfg.data.val_split
+        if cfg.data.check:
+            require_clean_split(build.ensure_data(cfg), split, what=split)
+        run.started()
+        res = analysis.analyze(cfg, model.to(device), device, split=split, metric=args.metric, seed=args.seed,
+                               max_frames=args.max_frames, log=lambda m: print(m, flush=True))
+        text = analysis.format_markdown(res)
+        (out / "analysis.md").write_text(text + "\n")
+        (out / "analysis.json").write_text(json.dumps(dataclasses.asdict(res), indent=1, default=float))
+        analysis.plot_flip(res, out / "flip.png")
     print(text)
     print(f"wrote {out / 'analysis.md'}, analysis.json and flip.png")
     return 0

@@ -26,10 +26,12 @@ def register(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     from monocd.engine.demo import run_demo
     from monocd.engine.progress import say
-    from monocd.paths import check_output
+    from monocd.engine.rundir import RunFolder
 
-    out = check_output(args.out or ("runs/demo_long" if args.long else "runs/demo"), flag="--out")
-    report = run_demo(out, args.config, tuple(args.overrides), device=args.device, long=args.long,
-                      probe=not args.no_probe)
+    out = args.out or ("runs/demo_long" if args.long else "runs/demo")
+    # locked; the demo never declares a start, so any input error removes what this call created
+    with RunFolder(out, job="demo"):
+        report = run_demo(out, args.config, tuple(args.overrides), device=args.device, long=args.long,
+                          probe=not args.no_probe)
     say(f"report: {report}")
     return 0

@@ -106,20 +106,22 @@ def run_checkpoint(args: argparse.Namespace) -> int:
     from monocd.engine import build, inference
     from monocd.engine.checkpoint import load_checkpoint, load_model_weights
     from monocd.engine.predictor import build_without_pretrained
-    from monocd.paths import check_output
+    from monocd.engine.rundir import RunFolder
 
     cfg = config_from_args(args)
     split = args.split or cfg.data.val_split
-    out = check_output(args.out or Path(args.ckpt).parent / f"eval_{split}", flag="--out")
-    model = build.build_model(build_without_pretrained(cfg))
-    load_model_weights(model, load_checkpoint(args.ckpt), args.ckpt, cfg=cfg, config_name=args.config)
-    device = torch.device(args.device)
-    model.to(device)
-    dataset = build.build_dataset(cfg, split=split, train=False)
-    if cfg.data.check:
-        require_clean_split(dataset.root, split, what=split, known_types=dataset.known_types)
-    preds = inference.predict_split(cfg, model, device, dataset, progress=True)
-    inference.write_results(preds.detections, out)
+    out = Path(args.out or Path(args.ckpt).parent / f"eval_{split}")
+    with RunFolder(out, job="eval") as run:  # locked; a failed start removes what it created
+        model = build.build_model(build_without_pretrained(cfg))
+        load_model_weights(model, load_checkpoint(args.ckpt), args.ckpt, cfg=cfg, config_name=args.config)
+        device = torch.device(args.device)
+        model.to(device)
+        dataset = build.build_dataset(cfg, split=split, train=False)
+        if cfg.data.check:
+            require_clean_split(dataset.root, split, what=split, known_types=dataset.known_types)
+        run.started()
+        preds = inference.predict_split(cfg, model, device, dataset, progress=True)
+        inference.write_results(preds.detections, out)
     if not dataset.has_labels:
         print(f"wrote {len(preds.detections)} result files for the KITTI test server to {out} "
               f"(zip the .txt files: cd {out} && zip ../submission.zip *.txt)")

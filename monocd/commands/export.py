@@ -69,20 +69,26 @@ def load_network(ckpt_path: str, config: str | None):
 
 
 def run(args: argparse.Namespace) -> int:
+    """``--out`` is checked before the checkpoint is read, then locked (``.<name>.lock`` beside it) with a free
+    disk check sized by the network's weights; a failed export removes the ``.onnx`` it started."""
     from monocd.deploy.export import export_onnx
     from monocd.engine.config import config_to_dict
+    from monocd.engine.rundir import RunFolder, check_output, weight_bytes
 
+    check_output(args.out, flag="--out", kind="file")
     cfg, network = load_network(args.ckpt, args.config)
     k = args.max_detections if args.max_detections is not None else cfg.decode.max_detections
     if k < 1:
         raise MonocdError(f"--max-detections must be >= 1, got {k}")
-    result = export_onnx(
-        network, args.out, canvas=tuple(cfg.data.canvas), down_ratio=cfg.data.down_ratio, max_detections=k,
-        route=args.route, opset=args.opset, dynamic=args.dynamic, fp16=args.fp16, raw_maps=args.raw_maps,
-        sparse_heads=not args.dense_heads,
-        metadata={"monocd.config": json.dumps(config_to_dict(cfg)), "monocd.checkpoint": str(args.ckpt)},
-        verify=not args.no_verify,
-    )
+    size = weight_bytes(network) // (2 if args.fp16 else 1)  # the weights dominate an ONNX file
+    with RunFolder(args.out, job="export", kind="file", need_bytes=size, what="the ONNX model's weights"):
+        result = export_onnx(
+            network, args.out, canvas=tuple(cfg.data.canvas), down_ratio=cfg.data.down_ratio, max_detections=k,
+            route=args.route, opset=args.opset, dynamic=args.dynamic, fp16=args.fp16, raw_maps=args.raw_maps,
+            sparse_heads=not args.dense_heads,
+            metadata={"monocd.config": json.dumps(config_to_dict(cfg)), "monocd.checkpoint": str(args.ckpt)},
+            verify=not args.no_verify,
+        )
     print(f"wrote {result.path}: route {result.route}, opset {result.opset}, IR {result.ir_version}, "
           f"canvas {cfg.data.canvas[0]}x{cfg.data.canvas[1]}, K = {k}")
     print(f"  inputs:  {', '.join(result.inputs)}")

@@ -74,30 +74,30 @@ def run(args: argparse.Namespace) -> int:
     from monocd.data.dataset import read_image
     from monocd.data.kitti import read_p2, write_label
     from monocd.engine.predictor import intrinsics_p2
+    from monocd.engine.rundir import RunFolder
     from monocd.engine.video import picture_of, prediction_record, principal_point_warning
-    from monocd.paths import check_output
 
-    check_output(args.out, flag="--out")
-    P2 = read_p2(args.calib) if args.calib else intrinsics_p2(args.intrinsics)
-    if args.video or args.frames:
-        return _run_clip(args, P2)
-    images = _image_paths(args.images)
-    predictor = _predictor(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for path in images:
-        image = read_image(path)
-        warning = principal_point_warning(P2, (image.shape[1], image.shape[0]), str(path))
-        if warning:
-            print(warning, file=sys.stderr)
-        pred = predictor(image, P2)
-        write_label(out / f"{path.stem}.txt", pred.objects, with_score=True)
-        record = prediction_record(pred, image=str(path), image_size=(image.shape[1], image.shape[0]))
-        (out / f"{path.stem}.json").write_text(json.dumps(record, indent=1))
-        if args.viz:
-            pic = picture_of(predictor, image, P2, pred, title=f"{path.name} ({pred.fit})", branches=True)
-            cv2.imwrite(str(out / f"{path.stem}.png"), pic)
-        print(f"{path}: {len(pred.objects)} objects ({pred.fit}) -> {out / (path.stem + '.txt')}")
+    with RunFolder(args.out, job="predict") as run:  # locked; a failed start removes what it created
+        P2 = read_p2(args.calib) if args.calib else intrinsics_p2(args.intrinsics)
+        if args.video or args.frames:
+            return _run_clip(args, P2, run)
+        images = _image_paths(args.images)
+        predictor = _predictor(args)
+        run.started()
+        out = Path(args.out)
+        for path in images:
+            image = read_image(path)
+            warning = principal_point_warning(P2, (image.shape[1], image.shape[0]), str(path))
+            if warning:
+                print(warning, file=sys.stderr)
+            pred = predictor(image, P2)
+            write_label(out / f"{path.stem}.txt", pred.objects, with_score=True)
+            record = prediction_record(pred, image=str(path), image_size=(image.shape[1], image.shape[0]))
+            (out / f"{path.stem}.json").write_text(json.dumps(record, indent=1))
+            if args.viz:
+                pic = picture_of(predictor, image, P2, pred, title=f"{path.name} ({pred.fit})", branches=True)
+                cv2.imwrite(str(out / f"{path.stem}.png"), pic)
+            print(f"{path}: {len(pred.objects)} objects ({pred.fit}) -> {out / (path.stem + '.txt')}")
     return 0
 
 
@@ -116,11 +116,12 @@ def _predictor(args: argparse.Namespace):
                                      config=args.config, overrides=args.overrides)
 
 
-def _run_clip(args: argparse.Namespace, P2) -> int:
+def _run_clip(args: argparse.Namespace, P2, run) -> int:
     from monocd.engine.video import FolderFrames, VideoFrames, predict_clip
 
     frames = VideoFrames(args.video) if args.video else FolderFrames(args.frames)
     predictor = _predictor(args)
+    run.started()
     res = predict_clip(predictor, frames, P2, args.out, fps=args.fps, video=not args.no_video)
     print(f"{frames.path}: {res.frames} frames, {res.objects} objects in {res.seconds:.1f} s -> {res.jsonl}"
           + (f", {res.video}" if res.video else ""))

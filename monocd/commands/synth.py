@@ -45,15 +45,16 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from monocd.data.synthetic import generate_dataset
-    from monocd.paths import check_output
+    from monocd.engine.rundir import RunFolder
 
-    check_output(args.out, flag="--out")
-
-    size = parse_size(args.size)
-    classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
-    tilt = None if args.tilt is None else parse_tilt(args.tilt)
-    summary = generate_dataset(args.out, args.frames, args.seed, size, args.val_fraction, workers=args.workers,
-                               max_objects=args.max_objects, classes=classes, profile=args.profile, tilt_deg=tilt)
+    # locked; an input error (here or in the generator) removes what this call created
+    with RunFolder(args.out, job="synth"):
+        size = parse_size(args.size)
+        classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
+        tilt = None if args.tilt is None else parse_tilt(args.tilt)
+        summary = generate_dataset(args.out, args.frames, args.seed, size, args.val_fraction, workers=args.workers,
+                                   max_objects=args.max_objects, classes=classes, profile=args.profile,
+                                   tilt_deg=tilt)
     summary["size"] = f"{size[0]}x{size[1]}"
     summary["profile"] = args.profile
     print(json.dumps(summary))

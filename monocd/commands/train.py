@@ -34,10 +34,18 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from monocd.engine.trainer import train
-    from monocd.paths import check_output
+    """The run folder is locked for this job (by rank 0 alone under torchrun: the other ranks write nothing
+    there); a start that fails on its input (config, data, a --resume checkpoint of another network) removes
+    what it created there (:class:`~monocd.engine.rundir.RunFolder`)."""
+    from contextlib import nullcontext
 
-    out = check_output(args.out or Path("runs") / Path(args.config).stem, flag="--out")
-    cfg = config_from_args(args)
-    train(cfg, out, resume=args.resume, device=args.device, stop_at=args.stop_at)
+    from monocd.engine.distributed import launch_from_env
+    from monocd.engine.rundir import RunFolder
+    from monocd.engine.trainer import train
+
+    out = Path(args.out or Path("runs") / Path(args.config).stem)
+    launch = launch_from_env()
+    with RunFolder(out, job="train") if launch is None or launch.rank == 0 else nullcontext():
+        cfg = config_from_args(args)
+        train(cfg, out, resume=args.resume, device=args.device, stop_at=args.stop_at)
     return 0

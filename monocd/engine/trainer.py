@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from monocd.engine import build, distributed, reporting
+from monocd.engine import build, distributed, reporting, rundir
 from monocd.engine.checkpoint import (
     atomic_save,
     load_checkpoint,
@@ -240,6 +240,7 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
         history, skipped = ckpt.get("history", []), ckpt.get("skipped_steps", 0)
         set_rng_state(ckpt["rng"][rank] if isinstance(ckpt["rng"], list) else ckpt["rng"])
         if main:
+            rundir.rewind_logs(out_dir, ckpt, log=log)  # what a killed job logged after last.pth goes
             log(f"resumed from {out_dir / 'last.pth'} at iteration {iteration}")
 
     writer = build.make_writer(out_dir / "tb") if main else None
@@ -251,7 +252,13 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
                          "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
                          "iteration": iteration, "epoch": iteration // iters_per_epoch,
                          "best_score": best_score, "history": history, "skipped_steps": skipped,
-                         "rng": rngs, "config": build.config_dict(cfg)}, out_dir / name)
+                         "rng": rngs, "config": build.config_dict(cfg),
+                         rundir.LOG_SIZES_KEY: rundir.log_sizes(out_dir)}, out_dir / name)
+
+    if main:  # run folder (monocd/engine/rundir.py): disk for the checkpoints; past here a failure keeps the folder
+        rundir.require_free_space(out_dir, rundir.checkpoint_space(out_dir, rundir.checkpoint_bytes(model)),
+                                  flag="--out", what="last.pth, best.pth and an atomic save's temporary copy")
+        rundir.mark_started(out_dir)
 
     bar = None
     if main and progress:
