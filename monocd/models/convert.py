@@ -20,6 +20,8 @@ A checkpoint without ``horizon_head`` / ``reg_features.8`` (a MonoFlex-style rel
 
 from __future__ import annotations
 
+import pickle
+import zipfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -171,16 +173,45 @@ def convert_official_state_dict(
     return out
 
 
+#: The first bytes of a legacy (pre-zip) ``torch.save`` file: pickle protocol 2, then torch's magic number as
+#: a 10-byte long (``0x1950a86a20f9469cfc6c``, little-endian).
+_LEGACY_TORCH_HEAD = b"\x80\x02\x8a\x0a" + (0x1950A86A20F9469CFC6C).to_bytes(10, "little")
+
+
+def is_torch_file(path: str | Path) -> bool:
+    """Whether ``path`` is something ``torch.save`` wrote: a zip archive holding ``<name>/data.pkl``, or a legacy
+    pickle starting with torch's magic number. (A text file or an arbitrary zip is neither, and no loader
+    option will read it.)"""
+    path = Path(path)
+    if zipfile.is_zipfile(path):
+        try:
+            with zipfile.ZipFile(path) as z:
+                return any(n.endswith("/data.pkl") or n == "data.pkl" for n in z.namelist())
+        except (OSError, zipfile.BadZipFile):
+            return False
+    with path.open("rb") as f:
+        return f.read(len(_LEGACY_TORCH_HEAD)) == _LEGACY_TORCH_HEAD
+
+
 def load_official_checkpoint(path: str | Path, unsafe_load: bool = False) -> dict[str, torch.Tensor]:
     """The model state dict of a released checkpoint file (held under ``'model'`` there)."""
     path = Path(path)
     if not path.is_file():
         raise MonocdError(f"{path}: checkpoint not found")
+    if not is_torch_file(path):
+        raise MonocdError(f"{path}: not a PyTorch checkpoint (neither the zip archive nor the legacy pickle that "
+                          "torch.save writes)")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=not unsafe_load)
     except Exception as err:  # unpickling failures come in many types
-        hint = "" if unsafe_load else " (if you trust the file, retry with --unsafe-load)"
-        raise MonocdError(f"{path}: cannot read the checkpoint: {type(err).__name__}: {err}{hint}") from None
+        # only the safe loader's refusal of a real checkpoint's objects can be helped by --unsafe-load
+        refused = not unsafe_load and isinstance(err, pickle.UnpicklingError)
+        if refused:  # torch's message is a page long; its line naming the refused object says it all
+            why = next((ln.strip() for ln in str(err).splitlines() if "WeightsUnpickler error" in ln), str(err))
+            why = why.split(" Please use")[0].rstrip(".")
+            raise MonocdError(f"{path}: the safe loader refuses an object stored in the checkpoint ({why}); if you "
+                              "trust the file, retry with --unsafe-load") from None
+        raise MonocdError(f"{path}: cannot read the checkpoint: {type(err).__name__}: {err}") from None
     if isinstance(obj, dict) and isinstance(obj.get("model"), dict):
         obj = obj["model"]
     if not isinstance(obj, dict) or not obj or not all(isinstance(v, torch.Tensor) for v in obj.values()):
