@@ -36,8 +36,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from monocd.engine.build import converted_config
+    from monocd.engine.rundir import check_output
     from monocd.models.convert import convert_official_checkpoint
 
+    check_output(args.output, flag="OUT", kind="file")
     ckpt = convert_official_checkpoint(args.input, args.output, unsafe_load=args.unsafe_load,
                                        config_for=lambda kwargs: converted_config(kwargs, args.config))
     n = sum(v.numel() for v in ckpt["model"].values() if v.is_floating_point())

@@ -18,7 +18,8 @@ Three things a command that writes results needs, in one place:
   looked at or resumed.
 - :func:`log_sizes` / :func:`rewind_logs`: a checkpoint records the sizes of ``metrics.jsonl`` and ``log.txt``
   when it is written; ``train --resume`` cuts both back to them, so that what a killed job logged after its
-  last checkpoint (and logs again when resumed) appears once.
+  last checkpoint (and logs again when resumed) appears once. Taking over a dead job's lock also removes the
+  temporary files of the atomic saves the kill cut short (:func:`remove_partial_saves`).
 
 This module imports no torch and no other engine module (the tests run it under a plain interpreter as another
 user, where a folder's permissions really apply).
@@ -270,12 +271,15 @@ def _take_over(lock: Path, stale: LockOwner) -> bool:
     return True
 
 
-def acquire_lock(lock: Path, *, job: str, target: Path, log: Callable[[str], None] = _warn) -> LockOwner:
-    """Take ``lock`` for this process (see the module docstring); returns the owner written into it."""
+def acquire_lock(lock: Path, *, job: str, target: Path, log: Callable[[str], None] = _warn
+                 ) -> tuple[LockOwner, LockOwner | None]:
+    """Take ``lock`` for this process (see the module docstring); returns the owner written into it and the
+    dead job whose lock was taken over (None when the lock was free)."""
     owner = LockOwner.mine(job)
+    stale: LockOwner | None = None
     for _ in range(5):
         if _create_lock(lock, owner):
-            return owner
+            return owner, stale
         held = read_lock(lock)
         if held is None:
             continue  # released in between
@@ -285,6 +289,7 @@ def acquire_lock(lock: Path, *, job: str, target: Path, log: Callable[[str], Non
             raise MonocdError(f"{target} is in use by another monocd job: {held.describe()}{where}. "
                               "Wait for it to end, or write into another folder")
         if _take_over(lock, held):
+            stale = held
             log(f"monocd: {target} was locked by {held.describe()}, which is no longer running; "
                 "taking the lock over")
     raise MonocdError(f"{target}: could not take the lock {lock} (other jobs keep taking it)")
@@ -329,7 +334,9 @@ class RunFolder:
         missing = [p for p in (self.folder.absolute(), *self.folder.absolute().parents) if not p.exists()]
         self.folder.mkdir(parents=True, exist_ok=True)
         self._made = missing
-        self.owner = acquire_lock(self.lock, job=self.job, target=self.path, log=self.log)
+        self.owner, dead = acquire_lock(self.lock, job=self.job, target=self.path, log=self.log)
+        if dead is not None and self.kind == "dir":
+            remove_partial_saves(self.folder)
         self._before = set(os.listdir(self.folder)) if self.kind == "dir" else \
             ({self.path.name} if self.path.exists() else set())
         if self.kind == "dir":
@@ -371,6 +378,16 @@ class RunFolder:
                 shutil.rmtree(p, ignore_errors=True)
             else:
                 p.unlink(missing_ok=True)
+
+
+def remove_partial_saves(folder: Path) -> list[str]:
+    """Remove the temporary files of atomic saves (:func:`monocd.io.atomic_save`: ``.<name>.<random>.tmp``)
+    that a killed job left in ``folder``; returns their names. Called only after taking over that job's lock,
+    when nothing else writes there."""
+    names = sorted(p.name for p in folder.glob(".*.tmp") if p.is_file() and p.name.count(".") >= 3)
+    for name in names:
+        (folder / name).unlink(missing_ok=True)
+    return names
 
 
 def mark_started(folder: str | Path) -> None:

@@ -56,6 +56,7 @@ def no_work(monkeypatch):
     import monocd.engine.predictor
     import monocd.engine.trainer
     import monocd.eval.kitti
+    import monocd.models.convert
 
     def work(*args, **kwargs):
         pytest.fail("the command started its work before checking its output path")
@@ -63,7 +64,8 @@ def no_work(monkeypatch):
     for module, name in ((monocd.engine.checkpoint, "load_checkpoint"), (monocd.engine.trainer, "train"),
                          (monocd.data.synthetic, "generate_dataset"), (monocd.engine.demo, "run_demo"),
                          (monocd.deploy.export, "export_onnx"), (monocd.commands.show, "show_frame"),
-                         (monocd.eval.kitti, "evaluate_folders")):
+                         (monocd.eval.kitti, "evaluate_folders"),
+                         (monocd.models.convert, "convert_official_checkpoint")):
         monkeypatch.setattr(module, name, work)
     monkeypatch.setattr(monocd.engine.predictor.Predictor, "from_checkpoint", staticmethod(work))
 
@@ -85,6 +87,7 @@ def commands(out_dir: Path, ckpt: Path, root: Path) -> dict[str, list[str]]:
         "demo": ["demo", "--out", str(out_dir / "demo"), "--no-probe"],
         "synth": ["synth", "--out", str(out_dir / "syn"), "--frames", "2"],
         "show": ["show", str(KITTI_FIXTURE), "--id", "0", "--out", str(out_dir / "x.png")],
+        "convert-official": ["convert-official", str(ckpt), str(out_dir / "converted.pth")],
     }
 
 

@@ -131,6 +131,22 @@ def test_an_unreadable_lock_is_an_error_naming_it(tmp_path):
         rundir.acquire_lock(tmp_path / "run" / LOCK_NAME, job="train", target=tmp_path / "run")
 
 
+def test_taking_over_a_dead_jobs_lock_removes_its_cut_atomic_saves_only(tmp_path):
+    from monocd.io import atomic_save
+
+    run = tmp_path / "run"
+    atomic_save({"x": 1}, run / "last.pth")
+    cut = run / ".last.pth.k2j3h4.tmp"  # what atomic_save leaves when killed mid-write
+    cut.write_bytes(b"half")
+    (run / ".notes.tmp").write_text("not an atomic save's")
+    with RunFolder(run, job="train"):  # no stale lock: nothing is removed
+        assert cut.is_file()
+    write_lock(run, owner(exited_pid()))
+    with RunFolder(run, job="train", log=lambda m: None):
+        assert not cut.exists()
+    assert sorted(p.name for p in run.iterdir()) == [".notes.tmp", "last.pth"]
+
+
 def test_release_leaves_a_lock_that_another_job_took_over(tmp_path):
     with RunFolder(tmp_path / "run", job="train") as run:
         other = owner(12345)
