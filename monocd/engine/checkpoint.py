@@ -1,7 +1,9 @@
 """Checkpoints written atomically, with everything needed to continue the same trajectory.
 
 A checkpoint holds the model, optimizer, scheduler and grad-scaler states, the epoch / iteration counters,
-the RNG states (python, numpy, torch CPU and CUDA) and the resolved config. It is written to a temporary file
+the RNG states (python, numpy, torch CPU and CUDA), the resolved config and the sizes of the run's
+``metrics.jsonl`` and ``log.txt`` at that moment (``--resume`` cuts them back to those:
+:func:`monocd.engine.rundir.rewind_logs`). It is written to a temporary file
 in the same folder, flushed and fsync'ed, then moved over the old one with ``os.replace`` (atomic on POSIX):
 a kill mid-write leaves the previous checkpoint intact (:func:`monocd.io.atomic_save`).
 """

@@ -208,7 +208,7 @@ def owner_alive(owner: LockOwner) -> bool:
         pass  # exists, owned by another user
     fields = _proc_stat(owner.pid)
     if fields is not None:
-        if fields[0] == "Z":
+        if fields[0] in ("Z", "X"):  # zombie, dead
             return False
         if owner.proc_start is not None and len(fields) > 19 and fields[19] != owner.proc_start:
             return False
