@@ -185,6 +185,22 @@ def test_a_failed_eval_or_analyze_start_leaves_no_folder(tiny_root, tmp_path, ca
         assert not (tmp_path / cmd).exists(), cmd
 
 
+def test_a_failed_demo_synth_predict_or_export_start_leaves_nothing(ckpt, tmp_path, capsys):
+    img = KITTI_FIXTURE / "training" / "image_2" / "000000.png"
+    for name, cmd, expected in (
+        ("demo", ["demo", "--no-probe", "--config", str(tmp_path / "missing.yaml")], "missing.yaml"),
+        ("synth", ["synth", "--frames", "2", "--size", "8x8"], "--size 8x8"),
+        ("predict", ["predict", "--ckpt", str(tmp_path / "missing.pth"), "--images", str(img), "--intrinsics",
+                     "700,700,600,170"], "missing.pth"),
+    ):
+        out = tmp_path / "new" / name
+        assert main([*cmd, "--out", str(out)]) == 2, name
+        assert expected in capsys.readouterr().err, name
+        assert not (tmp_path / "new").exists(), name
+    assert main(["export", "--ckpt", str(tmp_path / "missing.pth"), "--out", str(tmp_path / "e" / "m.onnx")]) == 2
+    assert "missing.pth" in capsys.readouterr().err and not (tmp_path / "e").exists()
+
+
 def _iterations(path: Path, kind: str) -> list[int]:
     """The iterations of the ``kind`` records of ``metrics.jsonl``, complete lines only (a killed job may have
     left half a line)."""
