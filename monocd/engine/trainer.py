@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from monocd.engine import build, distributed, reporting
+from monocd.engine import build, distributed, reporting, rundir
 from monocd.engine.checkpoint import (
     atomic_save,
     load_checkpoint,
@@ -328,12 +328,16 @@ class Checkpointer:
                      "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
                      "iteration": state.iteration, "epoch": state.iteration // self.iters_per_epoch,
                      "best_score": state.best_score, "history": state.history, "skipped_steps": state.skipped,
-                     "rng": rngs, "config": self.config}, self.out_dir / name)
+                     "rng": rngs, "config": self.config,
+                     rundir.LOG_SIZES_KEY: rundir.log_sizes(self.out_dir)}, self.out_dir / name)
 
-    def resume(self, *, device: torch.device, rank: int, cfg: Config | None = None) -> TrainState:
+    def resume(self, *, device: torch.device, rank: int, cfg: Config | None = None,
+               log: Callable[[str], None] | None = None) -> TrainState:
         """Load ``out_dir/last.pth`` into the modules, set this rank's RNG state and return the counters.
 
-        ``cfg`` only words the error when the weights do not fit this network.
+        ``cfg`` only words the error when the weights do not fit this network. With ``log`` (rank 0) the run
+        folder's ``metrics.jsonl`` and ``log.txt`` are cut back to what they held when ``last.pth`` was
+        written (:func:`monocd.engine.rundir.rewind_logs`: what a killed job logged after it goes).
         """
         path = self.out_dir / "last.pth"
         ckpt = load_checkpoint(path, map_location=device)
@@ -344,6 +348,8 @@ class Checkpointer:
         state = TrainState(iteration=ckpt["iteration"], best_score=ckpt.get("best_score", -math.inf),
                            history=ckpt.get("history", []), skipped=ckpt.get("skipped_steps", 0))
         set_rng_state(ckpt["rng"][rank] if isinstance(ckpt["rng"], list) else ckpt["rng"])
+        if log is not None:
+            rundir.rewind_logs(self.out_dir, ckpt, log=log)
         return state
 
 
@@ -531,7 +537,7 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
             log(f"started from the weights of {s.init_weights}{scope}; {len(fresh)} tensors of this network are not in "
                 f"it and keep their initialisation: {', '.join(fresh) if fresh else 'none'}")
     if resume:
-        state = checkpoints.resume(device=run.device, rank=run.rank, cfg=cfg)
+        state = checkpoints.resume(device=run.device, rank=run.rank, cfg=cfg, log=log if run.main else None)
         if run.main:
             log(f"resumed from {out_dir / 'last.pth'} at iteration {state.iteration}")
 
@@ -539,6 +545,10 @@ def train(cfg: Config, out_dir: str | Path, *, resume: bool = False, device: str
                          iters_per_epoch=iters_per_epoch, log_interval=cfg.log_interval)
     evaluation = PeriodicEvaluation(cfg, model=model, device=run.device, main=run.main)
     loss_history: list[float] = []
+    if run.main:  # run folder (monocd/engine/rundir.py): disk for the checkpoints; past here a failure keeps the folder
+        rundir.require_free_space(out_dir, rundir.checkpoint_space(out_dir, rundir.checkpoint_bytes(model)),
+                                  flag="--out", what="last.pth, best.pth and an atomic save's temporary copy")
+        rundir.mark_started(out_dir)
     try:
         bad_in_row = 0
         train_log.start()
