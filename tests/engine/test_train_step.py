@@ -99,14 +99,17 @@ def test_checkpointer_writes_the_documented_keys_and_resume_restores_them(tmp_pa
     ck = Checkpointer(tmp_path, model=net, optimizer=opt, scheduler=sched, scaler=scaler, iters_per_epoch=4,
                       config={"seed": 3}, main=True)
     state = TrainState(iteration=6, best_score=1.5, history=[{"epoch": 1}], skipped=2)
+    line = '{"kind": "train", "iteration": 6}\n'
+    (tmp_path / "metrics.jsonl").write_text(line)
     torch.manual_seed(11)
     ck.save("last.pth", state, ck.gather_rng())
     after_save = torch.rand(4)
     saved = torch.load(tmp_path / "last.pth", weights_only=False)
     assert list(saved) == ["model", "optimizer", "scheduler", "scaler", "iteration", "epoch", "best_score",
-                           "history", "skipped_steps", "rng", "config"]
+                           "history", "skipped_steps", "rng", "config", "log_sizes"]
     assert saved["epoch"] == 1 and saved["skipped_steps"] == 2 and saved["config"] == {"seed": 3}
     assert isinstance(saved["rng"], list) and len(saved["rng"]) == 1  # one entry per rank
+    assert saved["log_sizes"] == {"metrics.jsonl": len(line)}  # what --resume cuts the logs back to
 
     net2, opt2, sched2, scaler2 = _modules(lr=0.7)
     ck2 = Checkpointer(tmp_path, model=net2, optimizer=opt2, scheduler=sched2, scaler=scaler2, iters_per_epoch=4,
