@@ -2,8 +2,8 @@
 
 ``load_config("configs/monocd_kitti.yaml", ["solver.lr=1e-4"])`` reads the YAML (which may name a
 ``base:`` file it extends), applies the overrides and checks every key and value against the dataclasses
-below. An unknown key or a value of the wrong type is a :class:`~monocd.errors.ConfigError` naming the
-dotted key and the file. :func:`monocd.engine.build` maps the result onto the constructors; no module
+below. An unknown key, a value of the wrong type or a number outside its allowed range (:data:`RANGES`) is a
+:class:`~monocd.errors.ConfigError` naming the dotted key, the value, what was expected and the file. :func:`monocd.engine.build` maps the result onto the constructors; no module
 below the engine ever sees this object.
 """
 
@@ -169,6 +169,130 @@ class Config:
 
 
 # ---------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Bounds:
+    """The values a numeric key may take, where its type allows meaningless ones (a batch of 0 images, a
+    negative learning rate): ``lo`` / ``hi`` (``None``: unbounded; an open end excludes the bound itself),
+    optionally a multiple of ``multiple``; ``why`` tells the user what the limit comes from."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    multiple: int | None = None
+    why: str = ""
+
+    def allows(self, value: float) -> bool:
+        # written as "not outside" so that NaN is refused by any bound
+        if self.lo is not None and not (value > self.lo if self.lo_open else value >= self.lo):
+            return False
+        if self.hi is not None and not (value < self.hi if self.hi_open else value <= self.hi):
+            return False
+        return self.multiple is None or value % self.multiple == 0
+
+    def describe(self) -> str:
+        """``"in [0, 1]"``, ``"> 0"``, ``">= 32 and a multiple of 32"``, ``"4"``."""
+        lo, hi = self.lo, self.hi
+        if lo is not None and lo == hi:
+            text = f"{lo:g}"
+        elif lo is not None and hi is not None:
+            text = f"in {'(' if self.lo_open else '['}{lo:g}, {hi:g}{')' if self.hi_open else ']'}"
+        elif lo is not None:
+            text = f"{'>' if self.lo_open else '>='} {lo:g}"
+        elif hi is not None:
+            text = f"{'<' if self.hi_open else '<='} {hi:g}"
+        else:
+            text = "any number"
+        return text + (f" and a multiple of {self.multiple}" if self.multiple else "")
+
+
+_POSITIVE = Bounds(lo=0, lo_open=True)
+_NON_NEGATIVE = Bounds(lo=0)
+_AT_LEAST_ONE = Bounds(lo=1)
+_PROBABILITY = Bounds(lo=0, hi=1)
+_SEED = Bounds(lo=0, why="random generators take non-negative seeds")
+_WEIGHT = Bounds(lo=0, why="a loss weight; 0 switches the term off")
+
+#: Allowed range of every numeric config key whose type admits meaningless values, by dotted key (a tuple
+#: key: each of its elements; ``None`` values of optional keys are not checked). Checked in one place
+#: (:func:`_check_ranges`); the error message quotes the range and its reason.
+RANGES: dict[str, Bounds] = {
+    # data
+    "data.canvas": Bounds(lo=32, multiple=32, why="the backbone's stride-32 maps must tile the canvas exactly"),
+    "data.down_ratio": Bounds(lo=4, hi=4, why="the neck's output stride: the network predicts at 1/4 of the canvas"),
+    "data.max_objects": _AT_LEAST_ONE,
+    "data.horizon_radius": Bounds(lo=0, why="half-height of the horizon heatmap's Gaussian, output px"),
+    "data.flip_prob": _PROBABILITY,
+    "data.camera_height": Bounds(lo=0, lo_open=True, why="metres above the ground"),
+    "data.num_workers": Bounds(lo=0, why="0 loads in the main process"),
+    "data.synthetic_frames": _NON_NEGATIVE,
+    "data.synthetic_size": Bounds(lo=32, why="image width and height in pixels"),
+    "data.synthetic_seed": _SEED,
+    "data.synthetic_val_fraction": _PROBABILITY,
+    "data.synthetic_max_objects": _AT_LEAST_ONE,
+    "data.synthetic_tilt_deg": Bounds(lo=0, hi=45, why="largest road pitch and roll, degrees"),
+    "data.filters.max_occlusion": Bounds(lo=0, hi=3, why="KITTI occlusion levels 0-3"),
+    "data.filters.max_truncation": Bounds(lo=0, hi=1, why="KITTI truncation is a fraction"),
+    "data.filters.min_box_height": Bounds(lo=0, why="pixels"),
+    "data.filters.min_depth": Bounds(lo=0, why="metres"),
+    "data.filters.max_depth": Bounds(lo=0, lo_open=True, why="metres"),
+    "data.filters.anno_truncation": Bounds(lo=0, hi=1, why="KITTI truncation is a fraction"),
+    "data.filters.anno_min_size": Bounds(lo=0, why="pixels"),
+    # model
+    "model.head_conv": _AT_LEAST_ONE,
+    # loss
+    **{f"loss.{f.name}": _WEIGHT for f in dataclasses.fields(LossWeights)},
+    # decode
+    "decode.max_detections": _AT_LEAST_ONE,
+    "decode.score_threshold": _PROBABILITY,
+    "decode.camera_height": Bounds(lo=0, lo_open=True, why="metres above the ground"),
+    # solver
+    "solver.lr": _POSITIVE,
+    "solver.weight_decay": _NON_NEGATIVE,
+    "solver.bias_lr_factor": _POSITIVE,
+    "solver.warmup_epochs": _NON_NEGATIVE,
+    "solver.warmup_init_lr": _NON_NEGATIVE,
+    "solver.betas": Bounds(lo=0, hi=1, hi_open=True, why="Adam's moment decay rates"),
+    "solver.batch_size": Bounds(lo=1, why="images per step over all processes"),
+    "solver.epochs": _AT_LEAST_ONE,
+    "solver.decay_epochs": Bounds(lo=1, why="epochs after which the LR is multiplied by decay_factor"),
+    "solver.decay_factor": Bounds(lo=0, hi=1, lo_open=True, why="the LR is multiplied by it"),
+    "solver.onecycle_peak": Bounds(lo=1, why="the peak LR as a multiple of solver.lr"),
+    "solver.onecycle_final": Bounds(lo=0, hi=1, lo_open=True, why="the final LR as a fraction of solver.lr"),
+    "solver.onecycle_pct_up": Bounds(lo=0, hi=1, lo_open=True, hi_open=True,
+                                     why="the share of the iterations spent rising to the peak"),
+    "solver.onecycle_momentum": Bounds(lo=0, hi=1, hi_open=True, why="Adam's beta1 range"),
+    "solver.grad_clip": Bounds(lo=0, why="0 switches clipping off"),
+    "solver.max_bad_steps": _AT_LEAST_ONE,
+    # eval
+    "eval.interval": Bounds(lo=0, why="0 evaluates only at the end"),
+    "eval.max_frames": Bounds(lo=0, why="0 takes every frame"),
+    # top level
+    "seed": _SEED,
+    "log_interval": _AT_LEAST_ONE,
+}
+
+
+def _lookup(cfg: Any, key: str) -> Any:
+    for part in key.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def _check_ranges(cfg: Config, source: str) -> None:
+    """Every :data:`RANGES` key of ``cfg`` (each element of a tuple) within its bounds, else a ConfigError."""
+    for key, bounds in RANGES.items():
+        value = _lookup(cfg, key)
+        if value is None:
+            continue
+        items = [(f"{key}[{i}]", v) for i, v in enumerate(value)] if isinstance(value, tuple) else [(key, value)]
+        for name, v in items:
+            if not bounds.allows(v):
+                why = f" ({bounds.why})" if bounds.why else ""
+                raise ConfigError(f"{name} (in {source}): {v!r} is out of range: expected {bounds.describe()}{why}")
+
+
+# ---------------------------------------------------------------------------------------------------------
 def _convert(value: Any, tp: Any, key: str, source: str) -> Any:
     """Check/convert one YAML value to the annotated type ``tp``."""
     origin = typing.get_origin(tp)
@@ -275,7 +399,22 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 
 def _check(cfg: Config, source: str) -> Config:
-    """Cross-field rules that one field's type cannot express."""
+    """Value ranges (:data:`RANGES`) and the cross-field rules that one field's type cannot express."""
+    _check_ranges(cfg, source)
+    for key in ("data.classes", "data.synthetic_classes"):
+        if not _lookup(cfg, key):
+            raise ConfigError(f"{key} (in {source}): expected at least one class")
+    if cfg.data.synthetic and cfg.data.synthetic_frames < 1:
+        raise ConfigError(f"data.synthetic_frames (in {source}): {cfg.data.synthetic_frames!r}: data.synthetic "
+                          "needs at least 1 frame to generate")
+    f = cfg.data.filters
+    if f.max_depth <= f.min_depth:
+        raise ConfigError(f"data.filters.max_depth (in {source}): {f.max_depth!r} must exceed data.filters.min_depth "
+                          f"({f.min_depth!r}), else every object is filtered out")
+    lo, hi = cfg.solver.onecycle_momentum
+    if lo > hi:
+        raise ConfigError(f"solver.onecycle_momentum (in {source}): [{lo!r}, {hi!r}]: expected [low, high] with "
+                          "low <= high")
     if cfg.model.horizon_only and not cfg.model.complementary:
         raise ConfigError(f"model.horizon_only (in {source}): needs model.complementary: true (the horizon head)")
     return cfg

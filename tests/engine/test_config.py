@@ -81,3 +81,151 @@ def test_ablation_and_released_switches_reach_loss_and_decode():
     want = compute_losses(out, scene, weights=LossWeights(), dim_mean=DIM_MEAN[:1], complementary=True,
                           y_source="fixed", comp_form="eq15", y_glo_doubled_center=True, comp_loss_sum=True)
     assert {k: float(v) for k, v in got.items()} == pytest.approx({k: float(v) for k, v in want.items()})
+
+
+# ---------------------------------------------------------------------------------------------------------
+# value ranges (config.RANGES): each key just outside its range fails naming the key, its boundary passes
+def _nested(key: str, value) -> dict:
+    """``"data.filters.max_depth", 5`` -> ``{"data": {"filters": {"max_depth": 5}}}``."""
+    out: dict = {}
+    node = out
+    *parents, last = key.split(".")
+    for part in parents:
+        node = node.setdefault(part, {})
+    node[last] = value
+    return out
+
+
+def _with(key: str, value) -> dict:
+    """A config dict setting ``key`` to ``value`` (every element of a tuple key), plus what the cross-field
+    rules then need (min_depth below a small max_depth; the synthetic switch left off)."""
+    import math
+
+    default = _lookup(Config(), key)
+    if isinstance(default, tuple) or default is None and key == "data.synthetic_tilt_deg":
+        n = 1 if default is None or len(default) == 0 else len(default)
+        value = [value] * (2 if key == "data.synthetic_tilt_deg" else n)
+    data = _nested(key, value)
+    if key == "data.filters.max_depth" or key == "data.filters.min_depth":
+        data["data"]["filters"]["min_depth" if key.endswith("max_depth") else "max_depth"] = (
+            0.0 if key.endswith("max_depth") else math.inf)
+    return data
+
+
+def _lookup(cfg, key: str):
+    for part in key.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def _is_int(key: str) -> bool:
+    default = _lookup(Config(), key)
+    if isinstance(default, tuple):
+        default = default[0] if default else 1  # decay_epochs: a tuple of ints
+    if default is None:  # data.synthetic_tilt_deg: degrees
+        return False
+    return isinstance(default, int) and not isinstance(default, bool)
+
+
+def _outside_and_boundary(key: str, bounds) -> list[tuple[object, object]]:
+    """(just outside, on the boundary) pairs for each finite end of ``bounds``; an open end's "boundary" is
+    the nearest allowed value (the next integer, or the next float)."""
+    import math
+
+    pairs = []
+    for bound, open_, step in ((bounds.lo, bounds.lo_open, -1), (bounds.hi, bounds.hi_open, 1)):
+        if bound is None:
+            continue
+        if _is_int(key):
+            bad, good = (bound, bound - step) if open_ else (bound + step, bound)
+            pairs.append((int(bad), int(good)))
+        else:
+            inward = math.nextafter(bound, -step * math.inf)
+            outward = math.nextafter(bound, step * math.inf)
+            pairs.append((float(bound), inward) if open_ else (outward, float(bound)))
+    return pairs
+
+
+def _range_cases():
+    from monocd.engine.config import RANGES
+
+    for key, bounds in RANGES.items():
+        for bad, good in _outside_and_boundary(key, bounds):
+            yield pytest.param(key, bad, good, id=f"{key}={bad!r}")
+
+
+@pytest.mark.parametrize("key, bad, good", list(_range_cases()))
+def test_every_ranged_key_refuses_just_outside_and_takes_its_boundary(key, bad, good):
+    from monocd.engine.config import RANGES, config_from_dict
+
+    cfg = config_from_dict(_with(key, good), "test.yaml")
+    got = _lookup(cfg, key)
+    assert (got[0] if isinstance(got, tuple) else got) == good
+    with pytest.raises(ConfigError) as err:
+        config_from_dict(_with(key, bad), "test.yaml")
+    msg = str(err.value)
+    assert msg.startswith(key) and "(in test.yaml)" in msg, msg
+    assert repr(bad) in msg and RANGES[key].describe() in msg, msg
+
+
+def test_range_table_covers_every_numeric_field():
+    """Each int / float field of every settings dataclass is in RANGES, unless it is listed here as taking
+    every value of its type (none is today); a new numeric field has to be decided."""
+    import typing
+
+    from monocd.engine.config import RANGES
+
+    unranged = set()
+
+    def walk(cls, prefix: str) -> None:
+        for f in dataclasses.fields(cls):
+            tp = typing.get_type_hints(cls)[f.name]
+            key = f"{prefix}{f.name}"
+            if dataclasses.is_dataclass(tp):
+                walk(tp, key + ".")
+                continue
+            leaves = {a for a in typing.get_args(tp) if a is not type(None)} | {tp}
+            flat = set()
+            for leaf in leaves:
+                flat |= {leaf, *typing.get_args(leaf)}
+            if flat & {int, float} and key not in RANGES:
+                unranged.add(key)
+
+    walk(Config, "")
+    assert unranged == set(), unranged
+
+
+@pytest.mark.parametrize("override, match", [
+    ("data.canvas=[400,128]", r"data.canvas\[0\] .*400 is out of range: expected >= 32 and a multiple of 32"),
+    ("data.filters.max_depth=1", "data.filters.max_depth .*must exceed data.filters.min_depth"),
+    ("solver.onecycle_momentum=[0.95,0.85]", "solver.onecycle_momentum .*low <= high"),
+    ("data.classes=[]", "data.classes .*at least one class"),
+    ("solver.lr=.nan", "solver.lr .*nan is out of range: expected > 0"),
+    ("data.filters.max_truncation=null", None),  # an optional key switched off is not range-checked
+])
+def test_cross_field_rules_multiples_and_nan(override, match):
+    if match is None:
+        assert load_config(None, [override]).data.filters.max_truncation is None
+        return
+    with pytest.raises(ConfigError, match=match):
+        load_config(None, [override])
+
+
+def test_synthetic_data_needs_frames():
+    with pytest.raises(ConfigError, match="data.synthetic_frames .*at least 1 frame"):
+        load_config(None, ["data.synthetic=true", "data.synthetic_frames=0"])
+
+
+@pytest.mark.parametrize("override, key, shown", [
+    ("solver.batch_size=0", "solver.batch_size", "0 is out of range: expected >= 1"),
+    ("solver.lr=-1", "solver.lr", "-1.0 is out of range: expected > 0"),
+])
+def test_cli_refuses_out_of_range_values_without_a_traceback(tmp_path, capsys, override, key, shown):
+    """Through the command line (before: a ZeroDivisionError / a torch ValueError traceback)."""
+    from monocd.cli import main
+
+    code = main(["train", "configs/tiny_cpu.yaml", "--out", str(tmp_path / "run"), "--set", override])
+    err = capsys.readouterr().err
+    assert code != 0
+    assert f"{key} (in configs/tiny_cpu.yaml with overrides {override})" in err and shown in err, err
+    assert "Traceback" not in err
