@@ -1,7 +1,8 @@
 """``monocd show ROOT --id ID --out PNG``: draw a KITTI-format frame's ground truth.
 
 Front view with the 3D boxes (colour per class, front face crossed), the 10 keypoints and the horizon line of
-the frame's ``planes`` file (when there is one), next to a bird's-eye view.
+the frame's ``planes`` file (when there is one), next to a bird's-eye view with distance and lateral scales and
+a legend of the classes drawn.
 """
 
 from __future__ import annotations
@@ -60,7 +61,8 @@ def show_frame(root: Path, frame_id: str, out: Path, *, split: str = "training",
         "" if plane is not None else " (no planes file: no horizon)")
     half = max_depth / 2
     view = frame_view(image, labels, p2, plane=plane, keypoints=keypoints, title=title,
-                      x_range=(-half, half), z_range=(0.0, max_depth), scale=display_scale(image.shape[0]))
+                      x_range=(-half, half), z_range=(0.0, max_depth), scale=display_scale(image.shape[0]),
+                      horizon_label="horizon (planes file)")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), view):

@@ -42,6 +42,7 @@ class AnalysisResult:
     ablations: dict  # name -> {"ap": {...}, "depth": {...}}
     ap: dict  # the model's own AP table (json dict)
     metric: str  # which AP the flip / ablation tables report
+    branches: tuple[str, ...] = ()  # the depth branches in column order (flip_count[k] flips the first k)
 
 
 def _ap_value(ap: dict, key: str) -> float:
@@ -198,7 +199,7 @@ def analyze(cfg: Config, model: torch.nn.Module, device: torch.device, *, split:
         log(f"[analysis] decode-time ablations: {len(cache)} settings scored")
     return AnalysisResult(depth=depth, by_distance=by_distance, robustness=robustness,
                           flip_fraction=flip_fraction, flip_count=flip_count, ablations=results_ab, ap=ap,
-                          metric=metric)
+                          metric=metric, branches=tuple(branch_names))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -348,25 +349,73 @@ def ablation_readings(rows: dict[str, tuple[float | None, float | None]]) -> lis
     return out
 
 
-def plot_flip(res: AnalysisResult, path: Path) -> None:
-    """A Fig. 2-like plot: AP against the share of flipped objects, one line per flipped branch."""
+#: Plain names of the depth branches in the flip plot (a host's other branch names are shown as they are).
+BRANCH_LABELS: dict[str, str] = {
+    "direct": "direct depth", "key_center": "keypoint depth, centre", "key_02": "keypoint depth, corners 0+2",
+    "key_13": "keypoint depth, corners 1+3", "comp_center": "complementary depth, centre",
+    "comp_02": "complementary depth, corners 0+2", "comp_13": "complementary depth, corners 1+3",
+}
+#: Their short names under the bars (each bar adds one branch).
+BRANCH_SHORT: dict[str, str] = {
+    "direct": "direct", "key_center": "keypoint centre", "key_02": "keypoint 0+2", "key_13": "keypoint 1+3",
+    "comp_center": "compl. centre", "comp_02": "compl. 0+2", "comp_13": "compl. 1+3",
+}
+_METRIC_WORDS = {"bbox": "2D-box", "aos": "orientation", "bev": "bird's-eye-view", "3d": "3D"}
+
+
+def metric_label(metric: str) -> str:
+    """``"Car/loose/bev/R40/moderate"`` -> ``"Car bird's-eye-view AP (%), IoU 0.5, moderate"`` (axis labels)."""
+    from monocd.eval.kitti import OVERLAPS
+
+    parts = metric.split("/")
+    if len(parts) != 5:
+        return metric.replace("/", " ") + " AP (%)"
+    cls, setting, kind, _, difficulty = parts
+    iou = OVERLAPS.get(setting, {}).get(cls)
+    iou = iou.get(kind if kind != "aos" else "bbox") if isinstance(iou, dict) else iou
+    return (f"{cls} {_METRIC_WORDS.get(kind, kind)} AP (%)" + (f", IoU {iou:g}" if iou is not None else "")
+            + f", {difficulty}")
+
+
+def flip_figure(res: AnalysisResult):
+    """The Fig. 2-like figure of the flip experiment (a matplotlib Figure, for :func:`plot_flip` and tests):
+    left, AP against the share of objects whose depth error is flipped, one line per branch; right, AP when
+    the first k branches (named under each bar) are flipped for half of the objects."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+    label = metric_label(res.metric)
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.6))
+    fig.suptitle("Flip experiment (paper Fig. 2): each flipped depth is mirrored about the true depth, "
+                 "then the branches are re-combined", fontsize=10)
     for name, row in res.flip_fraction.items():
-        ax[0].plot([100 * f for f in row], list(row.values()), marker="o", label=name)
-    ax[0].set_xlabel("flipped objects (%)")
-    ax[0].set_ylabel(res.metric.replace("/", " ") + " AP")
-    ax[0].legend(fontsize=8)
+        ax[0].plot([100 * f for f in row], list(row.values()), marker="o", label=BRANCH_LABELS.get(name, name))
+    ax[0].set_title("One branch flipped", fontsize=10)
+    ax[0].set_xlabel("objects whose depth error is flipped (%)")
+    ax[0].set_ylabel(label)
+    ax[0].legend(title="flipped branch", fontsize=8, title_fontsize=8)
     ax[0].grid(alpha=0.3)
-    ax[1].bar([str(k) for k in res.flip_count], list(res.flip_count.values()), color="tab:orange")
-    ax[1].set_xlabel("number of flipped branches (50% of objects)")
-    ax[1].set_ylabel(res.metric.replace("/", " ") + " AP")
+    counts = list(res.flip_count)
+    names = list(res.branches)
+    ticks = [("none" if k == 0 else f"{k}: + {BRANCH_SHORT.get(names[k - 1], names[k - 1])}" if k <= len(names)
+              else str(k)) for k in counts]
+    ax[1].bar(range(len(counts)), list(res.flip_count.values()), color="tab:orange")
+    ax[1].set_xticks(range(len(counts)), ticks, rotation=35, ha="right", fontsize=8)
+    ax[1].set_title("The first k branches flipped, for 50% of the objects", fontsize=10)
+    ax[1].set_xlabel("branches flipped (each bar adds the one named to those before it)")
+    ax[1].set_ylabel(label)
     ax[1].grid(alpha=0.3, axis="y")
     fig.tight_layout()
+    return fig
+
+
+def plot_flip(res: AnalysisResult, path: Path) -> None:
+    """Write :func:`flip_figure` to ``path`` (PNG)."""
+    import matplotlib.pyplot as plt
+
+    fig = flip_figure(res)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

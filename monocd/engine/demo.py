@@ -42,19 +42,12 @@ def _ap_rows(name: str, ap: dict, cls: str = "Car") -> str:
     return f"| {name} | " + " | ".join(vals) + " |"
 
 
-def _captioned(image: np.ndarray, text: str) -> np.ndarray:
-    """``image`` under a black band holding ``text``."""
-    band = np.zeros((22, image.shape[1], 3), dtype=np.uint8)
-    cv2.putText(band, text, (6, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
-    return np.concatenate([band, image], axis=0)
-
-
 def _pictures(cfg, model, device, dataset, preds, out: Path, n: int = 3) -> list[str]:
     from monocd.data.dataset import read_image
     from monocd.data.kitti import read_p2
-    from monocd.engine.pictures import branch_panels
+    from monocd.engine.pictures import branch_panels, horizon_heatmap_picture
     from monocd.geometry import Calibration, horizon_to_plane
-    from monocd.viz import frame_view, overlay_heatmap, side_by_side
+    from monocd.viz import frame_view, side_by_side
     from monocd.viz.scene import display_scale
 
     names = []
@@ -74,11 +67,11 @@ def _pictures(cfg, model, device, dataset, preds, out: Path, n: int = 3) -> list
                                      Calibration(torch.as_tensor(P2)), cfg.decode.camera_height).numpy()
         view = frame_view(bgr, gt, P2, plane=plane, dt=det, keypoints=True, bev=False,
                           scale=display_scale(bgr.shape[0]),
-                          title=f"val {fid}: gt (colour), detections (red), predicted horizon")
+                          title=f"val {fid}: ground truth (class colours), detections (red)")
         order = np.argsort(-rec.score) if rec is not None and len(rec.score) else []
         depths = rec.depths[order] if rec is not None and len(order) else np.zeros((0, len(branch_names)))
         panels = branch_panels(sorted(det, key=lambda o: -(o.score or 0)), depths, branch_names, P2, rgb.shape[1],
-                               gt=gt, side=view.shape[0])
+                               gt=gt, side=view.shape[0], horizon="horizon (predicted)" if plane is not None else None)
         name = f"val_{fid}.png"
         cv2.imwrite(str(out / name), side_by_side(view, panels))
         names.append(name)
@@ -91,15 +84,10 @@ def _pictures(cfg, model, device, dataset, preds, out: Path, n: int = 3) -> list
         heat = torch.sigmoid(o["horizon"][0, 0]).cpu().numpy()
         rgb = read_image(dataset.path("image_2", ids[0], "png"))
         pad = tuple(int(v) for v in sample["pad"][0])
-        over = overlay_heatmap(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), heat, pad=pad, down_ratio=cfg.data.down_ratio)
-        gt_over = overlay_heatmap(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), sample["horizon_heatmap"][0, 0].numpy(),
-                                  pad=pad, down_ratio=cfg.data.down_ratio)
-        k = display_scale(rgb.shape[0])
-        gt_over, over = (cv2.resize(im, (im.shape[1] * k, im.shape[0] * k), interpolation=cv2.INTER_NEAREST)
-                         for im in (gt_over, over))
-        gt_over = _captioned(gt_over, f"val {ids[0]}: horizon heatmap, ground truth")
-        over = _captioned(over, f"val {ids[0]}: horizon heatmap, predicted (sigmoid)")
-        cv2.imwrite(str(out / "horizon_heatmap.png"), side_by_side(gt_over, over))
+        picture = horizon_heatmap_picture(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), sample["horizon_heatmap"][0, 0].numpy(),
+                                          heat, pad=pad, down_ratio=cfg.data.down_ratio,
+                                          scale=display_scale(rgb.shape[0]), frame=f"val {ids[0]}")
+        cv2.imwrite(str(out / "horizon_heatmap.png"), picture)
         names.append("horizon_heatmap.png")
     return names
 
@@ -193,12 +181,14 @@ def run_demo(out: str | Path = "runs/demo", config: str | Path | None = None, ov
         "![flip experiment](flip.png)", "",
         "## Pictures", "",
         "Each `val_*.png`: the front view (ground truth in class colours with keypoints, detections in red with "
-        f"their scores, the predicted horizon), then four bird's-eye views that differ only in the depth used: {PANELS} "
-        "(like the paper's Fig. 5).",
+        f"their class and score, the predicted horizon), then four bird's-eye views that differ only in the depth used: "
+        f"{PANELS} (like the paper's Fig. 5); distances ahead of the camera are marked up their left edges, lateral "
+        "offsets along the bottom, and the first carries the legend.",
         "",
         *[f"![{p}]({p})" for p in pictures], "",
         "`horizon_heatmap.png`: the ground-truth horizon heatmap (left) and the predicted one (right) of the first "
-        "validation frame, both over its image (each panel names the frame).", "",
+        "validation frame, both over its image (each panel names the frame), with a colour bar of the heat values.",
+        "",
         "## Time (s)", "",
         f"Machine probe ({PROBE_NAME}): {probe:.3f} s at the start, {probe_end:.3f} s at the end (times scale "
         "roughly with it; a large difference means the machine's load changed during the run).", "",

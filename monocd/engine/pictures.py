@@ -1,6 +1,8 @@
 """Pictures of predictions: front view + bird's-eye view, per-branch BEV panels (paper Fig. 5), horizon maps.
 
-Thin wrappers over :mod:`monocd.viz` that know about detections with per-branch depths.
+Thin wrappers over :mod:`monocd.viz` that know about detections with per-branch depths. Every picture draws
+detections in the one :data:`~monocd.viz.common.DETECTION_COLOUR` (ground truth in class colours), titles
+every panel and carries a legend on its first bird's-eye panel.
 """
 
 from __future__ import annotations
@@ -13,9 +15,11 @@ import numpy as np
 from monocd.data.kitti import KittiObject
 from monocd.engine.analysis import rebuild_objects
 from monocd.engine.inference import DetectionRecords
-from monocd.viz import class_colour, draw_bev, frame_view, side_by_side
-from monocd.viz.common import HORIZON_COLOUR
-from monocd.viz.legend import draw_legend
+from monocd.viz import draw_bev, frame_view, overlay_heatmap, side_by_side
+from monocd.viz.bev import FONT, text_scale, title_panel
+from monocd.viz.common import DETECTION_COLOUR, as_label_arrays
+from monocd.viz.heatmap import colour_bar
+from monocd.viz.legend import draw_bev_legend, legend_entries
 
 
 def with_depth(objects: Sequence[KittiObject], depths: np.ndarray, P2: np.ndarray) -> list[KittiObject]:
@@ -37,29 +41,40 @@ def prediction_view(image_bgr: np.ndarray, P2: np.ndarray, detections: Sequence[
                     gt=None, plane=None, title: str | None = None) -> np.ndarray:
     """Front view (ground truth if given, detections in red, the predicted horizon) beside the BEV."""
     scale = 2.0 if image_bgr.shape[0] < 300 else 1.0
-    return frame_view(image_bgr, gt, P2, plane=plane, dt=list(detections),
-                      keypoints=gt is not None, title=title, scale=scale)
+    return frame_view(image_bgr, gt, P2, plane=plane, dt=list(detections), keypoints=gt is not None, title=title,
+                      scale=scale, horizon_label="horizon (predicted)")
+
+
+#: Title of each bird's-eye panel of :func:`branch_panels` by depth group (``{n}``: branches averaged).
+PANEL_TITLES = {
+    "z_soft": "z_soft: combined depth",
+    "z_dir": "z_dir: direct depth",
+    "z_key": "z_key: keypoint depth",
+    "z_comp": "z_comp: complementary depth",
+}
 
 
 def branch_panels(detections: Sequence[KittiObject], branch_depths: np.ndarray, branch_names: Sequence[str],
                   P2: np.ndarray, image_width: int, *, gt=None, side: int = 260,
-                  dt_colour: tuple[int, int, int] | None = (60, 60, 255)) -> np.ndarray:
-    """Bird's-eye views that differ only in the depth used: combined, then each branch (paper Fig. 5).
-    ``dt_colour``: the detections' colour (``None``: their class colours)."""
+                  dt_colour: tuple[int, int, int] = DETECTION_COLOUR, horizon: str | None = None) -> np.ndarray:
+    """Bird's-eye views that differ only in the depth used: combined, then each branch group (paper Fig. 5),
+    each titled (:data:`PANEL_TITLES`); the first carries the legend (the ground truth's classes, the
+    detection colour and, given its label ``horizon``, the front view's horizon line)."""
     bev_args = dict(size=(side, side), p2=P2, image_width=image_width, dt_colour=dt_colour)
-    panels = [_titled(draw_bev(gt, list(detections), **bev_args), "z_soft")]
+    first = title_panel(draw_bev(gt, list(detections), **bev_args), PANEL_TITLES["z_soft"])
+    draw_bev_legend(first, legend_entries(as_label_arrays(gt).types, detections=True, horizon=horizon))
+    panels = [first]
 
     def columns(prefix: str) -> list[int]:  # the branches by name: any host's own and complementary ones
         return [j for j, n in enumerate(branch_names) if n.startswith(prefix)]
 
     groups = {"z_dir": columns("direct"), "z_key": columns("key_"), "z_comp": columns("comp_")}
     for name, cols in groups.items():
-        name = f"{name} (mean of {len(cols)})" if len(cols) > 1 else name
         if not cols:  # (with no detections the panel still shows the ground truth)
             continue
+        title = PANEL_TITLES[name] + (f" (mean of {len(cols)})" if len(cols) > 1 else "")
         z = branch_depths[:, cols].mean(axis=1)
-        bev = draw_bev(gt, with_depth(detections, z, P2), **bev_args)
-        panels.append(_titled(bev, name))
+        panels.append(title_panel(draw_bev(gt, with_depth(detections, z, P2), **bev_args), title))
     return side_by_side(*panels)
 
 
@@ -83,28 +98,50 @@ def picture_scale(width: int, height: int) -> float:
 def prediction_picture(image_bgr: np.ndarray, P2: np.ndarray, detections: Sequence[KittiObject], *,
                        classes: Sequence[str], plane=None, title: str | None = None,
                        branch_depths: np.ndarray | None = None, branch_names: Sequence[str] = ()) -> np.ndarray:
-    """The picture of ``monocd predict`` (no ground truth): the front view with the detections in their class
-    colours and the predicted horizon, the bird's-eye view, a legend of ``classes``, and with
-    ``branch_names`` the per-branch bird's-eye views; every panel as tall as the (scaled) front view.
+    """The picture of ``monocd predict`` (no ground truth): the front view with the detections (in the one
+    detection colour, each labelled with its class and score) and the predicted horizon, then either one
+    bird's-eye view or, with ``branch_names``, the per-branch bird's-eye views (:func:`branch_panels`, the
+    first being the combined depth's); every panel titled and as tall as the (scaled) front view, the legend
+    on the first bird's-eye panel. ``classes`` (the model's) are named in the front view's title.
 
     The size depends only on the image size (and whether there are branch panels), so the pictures of a
     clip can make a video: a panel's height is the image height clamped to :data:`PICTURE_HEIGHT_RANGE`.
     """
     H, W = image_bgr.shape[:2]
     scale = picture_scale(W, H)
+    horizon = "horizon (predicted)" if plane is not None else None
+    title = (f"{title}; " if title else "") + "model classes: " + ", ".join(classes)
     view = frame_view(image_bgr, None, P2, plane=plane, dt=list(detections), keypoints=False, title=title,
-                      scale=scale, dt_colour=None)
-    entries = [(name, class_colour(name)) for name in classes]
-    if plane is not None:
-        entries.append(("horizon (predicted)", HORIZON_COLOUR))
-    draw_legend(view, entries)
+                      scale=scale, bev=not branch_names, horizon_label=horizon or "horizon")
     if branch_names:
         depths = branch_depths if branch_depths is not None else np.zeros((len(detections), len(branch_names)))
-        panels = branch_panels(detections, depths, branch_names, P2, W, side=view.shape[0], dt_colour=None)
+        panels = branch_panels(detections, depths, branch_names, P2, W, side=view.shape[0], horizon=horizon)
         view = side_by_side(view, panels)
     return view
 
 
-def _titled(image: np.ndarray, text: str) -> np.ndarray:
-    cv2.putText(image, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-    return image
+def horizon_heatmap_picture(image_bgr: np.ndarray, truth: np.ndarray | None, predicted: np.ndarray, *,
+                            pad: tuple[int, int], down_ratio: int, scale: int = 1, frame: str = "") -> np.ndarray:
+    """The horizon heatmaps ``[Ho, Wo]`` (values in [0, 1]) over the image, ground truth (when given) left of
+    the prediction, each captioned, with a colour bar of the heat values on the right; ``scale`` enlarges
+    small images (nearest-neighbour)."""
+    panels = []
+    for heat, what in ((truth, "ground truth"), (predicted, "predicted (sigmoid)")):
+        if heat is None:
+            continue
+        over = overlay_heatmap(image_bgr, heat, pad=pad, down_ratio=down_ratio)
+        if scale != 1:
+            over = cv2.resize(over, (over.shape[1] * scale, over.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+        panels.append(_captioned(over, f"{frame + ': ' if frame else ''}horizon heatmap, {what}"))
+    bar = colour_bar(panels[0].shape[0], label="horizon heat")
+    return side_by_side(*panels, bar)
+
+
+def _captioned(image: np.ndarray, text: str) -> np.ndarray:
+    """``image`` under a black band holding ``text`` (sized to the image)."""
+    font, thick = text_scale(max(image.shape[0], 300))
+    font *= 0.8
+    (_, th), _ = cv2.getTextSize(text, FONT, font, thick)
+    band = np.zeros((th + 14, image.shape[1], 3), dtype=np.uint8)
+    cv2.putText(band, text, (6, th + 6), FONT, font, (255, 255, 255), thick, cv2.LINE_AA)
+    return np.concatenate([band, image], axis=0)

@@ -9,21 +9,23 @@ import numpy as np
 
 from monocd.data.kitti import KittiObject, LabelArrays, objects_to_arrays
 
-#: BGR colour of every KITTI type (ground truth); predictions are drawn thinner in the same colours
-#: unless a caller asks for one colour.
+#: BGR colour of every KITTI type (ground truth). Picked so that no two of these, the detection colour and the
+#: horizon colour are alike (CIELAB distance >= 30, tests/viz/test_draw.py): legends stay readable.
 CLASS_COLOURS: dict[str, tuple[int, int, int]] = {
-    "Car": (0, 200, 255),  # orange-yellow
-    "Van": (0, 140, 255),
-    "Truck": (0, 90, 230),
+    "Car": (0, 200, 255),  # amber
+    "Van": (0, 120, 255),  # orange
+    "Truck": (20, 80, 150),  # brown
     "Pedestrian": (255, 120, 40),  # blue
-    "Person_sitting": (255, 170, 90),
+    "Person_sitting": (255, 200, 150),  # light blue
     "Cyclist": (60, 220, 60),  # green
-    "Tram": (200, 80, 200),
-    "Misc": (180, 180, 0),
-    "DontCare": (150, 150, 150),
+    "Tram": (210, 70, 190),  # purple
+    "Misc": (0, 140, 120),  # olive
+    "DontCare": (150, 150, 150),  # grey
 }
-DEFAULT_COLOUR: tuple[int, int, int] = (255, 0, 255)
-HORIZON_COLOUR: tuple[int, int, int] = (0, 255, 255)
+DEFAULT_COLOUR: tuple[int, int, int] = (255, 0, 255)  # magenta: a type not listed above
+#: Every picture draws detections in this one colour (red), thinner than the ground truth, with their scores.
+DETECTION_COLOUR: tuple[int, int, int] = (30, 30, 255)
+HORIZON_COLOUR: tuple[int, int, int] = (255, 255, 0)  # cyan
 
 
 def class_colour(name: str) -> tuple[int, int, int]:

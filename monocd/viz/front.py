@@ -16,6 +16,7 @@ import torch
 
 from monocd.data.kitti import KittiObject, LabelArrays
 from monocd.geometry import Calibration, box_keypoints, plane_to_horizon
+from monocd.viz.bev import put_label, text_scale
 from monocd.viz.common import HORIZON_COLOUR, as_label_arrays, class_colour
 
 # 12 box edges plus the two diagonals of the front face (corners 0, 1, 5, 4), which mark the heading.
@@ -41,7 +42,8 @@ def draw_horizon(image: np.ndarray, k: float, b: float, *, colour: tuple[int, in
     if abs(p0[1]) < 1e6 and abs(p1[1]) < 1e6:
         cv2.line(image, p0, p1, colour, thickness, cv2.LINE_AA)
         if label:
-            cv2.putText(image, label, (4, int(round(b)) - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
+            cv2.putText(image, label, (4, int(round(b)) - 4), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.75 * text_scale(image.shape[0])[0], colour, 1, cv2.LINE_AA)
     return image
 
 
@@ -100,7 +102,7 @@ def draw_front(
         keypoints: draw the 8 corners (small dots), bottom centre (filled, white ring) and top centre.
         box2d: draw the labels' 2D boxes too (thin).
         colour: one colour for every box (e.g. predictions); default per class (``CLASS_COLOURS``).
-        scores: write each object's score above its box (for detections).
+        scores: write each object's class and score above its box (for detections).
         copy: draw on a copy (default) instead of in place.
     Returns:
         The drawn image.
@@ -128,6 +130,7 @@ def draw_front(
     edges, visible = _clipped_edges(kp, p2)  # [N, E, 2, 2], [N, E]
     kuv, kdepth = _project(p2, kp)  # [N, 10, 2], [N, 10]
     order = np.argsort(-sub.location[:, 2])  # far first, so near boxes stay on top
+    score_scale = 0.75 * text_scale(out.shape[0])[0]
     for i in order:
         col = colour or class_colour(sub.types[i])
         if box2d:
@@ -150,6 +153,6 @@ def draw_front(
             top = kuv[i][kdepth[i] > _Z_NEAR]
             if len(top):
                 x, y = top[:, 0].min(), top[:, 1].min()
-                cv2.putText(out, f"{sub.score[i]:.2f}", _pt((x, y - 3)), cv2.FONT_HERSHEY_SIMPLEX, 0.4, col, 1,
-                            cv2.LINE_AA)
+                put_label(out, f"{sub.types[i]} {sub.score[i]:.2f}", _pt((x, y - 4)), scale=score_scale, thickness=1,
+                          colour=col)
     return out

@@ -1,4 +1,5 @@
-"""One frame's picture: the front view with ground truth (and detections) next to the bird's-eye view."""
+"""One frame's picture: the front view with ground truth (and detections) next to the bird's-eye view, which
+carries the legend (class colours, the detection colour, the horizon)."""
 
 from __future__ import annotations
 
@@ -11,9 +12,10 @@ import torch
 
 from monocd.data.kitti import KittiObject, LabelArrays
 from monocd.geometry import Calibration
-from monocd.viz.bev import draw_bev
-from monocd.viz.common import as_label_arrays, side_by_side
+from monocd.viz.bev import draw_bev, title_panel
+from monocd.viz.common import DETECTION_COLOUR, as_label_arrays, side_by_side
 from monocd.viz.front import draw_front, horizon_from_plane
+from monocd.viz.legend import draw_bev_legend, legend_entries
 
 #: The bird's-eye view is square, as tall as the front image but at least this many pixels.
 MIN_BEV_SIZE = 400
@@ -61,17 +63,20 @@ def frame_view(
     z_range: tuple[float, float] = (0.0, 80.0),
     gap: int = 4,
     scale: float = 1.0,
-    dt_colour: tuple[int, int, int] | None = (60, 60, 255),
+    dt_colour: tuple[int, int, int] | None = DETECTION_COLOUR,
     bev: bool = True,
+    horizon_label: str = "horizon",
+    bev_title: str = "bird's-eye view",
 ) -> np.ndarray:
-    """Front view (gt boxes, keypoints, the horizon of ``plane`` when given, detections thinner in red)
-    beside a square bird's-eye view of side :func:`bev_side`.
+    """Front view (gt boxes, keypoints, the horizon of ``plane`` when given, detections thinner in red with
+    their class and score) beside a square bird's-eye view of side :func:`bev_side` titled ``bev_title`` and
+    carrying the legend (:func:`~monocd.viz.legend.legend_entries`; the horizon is named ``horizon_label``).
 
     ``scale`` enlarges the front view (image resized, ``P2`` and 2D boxes scaled to match), for small images.
-    ``dt_colour``: one colour for the detections (default red), or ``None`` for their class colours.
+    ``dt_colour``: the detections' one colour (default :data:`~monocd.viz.common.DETECTION_COLOUR`).
     The result is ``max(H', S)`` rows by ``W' + gap + S`` columns for the (scaled) ``H' x W'`` image and BEV
-    side ``S = bev_side(H')``. ``bev=False``: the front view alone (``H' x W'``), for callers that draw their
-    own bird's-eye panels.
+    side ``S = bev_side(H')``. ``bev=False``: the front view alone (``H' x W'``, no legend), for callers that
+    draw their own bird's-eye panels (and the legend on them).
     """
     if scale != 1.0:
         image, p2, gt, dt = _scaled(image, p2, gt, dt, scale)
@@ -81,12 +86,13 @@ def frame_view(
         front = draw_front(front, dt, p2, keypoints=False, colour=dt_colour, thickness=1, scores=True,
                            dontcare=False, copy=False)
     if title:
-        (tw, th), _ = cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
-        cv2.rectangle(front, (0, 0), (tw + 8, th + 8), (0, 0, 0), -1)
-        cv2.putText(front, title, (4, th + 3), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        title_panel(front, title)
     if not bev:
         return front
     side = bev_side(image.shape[0])
     view = draw_bev(gt, dt, size=(side, side), x_range=x_range, z_range=z_range, p2=p2, image_width=image.shape[1],
                     dt_colour=dt_colour)
+    title_panel(view, bev_title)
+    draw_bev_legend(view, legend_entries(as_label_arrays(gt).types, detections=dt is not None,
+                                     horizon=horizon_label if horizon is not None else None))
     return side_by_side(front, view, gap=gap)
