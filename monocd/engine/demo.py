@@ -66,12 +66,12 @@ def _pictures(cfg, model, device, dataset, preds, out: Path, n: int = 3) -> list
             plane = horizon_to_plane(torch.tensor(k_b[0], dtype=torch.float64), torch.tensor(k_b[1], dtype=torch.float64),
                                      Calibration(torch.as_tensor(P2)), cfg.decode.camera_height).numpy()
         view = frame_view(bgr, gt, P2, plane=plane, dt=det, keypoints=True, bev=False,
-                          scale=display_scale(bgr.shape[0]),
+                          horizon_label="horizon (predicted)", scale=display_scale(bgr.shape[0]),
                           title=f"val {fid}: ground truth (class colours), detections (red)")
         order = np.argsort(-rec.score) if rec is not None and len(rec.score) else []
         depths = rec.depths[order] if rec is not None and len(order) else np.zeros((0, len(branch_names)))
         panels = branch_panels(sorted(det, key=lambda o: -(o.score or 0)), depths, branch_names, P2, rgb.shape[1],
-                               gt=gt, side=view.shape[0], horizon="horizon (predicted)" if plane is not None else None)
+                               gt=gt, side=view.shape[0])
         name = f"val_{fid}.png"
         cv2.imwrite(str(out / name), side_by_side(view, panels))
         names.append(name)
@@ -183,7 +183,7 @@ def run_demo(out: str | Path = "runs/demo", config: str | Path | None = None, ov
         "Each `val_*.png`: the front view (ground truth in class colours with keypoints, detections in red with "
         f"their class and score, the predicted horizon), then four bird's-eye views that differ only in the depth used: "
         f"{PANELS} (like the paper's Fig. 5); distances ahead of the camera are marked up their left edges, lateral "
-        "offsets along the bottom, and the first carries the legend.",
+        "offsets along the bottom; the legend is in the front view's top-right corner.",
         "",
         *[f"![{p}]({p})" for p in pictures], "",
         "`horizon_heatmap.png`: the ground-truth horizon heatmap (left) and the predicted one (right) of the first "

@@ -2,7 +2,7 @@
 
 Thin wrappers over :mod:`monocd.viz` that know about detections with per-branch depths. Every picture draws
 detections in the one :data:`~monocd.viz.common.DETECTION_COLOUR` (ground truth in class colours), titles
-every panel and carries a legend on its first bird's-eye panel.
+every panel and carries a legend in the front view's top-right corner.
 """
 
 from __future__ import annotations
@@ -17,9 +17,8 @@ from monocd.engine.analysis import rebuild_objects
 from monocd.engine.inference import DetectionRecords
 from monocd.viz import draw_bev, frame_view, overlay_heatmap, side_by_side
 from monocd.viz.bev import FONT, text_scale, title_panel
-from monocd.viz.common import DETECTION_COLOUR, as_label_arrays
+from monocd.viz.common import DETECTION_COLOUR
 from monocd.viz.heatmap import colour_bar
-from monocd.viz.legend import draw_bev_legend, legend_entries
 
 
 def with_depth(objects: Sequence[KittiObject], depths: np.ndarray, P2: np.ndarray) -> list[KittiObject]:
@@ -56,14 +55,11 @@ PANEL_TITLES = {
 
 def branch_panels(detections: Sequence[KittiObject], branch_depths: np.ndarray, branch_names: Sequence[str],
                   P2: np.ndarray, image_width: int, *, gt=None, side: int = 260,
-                  dt_colour: tuple[int, int, int] = DETECTION_COLOUR, horizon: str | None = None) -> np.ndarray:
+                  dt_colour: tuple[int, int, int] = DETECTION_COLOUR) -> np.ndarray:
     """Bird's-eye views that differ only in the depth used: combined, then each branch group (paper Fig. 5),
-    each titled (:data:`PANEL_TITLES`); the first carries the legend (the ground truth's classes, the
-    detection colour and, given its label ``horizon``, the front view's horizon line)."""
+    each titled (:data:`PANEL_TITLES`; the legend is the front view's, :func:`~monocd.viz.scene.frame_view`)."""
     bev_args = dict(size=(side, side), p2=P2, image_width=image_width, dt_colour=dt_colour)
-    first = title_panel(draw_bev(gt, list(detections), **bev_args), PANEL_TITLES["z_soft"])
-    draw_bev_legend(first, legend_entries(as_label_arrays(gt).types, detections=True, horizon=horizon))
-    panels = [first]
+    panels = [title_panel(draw_bev(gt, list(detections), **bev_args), PANEL_TITLES["z_soft"])]
 
     def columns(prefix: str) -> list[int]:  # the branches by name: any host's own and complementary ones
         return [j for j, n in enumerate(branch_names) if n.startswith(prefix)]
@@ -102,7 +98,7 @@ def prediction_picture(image_bgr: np.ndarray, P2: np.ndarray, detections: Sequen
     detection colour, each labelled with its class and score) and the predicted horizon, then either one
     bird's-eye view or, with ``branch_names``, the per-branch bird's-eye views (:func:`branch_panels`, the
     first being the combined depth's); every panel titled and as tall as the (scaled) front view, the legend
-    on the first bird's-eye panel. ``classes`` (the model's) are named in the front view's title.
+    in the front view. ``classes`` (the model's) are named in its title.
 
     The size depends only on the image size (and whether there are branch panels), so the pictures of a
     clip can make a video: a panel's height is the image height clamped to :data:`PICTURE_HEIGHT_RANGE`.
@@ -115,7 +111,7 @@ def prediction_picture(image_bgr: np.ndarray, P2: np.ndarray, detections: Sequen
                       scale=scale, bev=not branch_names, horizon_label=horizon or "horizon")
     if branch_names:
         depths = branch_depths if branch_depths is not None else np.zeros((len(detections), len(branch_names)))
-        panels = branch_panels(detections, depths, branch_names, P2, W, side=view.shape[0], horizon=horizon)
+        panels = branch_panels(detections, depths, branch_names, P2, W, side=view.shape[0])
         view = side_by_side(view, panels)
     return view
 

@@ -12,9 +12,8 @@ import torch
 from monocd.data.dataset import read_image
 from monocd.engine import build, inference
 from monocd.engine.config import Config
-from monocd.engine.pictures import prediction_view
+from monocd.engine.pictures import horizon_heatmap_picture, prediction_view
 from monocd.models.decode import to_kitti_objects
-from monocd.viz import overlay_heatmap
 
 
 def evaluate_model(cfg: Config, model: torch.nn.Module, device: torch.device, *, split: str) -> dict:
@@ -53,5 +52,6 @@ def log_images(writer, cfg: Config, model: torch.nn.Module, device: torch.device
     writer.add_image("val/detections", cv2.cvtColor(view, cv2.COLOR_BGR2RGB), step, dataformats="HWC")
     if "horizon" in out:
         heat = torch.sigmoid(out["horizon"][0, 0]).cpu().numpy()
-        over = overlay_heatmap(bgr, heat, pad=tuple(int(v) for v in sample["pad"][0]), down_ratio=cfg.data.down_ratio)
+        over = horizon_heatmap_picture(bgr, None, heat, pad=tuple(int(v) for v in sample["pad"][0]),
+                                       down_ratio=cfg.data.down_ratio, frame=f"val {fid}")
         writer.add_image("val/horizon_heatmap", cv2.cvtColor(over, cv2.COLOR_BGR2RGB), step, dataformats="HWC")

@@ -59,13 +59,3 @@ def draw_legend(image: np.ndarray, entries: Sequence[tuple[str, tuple[int, int, 
                     cv2.LINE_AA)
     return image
 
-
-def draw_bev_legend(bev: np.ndarray, entries: Sequence[tuple[str, tuple[int, int, int]]]) -> np.ndarray:
-    """The legend of a bird's-eye panel (:func:`~monocd.viz.bev.draw_bev`), in place: in its bottom-right
-    corner, outside the camera's field of view where no object can be (the far corners hold distant objects),
-    above the lateral scale."""
-    scale, thick = text_scale(min(bev.shape[:2]))
-    (_, th), base = cv2.getTextSize("0", FONT, scale, thick)
-    below = th + base + 10  # the lateral labels' rows
-    draw_legend(bev[: bev.shape[0] - below], entries, corner="bottom-right")
-    return bev

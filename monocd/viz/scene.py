@@ -1,5 +1,6 @@
-"""One frame's picture: the front view with ground truth (and detections) next to the bird's-eye view, which
-carries the legend (class colours, the detection colour, the horizon)."""
+"""One frame's picture: the front view with ground truth (and detections) and the legend (class colours, the
+detection colour, the horizon) in its top-right corner (sky: no box is drawn that high), next to the
+bird's-eye view."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from monocd.geometry import Calibration
 from monocd.viz.bev import draw_bev, title_panel
 from monocd.viz.common import DETECTION_COLOUR, as_label_arrays, side_by_side
 from monocd.viz.front import draw_front, horizon_from_plane
-from monocd.viz.legend import draw_bev_legend, legend_entries
+from monocd.viz.legend import draw_legend, legend_entries
 
 #: The bird's-eye view is square, as tall as the front image but at least this many pixels.
 MIN_BEV_SIZE = 400
@@ -69,14 +70,14 @@ def frame_view(
     bev_title: str = "bird's-eye view",
 ) -> np.ndarray:
     """Front view (gt boxes, keypoints, the horizon of ``plane`` when given, detections thinner in red with
-    their class and score) beside a square bird's-eye view of side :func:`bev_side` titled ``bev_title`` and
-    carrying the legend (:func:`~monocd.viz.legend.legend_entries`; the horizon is named ``horizon_label``).
+    their class and score, the legend of :func:`~monocd.viz.legend.legend_entries` top right, the horizon
+    named ``horizon_label``) beside a square bird's-eye view of side :func:`bev_side` titled ``bev_title``.
 
     ``scale`` enlarges the front view (image resized, ``P2`` and 2D boxes scaled to match), for small images.
     ``dt_colour``: the detections' one colour (default :data:`~monocd.viz.common.DETECTION_COLOUR`).
     The result is ``max(H', S)`` rows by ``W' + gap + S`` columns for the (scaled) ``H' x W'`` image and BEV
-    side ``S = bev_side(H')``. ``bev=False``: the front view alone (``H' x W'``, no legend), for callers that
-    draw their own bird's-eye panels (and the legend on them).
+    side ``S = bev_side(H')``. ``bev=False``: the front view alone (``H' x W'``), for callers that draw their
+    own bird's-eye panels.
     """
     if scale != 1.0:
         image, p2, gt, dt = _scaled(image, p2, gt, dt, scale)
@@ -87,12 +88,12 @@ def frame_view(
                            dontcare=False, copy=False)
     if title:
         title_panel(front, title)
+    draw_legend(front, legend_entries(as_label_arrays(gt).types, detections=dt is not None,
+                                      horizon=horizon_label if horizon is not None else None))
     if not bev:
         return front
     side = bev_side(image.shape[0])
     view = draw_bev(gt, dt, size=(side, side), x_range=x_range, z_range=z_range, p2=p2, image_width=image.shape[1],
                     dt_colour=dt_colour)
     title_panel(view, bev_title)
-    draw_bev_legend(view, legend_entries(as_label_arrays(gt).types, detections=dt is not None,
-                                     horizon=horizon_label if horizon is not None else None))
     return side_by_side(front, view, gap=gap)

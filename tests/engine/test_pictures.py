@@ -10,7 +10,7 @@ import pytest
 from monocd.data.kitti import KittiObject
 from monocd.engine.inference import BRANCHES_MONOCD
 from monocd.engine.pictures import branch_panels, horizon_heatmap_picture, picture_scale, prediction_picture
-from monocd.viz import class_colour
+from monocd.viz import class_colour, frame_view
 from monocd.viz.common import DETECTION_COLOUR, HORIZON_COLOUR
 
 P2 = np.array([[721.5, 0, 609.6, 44.9], [0, 721.5, 172.9, 0.2], [0, 0, 1, 0.003]])
@@ -46,8 +46,8 @@ def test_no_ground_truth_legend_and_one_detection_colour(texts):
         px = part.reshape(-1, 3)
         assert (px == np.array(DETECTION_COLOUR, np.uint8)).all(-1).sum() > 20
         assert not (px == np.array(class_colour("Car"), np.uint8)).all(-1).any()
-    # the legend's swatches (bottom right of the bird's-eye view): detection red and horizon cyan
-    corner = pic[200:, -200:].reshape(-1, 3)
+    # the legend's swatches (top right of the front view, the sky): detection red and horizon cyan
+    corner = pic[:80, 1325 - 260:1325].reshape(-1, 3)
     for colour in (DETECTION_COLOUR, HORIZON_COLOUR):
         assert (corner == np.array(colour, np.uint8)).all(-1).sum() > 20, colour
 
@@ -64,18 +64,27 @@ def test_every_bird_s_eye_panel_is_titled_and_the_first_carries_the_legend(texts
     assert texts.count("+20 m") == 4 and texts.count("10 m") == 4  # each panel's scales
 
 
-def test_val_panels_legend_the_ground_truth_classes_and_detections(texts):
-    """The demo's val pictures: ground truth in class colours (legend per class), detections in the detection
-    colour, the same as in predict pictures."""
+def test_val_pictures_legend_the_ground_truth_classes_and_detections(texts):
+    """The demo's val pictures (front view without its BEV, then the branch panels): ground truth in class
+    colours (legend per class), detections in the detection colour as in predict pictures, every panel titled."""
     gt = [car(2, 20), car(-3, 30, "Cyclist")]
-    panels = branch_panels([car(2.5, 21)], np.full((1, 7), 21.0), BRANCHES_MONOCD, P2, 1242, gt=gt, side=300,
-                           horizon="horizon (predicted)")
-    assert panels.shape == (300, 4 * 300 + 3 * 4, 3)
+    image = np.full((375, 1242, 3), 128, np.uint8)
+    view = frame_view(image, gt, P2, plane=(0.0, -1.0, 0.0, 1.65), dt=[car(2.5, 21)], bev=False, title="val 000001",
+                      horizon_label="horizon (predicted)")
     legend = texts[texts.index("Car"):texts.index("horizon (predicted)") + 1]
     assert legend == ["Car", "Cyclist", "detection (any class)", "horizon (predicted)"]
-    first = panels[:, :300].reshape(-1, 3)
+    corner = view[:90, -260:].reshape(-1, 3)
     for colour in (class_colour("Car"), class_colour("Cyclist"), DETECTION_COLOUR, HORIZON_COLOUR):
-        assert (first == np.array(colour, np.uint8)).all(-1).sum() > 10, colour
+        assert (corner == np.array(colour, np.uint8)).all(-1).sum() > 10, colour
+    texts.clear()
+    panels = branch_panels([car(2.5, 21)], np.full((1, 7), 21.0), BRANCHES_MONOCD, P2, 1242, gt=gt, side=300)
+    assert panels.shape == (300, 4 * 300 + 3 * 4, 3)
+    assert [t for t in texts if t.startswith("z_")] == [
+        "z_soft: combined depth", "z_dir: direct depth", "z_key: keypoint depth (mean of 3)",
+        "z_comp: complementary depth (mean of 3)"]
+    for i in range(4):
+        panel = panels[:, i * 304: i * 304 + 300].reshape(-1, 3)
+        assert (panel == np.array(DETECTION_COLOUR, np.uint8)).all(-1).any(), i
 
 
 def test_horizon_heatmap_picture_has_captions_and_a_colour_bar(texts):

@@ -210,9 +210,11 @@ def test_show_has_a_titled_bev_with_scales_and_a_class_legend(kitti_root: Path, 
     assert "DontCare" not in drawn
     png = cv2.imread(str(out))
     bev = png[:, -MIN_BEV_SIZE:].reshape(-1, 3)
+    legend = png[:110, -MIN_BEV_SIZE - 4 - 260: -MIN_BEV_SIZE - 4].reshape(-1, 3)  # the front view's top right
     for name in ("Car", "Truck", "Cyclist"):
         assert (bev == np.array(CLASS_COLOURS[name], np.uint8)).all(-1).sum() > 20, name
-    assert (bev == np.array(HORIZON_COLOUR, np.uint8)).all(-1).sum() > 20  # the legend's horizon swatch
+        assert (legend == np.array(CLASS_COLOURS[name], np.uint8)).all(-1).sum() > 20, name
+    assert (legend == np.array(HORIZON_COLOUR, np.uint8)).all(-1).sum() > 20
 
 
 def test_frame_view_draws_detections_in_the_detection_colour_with_class_and_score(texts):
