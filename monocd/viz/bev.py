@@ -143,25 +143,34 @@ def draw_bev(
 
 def _draw_scales(canvas: np.ndarray, m: _Mapper, *, x_range: tuple[float, float], z_range: tuple[float, float],
                  grid: float) -> None:
-    """The distance ticks up the left edge and the lateral ticks along the bottom (over the boxes)."""
+    """The distance ticks up the left edge and the lateral ticks along the bottom (over the boxes); the top
+    row is left to the panel's title, and a label that would touch one already written is left out."""
     h, w = canvas.shape[:2]
     scale, thick = text_scale(min(w, h))
-    (_, th), _ = cv2.getTextSize("0", FONT, scale, thick)
+    (_, th), base = cv2.getTextSize("0", FONT, scale, thick)
     bottom = h - 5  # baseline of the lateral labels
+    title_bottom = th + base + 6  # of title_panel's box
     step = _tick_step(grid, (h - 1) / (z_range[1] - z_range[0]), 2.5 * th)
     for z in np.arange(np.ceil(z_range[0] / step) * step, z_range[1] + 1e-9, step):
         py = int(round(float(m(0.0, z)[1])))
-        if z <= z_range[0] or py - 3 < th + 2 or py - 3 > bottom - 2 * th - 4:
-            continue  # the edges, and rows the lateral labels use
+        if z <= z_range[0] or py - 3 - th - 2 <= title_bottom + 1 or py - 3 > bottom - 2 * th - 4:
+            continue  # the bottom edge, the title's row and the lateral labels' row
         put_label(canvas, f"{z:.0f} m", (4, py - 3), scale=scale, thickness=thick)
     (lw, _), _ = cv2.getTextSize(f"-{max(abs(x_range[0]), abs(x_range[1])):.0f} m", FONT, scale, thick)
     step = _tick_step(grid, (w - 1) / (x_range[1] - x_range[0]), 1.4 * lw)
-    for x in np.arange(np.ceil(x_range[0] / step) * step, x_range[1] + 1e-9, step):
+    placed: list[tuple[int, int]] = []  # column spans of the lateral labels written, nearest the camera first
+    ticks = np.arange(np.ceil(x_range[0] / step) * step, x_range[1] + 1e-9, step)
+    for x in sorted(ticks, key=lambda v: (abs(v), v)):
         if abs(x) < 1e-9:
             continue  # the camera dot marks 0
+        text = f"{x:+.0f} m"
         px = int(round(float(m(x, z_range[0])[0])))
-        align = "left" if px < lw else "right" if px > w - 1 - lw else "centre"
-        put_label(canvas, f"{x:+.0f} m", (px, bottom), scale=scale, thickness=thick, align=align)
+        (tw, _), _ = cv2.getTextSize(text, FONT, scale, thick)
+        x0 = int(np.clip(px - tw // 2, 2, max(w - tw - 2, 2)))  # where put_label places it, centred
+        if any(x0 - 8 < b and a < x0 + tw + 8 for a, b in placed):
+            continue
+        box = put_label(canvas, text, (x0, bottom), scale=scale, thickness=thick)
+        placed.append((box[0], box[2]))
 
 
 def title_panel(image: np.ndarray, text: str) -> np.ndarray:
