@@ -2,9 +2,10 @@
 
 ``load_config("configs/monocd_kitti.yaml", ["solver.lr=1e-4"])`` reads the YAML (which may name a
 ``base:`` file it extends), applies the overrides and checks every key and value against the dataclasses
-below. An unknown key, a value of the wrong type or a number outside its allowed range (:data:`RANGES`) is a
-:class:`~monocd.errors.ConfigError` naming the dotted key, the value, what was expected and the file. :func:`monocd.engine.build` maps the result onto the constructors; no module
-below the engine ever sees this object.
+below. An unknown key, a value of the wrong type or a number outside its allowed range (:data:`RANGES`) is
+a :class:`~monocd.errors.ConfigError` naming the dotted key, the value, what was expected and the file.
+:func:`monocd.engine.build` maps the result onto the constructors; no module below the engine ever sees
+this object.
 """
 
 from __future__ import annotations
@@ -221,7 +222,7 @@ RANGES: dict[str, Bounds] = {
     "data.canvas": Bounds(lo=32, multiple=32, why="the backbone's stride-32 maps must tile the canvas exactly"),
     "data.down_ratio": Bounds(lo=4, hi=4, why="the neck's output stride: the network predicts at 1/4 of the canvas"),
     "data.max_objects": _AT_LEAST_ONE,
-    "data.horizon_radius": Bounds(lo=0, why="half-height of the horizon heatmap's Gaussian, output px"),
+    "data.horizon_radius": Bounds(lo=0, why="radius of the horizon heatmap's Gaussian, output px"),
     "data.flip_prob": _PROBABILITY,
     "data.camera_height": Bounds(lo=0, lo_open=True, why="metres above the ground"),
     "data.num_workers": Bounds(lo=0, why="0 loads in the main process"),
