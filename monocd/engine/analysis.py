@@ -407,6 +407,8 @@ def flip_figure(res: AnalysisResult):
     ax[1].set_xlabel("branches flipped (each bar adds the one named to those before it)")
     ax[1].set_ylabel(label)
     ax[1].grid(alpha=0.3, axis="y")
+    for a in ax:
+        a.set_ylim(bottom=0)  # AP is never negative (an all-zero run would centre its axis on 0)
     fig.tight_layout()
     return fig
 

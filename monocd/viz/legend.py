@@ -14,8 +14,8 @@ from monocd.viz.common import CLASS_COLOURS, DETECTION_COLOUR, HORIZON_COLOUR, c
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
-def legend_entries(types: Iterable[str] = (), *, detections: bool = False, horizon: str | None = None
-                   ) -> list[tuple[str, tuple[int, int, int]]]:
+def legend_entries(types: Iterable[str] = (), *, detections: bool = False, horizon: str | None = None,
+                   detection_colour: tuple[int, int, int] = DETECTION_COLOUR) -> list[tuple[str, tuple[int, int, int]]]:
     """``(label, BGR colour)`` of a picture's legend: each ground-truth type drawn (``DontCare`` left out; in
     :data:`CLASS_COLOURS` order, unknown types last), then ``"detection (any class)"`` when detections are
     drawn (one colour for all), then the horizon line labelled ``horizon`` (e.g. ``"horizon (predicted)"``)."""
@@ -23,7 +23,7 @@ def legend_entries(types: Iterable[str] = (), *, detections: bool = False, horiz
     present = sorted({t for t in types if t != "DontCare"}, key=lambda t: (order.get(t, len(order)), t))
     entries = [(t, class_colour(t)) for t in present]
     if detections:
-        entries.append(("detection (any class)", DETECTION_COLOUR))
+        entries.append(("detection (any class)", detection_colour))
     if horizon:
         entries.append((horizon, HORIZON_COLOUR))
     return entries

@@ -64,7 +64,7 @@ def frame_view(
     z_range: tuple[float, float] = (0.0, 80.0),
     gap: int = 4,
     scale: float = 1.0,
-    dt_colour: tuple[int, int, int] | None = DETECTION_COLOUR,
+    dt_colour: tuple[int, int, int] = DETECTION_COLOUR,
     bev: bool = True,
     horizon_label: str = "horizon",
     bev_title: str = "bird's-eye view",
@@ -88,7 +88,7 @@ def frame_view(
                            dontcare=False, copy=False)
     if title:
         title_panel(front, title)
-    draw_legend(front, legend_entries(as_label_arrays(gt).types, detections=dt is not None,
+    draw_legend(front, legend_entries(as_label_arrays(gt).types, detections=dt is not None, detection_colour=dt_colour,
                                       horizon=horizon_label if horizon is not None else None))
     if not bev:
         return front
