@@ -74,18 +74,18 @@ def run(args: argparse.Namespace) -> int:
     from monocd.eval.kitti import evaluate_folders
 
     split = read_split(args.split) if args.split else None
+    check = None
     if not args.no_check:
-        from monocd.data.check import check_label_files
+        def check(labels) -> None:  # on the parse the evaluator reads anyway (monocd.data.check)
+            from monocd.data.check import check_label_files
 
-        gt = Path(args.gt_dir)
-        ids = split if split is not None else sorted(q.stem for q in gt.glob("*.txt"))
-        report = check_label_files([gt / f"{i}.txt" for i in ids], known_types=None)
-        if not report.ok:
-            raise MonocdError("the ground-truth labels have problems (--no-check skips this check):\n"
-                              + report.format(limit=20))
+            report = check_label_files(labels.paths, known_types=None, labels=labels)
+            if not report.ok:
+                raise MonocdError("the ground-truth labels have problems (--no-check skips this check):\n"
+                                  + report.format(limit=20))
     t0 = time.perf_counter()
     result = evaluate_folders(args.gt_dir, args.pred_dir, split, classes=tuple(args.classes),
-                              sampling=args.sampling)
+                              sampling=args.sampling, check_ground_truth=check)
     total = time.perf_counter() - t0
     print(result.format_table())
     print(f"scored {result.num_frames} frames in {result.seconds:.2f} s "

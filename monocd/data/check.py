@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from monocd.data.kitti import KITTI_TYPES, KittiObject, parse_label_line, read_calib, read_plane, read_split
+from monocd.data.kitti import KITTI_TYPES, KittiObject, read_calib, read_plane, read_split
+from monocd.data.label_files import LabelFiles, read_label_files
 from monocd.errors import FileFormatError, MonocdError
 
 #: Occlusion states of the KITTI label format.
@@ -155,7 +156,8 @@ def check_split(root: str | Path, split: str, *, decode_images: bool = False,
     planes_dir = base / "planes"
     check_planes = require_planes or planes_dir.is_dir()
     report = CheckReport(split_file=str(split_path), frames=len(ids))
-    add = report.problems.append
+    frame_problems: list[list[Problem]] = []  # per frame: the report lists them frame by frame
+    sizes: list[tuple[int, int] | None] = []
 
     def guarded(fn, *args):
         try:
@@ -166,6 +168,8 @@ def check_split(root: str | Path, split: str, *, decode_images: bool = False,
 
     seen: set[str] = set()
     for i, fid in enumerate(ids, start=1):
+        frame_problems.append([])
+        add = frame_problems[-1].append
         if fid in seen:
             add(Problem(str(split_path), i, None, f"frame id {fid!r} listed twice"))
         seen.add(fid)
@@ -182,37 +186,63 @@ def check_split(root: str | Path, split: str, *, decode_images: bool = False,
                 plane = guarded(read_plane, plane_path)
                 for fld, msg in plane_problems(plane) if plane is not None else []:
                     add(Problem(str(plane_path), 4, fld, msg))
-        if labelled:
-            _check_label(base / "label_2" / f"{fid}.txt", size, known_types, report)
+        sizes.append(size)
+    if labelled:  # every label file parsed and checked at once
+        labels = read_label_files([base / "label_2" / f"{fid}.txt" for fid in ids], known_types=known_types)
+        per_file, report.objects = label_problems(labels, sizes)
+        for probs, more in zip(frame_problems, per_file):
+            probs.extend(more)
+    report.problems = [p for probs in frame_problems for p in probs]
     return report
 
 
-def _check_label(path: Path, size: tuple[int, int] | None, known_types, report: CheckReport) -> None:
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        report.problems.append(Problem(str(path), None, None, "label file not found"))
-        return
-    for n, raw in enumerate(text.splitlines(), start=1):
-        if not raw.strip():
-            continue
-        try:
-            obj = parse_label_line(raw, path, n, known_types=known_types)
-        except FileFormatError as err:
-            report.problems.append(Problem(err.path, err.line, None, err.message))
-            continue
-        report.objects += obj.type != "DontCare"
-        for fld, msg in object_problems(obj, size):
-            report.problems.append(Problem(str(path), n, fld, msg))
+def label_problems(labels: LabelFiles, sizes: Sequence[tuple[int, int] | None] | None
+                   ) -> tuple[list[list[Problem]], int]:
+    """Per file, its problems in line order (malformed lines, impossible values), and the number of objects
+    that are not ``DontCare``. ``sizes``: each file's image size for the 2D-box bounds (``None``: none).
+
+    The values are screened for all objects at once; :func:`object_problems` words the few flagged ones.
+    """
+    table, file_of, line_of = labels.table()
+    x1, y1, x2, y2 = table.box2d.T  # [N] each
+    suspect = (x2 <= x1) | (y2 <= y1)  # [N]
+    if sizes is not None and len(file_of):
+        known = np.array([s is not None for s in sizes], dtype=bool)[file_of]  # [N]
+        wh = np.array([s if s is not None else (0, 0) for s in sizes], dtype=np.float64).reshape(-1, 2)[file_of]
+        for v, hi in ((x1, wh[:, 0]), (y1, wh[:, 1]), (x2, wh[:, 0]), (y2, wh[:, 1])):
+            suspect |= known & ~((-BOX_SLACK_PX <= v) & (v <= hi + BOX_SLACK_PX))
+    care = np.fromiter((t != "DontCare" for t in table.types), dtype=bool, count=len(table))  # [N]
+    suspect |= care & ((table.dims <= 0).any(axis=1) | (table.location[:, 2] <= 0)
+                       | ~((table.truncated >= 0.0) & (table.truncated <= 1.0))
+                       | ~np.isin(table.occluded, OCCLUSION_STATES))
+    per_file: list[list[tuple[int, Problem]]] = [[] for _ in labels.paths]
+    for k in np.flatnonzero(suspect).tolist():
+        f = int(file_of[k])
+        obj = KittiObject(type=table.types[k], truncated=float(table.truncated[k]),
+                          occluded=int(table.occluded[k]), alpha=float(table.alpha[k]),
+                          box2d=tuple(table.box2d[k].tolist()), dims=tuple(table.dims[k].tolist()),
+                          location=tuple(table.location[k].tolist()), ry=float(table.ry[k]))
+        line = int(line_of[k])
+        for fld, msg in object_problems(obj, sizes[f] if sizes is not None else None):
+            per_file[f].append((line, Problem(str(labels.paths[f]), line, fld, msg)))
+    for f, errors in enumerate(labels.errors):
+        if errors:  # one problem per malformed line, among the others in line order
+            per_file[f] = sorted(per_file[f] + [(e.line or 0, Problem(e.path, e.line, None, e.message))
+                                                for e in errors], key=lambda lp: lp[0])
+    return [[p for _, p in probs] for probs in per_file], int(care.sum())
 
 
 def check_label_files(paths: Sequence[Path], *, sizes: Sequence[tuple[int, int] | None] | None = None,
-                      known_types: Sequence[str] | None = KITTI_TYPES) -> CheckReport:
+                      known_types: Sequence[str] | None = KITTI_TYPES, labels: LabelFiles | None = None
+                      ) -> CheckReport:
     """The label checks of :func:`check_split` on label files alone (``sizes``: each one's image size, for the
-    2D-box bounds; ``None`` skips them)."""
+    2D-box bounds; ``None`` skips them). ``labels``: the files already parsed (:func:`read_label_files` with
+    these ``known_types``), so that a caller that needs them anyway parses them once."""
     report = CheckReport(split_file=f"{len(paths)} label files", frames=len(paths))
-    for i, path in enumerate(paths):
-        _check_label(Path(path), sizes[i] if sizes is not None else None, known_types, report)
+    if labels is None:
+        labels = read_label_files(paths, known_types=known_types)
+    per_file, report.objects = label_problems(labels, sizes)
+    report.problems = [p for probs in per_file for p in probs]
     return report
 
 

@@ -54,14 +54,16 @@ file order only where two of them compete for the same detection (elsewhere orde
 from __future__ import annotations
 
 import json
+import os
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from monocd.data.kitti import LabelArrays, objects_to_arrays, read_label
+from monocd.data.kitti import KITTI_TYPES, LabelArrays
+from monocd.data.label_files import LabelFiles, read_label_files
 from monocd.errors import MonocdError
 from monocd.eval.iou import bev_and_3d_iou_pairs, box2d_overlap_pairs
 
@@ -570,24 +572,25 @@ def _label_ids(folder: Path) -> list[str]:
 
 
 def read_folder(
-    folder: str | Path, ids: Iterable[str], *, results: bool, missing_ok: bool
+    folder: str | Path, ids: Iterable[str], *, results: bool, missing_ok: bool,
+    labels: LabelFiles | None = None,
 ) -> tuple[dict[str, LabelArrays], list[str]]:
     """Read ``<folder>/<id>.txt`` for every id as :class:`LabelArrays`; returns them and the missing ids.
 
     ``results=True`` reads result files (a 16th score field is required). Missing files are an error
-    unless ``missing_ok``.
+    unless ``missing_ok``. All files are parsed at once (:func:`~monocd.data.label_files.read_label_files`);
+    the first bad one raises the error :func:`~monocd.data.kitti.read_label` would. ``labels``: these files
+    already parsed (with any types allowed; the KITTI types are enforced here).
     """
-    folder = Path(folder)
-    out: dict[str, LabelArrays] = {}
-    missing: list[str] = []
-    for i in ids:
-        path = folder / f"{i}.txt"
-        if not path.is_file():
-            if missing_ok:
-                missing.append(i)
-                continue
-            raise MonocdError(f"{path}: label file not found")
-        out[i] = objects_to_arrays(read_label(path, require_score=results))
+    ids = list(ids)
+    if labels is None:
+        base = os.fspath(Path(folder))
+        labels = read_label_files([os.path.join(base, f"{i}.txt") for i in ids], require_score=results)
+    err = labels.first_error(narrow_types=KITTI_TYPES, missing_ok=missing_ok)
+    if err is not None:
+        raise err
+    out = {i: a for i, a, ok in zip(ids, labels.frames, labels.found) if ok}
+    missing = [i for i, ok in zip(ids, labels.found) if not ok]
     return out, missing
 
 
@@ -601,6 +604,7 @@ def evaluate_folders(
     settings: Sequence[str] = SETTINGS,
     overlaps: Mapping[str, Mapping[str, float]] = OVERLAPS,
     sampling: str = "devkit",
+    check_ground_truth: Callable[[LabelFiles], None] | None = None,
 ) -> KittiEvalResult:
     """Score a folder of KITTI result files (``<id>.txt``, 16 fields with the score) against ``label_2``.
 
@@ -608,24 +612,31 @@ def evaluate_folders(
     frames are not read), else every ``*.txt`` of ``gt_dir`` (then a result file without ground truth is
     an error). A frame without a result file has no detections; the count of such frames is added to
     ``flags``. ``sampling`` as in :func:`evaluate`. A malformed result line raises
-    :class:`~monocd.errors.FileFormatError` naming file and line.
+    :class:`~monocd.errors.FileFormatError` naming file and line. ``check_ground_truth`` is called with the
+    parsed ground-truth files (any type allowed) before anything else uses them, e.g. the label check of
+    ``monocd eval`` (:func:`monocd.data.check.check_label_files`), so the files are parsed only once.
     """
     gt_dir, pred_dir = Path(gt_dir), Path(pred_dir)
     for p, what in ((gt_dir, "ground-truth"), (pred_dir, "prediction")):
         if not p.is_dir():
             raise MonocdError(f"{p}: {what} folder not found")
+    extra: list[str] = []
     if split_ids is None:
         ids = _label_ids(gt_dir)
         if not ids:
             raise MonocdError(f"{gt_dir}: no label files (*.txt)")
         known = set(ids)
         extra = [i for i in _label_ids(pred_dir) if i not in known]
-        if extra:
-            raise MonocdError(f"{pred_dir}: {len(extra)} result file(s) have no ground truth in {gt_dir}, "
-                              f"e.g. {extra[0]}.txt (pass a split to evaluate a subset)")
     else:
         ids = list(dict.fromkeys(split_ids))
-    gt, _ = read_folder(gt_dir, ids, results=False, missing_ok=False)
+    base = os.fspath(gt_dir)
+    gt_files = read_label_files([os.path.join(base, f"{i}.txt") for i in ids], known_types=None)
+    if check_ground_truth is not None:
+        check_ground_truth(gt_files)
+    if extra:
+        raise MonocdError(f"{pred_dir}: {len(extra)} result file(s) have no ground truth in {gt_dir}, "
+                          f"e.g. {extra[0]}.txt (pass a split to evaluate a subset)")
+    gt, _ = read_folder(gt_dir, ids, results=False, missing_ok=False, labels=gt_files)
     dt, missing = read_folder(pred_dir, ids, results=True, missing_ok=True)
     result = evaluate(gt, dt, classes, metrics=metrics, settings=settings, overlaps=overlaps,
                       sampling=sampling)
