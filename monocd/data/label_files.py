@@ -276,7 +276,7 @@ def _numbers(big: bytes, b: np.ndarray, start: np.ndarray, end: np.ndarray, toke
     n = len(start)
     value = np.full(n, np.nan)
     numeric = np.ones(n, dtype=bool)
-    numeric[0] = False
+    numeric[:1] = False
     numeric[1:] = token_line[1:] == token_line[:-1]  # the first token of a line is its type
     idx = np.flatnonzero(numeric)  # [M]
     s, e = start[idx], end[idx]

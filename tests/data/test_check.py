@@ -2,6 +2,7 @@
 
 import shutil
 
+import numpy as np
 import pytest
 
 from monocd.cli import main
@@ -92,3 +93,68 @@ def test_show_and_folder_eval_refuse_a_negative_dimension(root, tmp_path, capsys
     assert not (tmp_path / "x.png").exists()
     assert main(["eval", "--gt-dir", str(root / "training" / "label_2"), "--pred-dir", str(tmp_path)]) == 2
     assert f"{label}:1: h: " in capsys.readouterr().err
+
+
+def _per_line_check(paths, sizes, known_types):
+    """The label check as it was written before the bulk reader: each line parsed, then its values checked."""
+    from monocd.data.check import Problem, object_problems
+    from monocd.data.kitti import parse_label_line
+
+    problems, objects = [], 0
+    for path, size in zip(paths, sizes):
+        if not path.is_file():
+            problems.append(Problem(str(path), None, None, "label file not found"))
+            continue
+        for n, raw in enumerate(path.read_text().splitlines(), start=1):
+            if not raw.strip():
+                continue
+            try:
+                obj = parse_label_line(raw, path, n, known_types=known_types)
+            except FileFormatError as err:
+                problems.append(Problem(err.path, err.line, None, err.message))
+                continue
+            objects += obj.type != "DontCare"
+            problems += [Problem(str(path), n, f, m) for f, m in object_problems(obj, size)]
+    return problems, objects
+
+
+def test_the_vectorised_label_check_reports_what_the_per_line_check_did(tmp_path):
+    """Random objects on and around every bound (box edges and image borders with their 1 px slack, zero and
+    negative sizes, z = 0, truncation 0 / 1, occlusion -1..4), every type, DontCare placeholders, malformed
+    lines among them, images of two sizes or none: the same problems in the same order, the same count."""
+    from monocd.data.check import check_label_files
+    from monocd.data.kitti import KITTI_TYPES
+
+    rng = np.random.default_rng(3)
+    edge = {"x": [-1.01, -1.0, 0.0, 600.0, 1242.0, 1243.0, 1243.01],
+            "y": [-1.01, -1.0, 0.0, 180.0, 375.0, 376.0, 376.5],
+            "size": [-0.0, 0.0, -1.0, 0.01, 1.5], "z": [-1000.0, -0.0, 0.0, 0.01, 30.0],
+            "t": [-0.01, -0.0, 0.0, 0.5, 1.0, 1.01, -1.0]}
+    paths, sizes = [], []
+    for f in range(40):
+        lines = []
+        for _ in range(rng.integers(0, 12)):
+            if rng.uniform() < 0.08:
+                lines.append(GOOD.replace("58.49", "zz") if rng.uniform() < 0.5 else "Car 1 2 3")
+                continue
+            def pick(key, good):  # mostly a good value, so that many objects have a single problem
+                return rng.choice(edge[key]) if rng.uniform() < 0.2 else good
+
+            x1, x2, y1, y2 = pick("x", 100.0), pick("x", 200.0), pick("y", 150.0), pick("y", 190.0)
+            h, w, l = pick("size", 1.5), pick("size", 1.6), pick("size", 3.9)
+            occ = rng.integers(-1, 5) if rng.uniform() < 0.2 else 1
+            v = [pick("t", 0.5), occ, 0.3, x1, y1, x2, y2, h, w, l, 1.0, 1.6, pick("z", 30.0), 0.1]
+            t = KITTI_TYPES[rng.integers(len(KITTI_TYPES))]
+            lines.append(" ".join([t, *(f"{x:g}" for x in v)]))
+        path = tmp_path / f"{f:06d}.txt"
+        if f != 5:  # one missing file
+            path.write_text("\n".join(lines) + "\n")
+        paths.append(path)
+        sizes.append([None, (1242, 375), (640, 480)][f % 3])
+    for known_types in (KITTI_TYPES, None):
+        for sz in (sizes, None):
+            report = check_label_files(paths, sizes=sz, known_types=known_types)
+            want, objects = _per_line_check(paths, sz or [None] * len(paths), known_types)
+            assert report.problems == want and report.objects == objects
+            fields = {"x1", "y2", "h", "z", "truncated", "occluded", None} if sz else {"x2", "z", "occluded", None}
+            assert len(want) > 30 and {p.field for p in want} >= fields
