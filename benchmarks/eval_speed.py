@@ -7,12 +7,17 @@ the part of the projected box outside the image, occlusion 0/1/2). Detections pe
 (depth-proportional location noise, size, yaw with occasional flips, 2D box jitter, 10-30 % missed, about
 4 false positives per frame, scores correlated with the error). Seeded, so every run scores the same set.
 
-    .venv/bin/python benchmarks/eval_speed.py [--frames 3769] [--repeat 3] [--seed 0] [--files DIR]
+    .venv/bin/python benchmarks/eval_speed.py [--frames 3769] [--repeat 3] [--process-repeat 3] [--seed 0]
+                                              [--files DIR]
 
-Prints one JSON object: the evaluation wall time of each repeat (generation not counted), the median, a
-few AP values as a sanity check, and the machine. ``--files DIR`` also writes the set as KITTI label /
-result files under DIR and times ``evaluate_folders`` (reading the 2 x 3769 files included), i.e. what
-``monocd eval --gt-dir DIR/label_2 --pred-dir DIR/pred`` costs.
+Prints one JSON object: the in-process scoring time of each repeat (``evaluate`` on the in-memory set,
+generation not counted), the median, a few AP values as a sanity check, and the machine. The set is also
+written as KITTI label / result files (under ``--files DIR``, else a temporary folder removed at the end)
+and timed twice more: ``evaluate_folders`` in this process (reading the 2 x 3769 files included), and the
+whole command ``monocd eval --gt-dir DIR/label_2 --pred-dir DIR/pred`` as a fresh process (interpreter
+start, imports, the label check, reading, scoring, printing), wall and CPU time of each repeat. The ratio
+``process_over_scoring`` (median process wall time / median in-process scoring time) is what issue #23
+asks to bring to 2 or below; ``startup_s`` is the part that is only the interpreter and the imports.
 """
 
 from __future__ import annotations
@@ -20,7 +25,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
+import shutil
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 import numpy as np
@@ -163,41 +173,79 @@ def write_folder(folder, frames: dict[str, LabelArrays], with_score: bool) -> No
             f.write("".join(ln + "\n" for ln in lines))
 
 
+def time_process(argv: list[str], repeat: int) -> dict:
+    """Wall and CPU time (user + system of the child) of ``argv`` run ``repeat`` times as a fresh process."""
+    walls, cpus, outputs = [], [], []
+    for _ in range(repeat):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t = time.perf_counter()
+        out = subprocess.run(argv, capture_output=True, text=True, check=False)
+        walls.append(time.perf_counter() - t)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+        if out.returncode != 0:
+            raise SystemExit(f"{' '.join(argv)} failed ({out.returncode}):\n{out.stderr[-2000:]}")
+        outputs.append(out.stdout)
+    return {"seconds": [round(w, 3) for w in walls], "median_s": round(statistics.median(walls), 3),
+            "cpu_s": [round(c, 3) for c in cpus], "median_cpu_s": round(statistics.median(cpus), 3),
+            "stdout": outputs[-1]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=3769)
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=3, help="in-process scoring repeats")
+    parser.add_argument("--process-repeat", type=int, default=3, help="whole-process runs of monocd eval")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--files", default=None, help="also write KITTI files here and time evaluate_folders")
+    parser.add_argument("--files", default=None, help="write the KITTI files here (default: a temporary folder)")
     args = parser.parse_args()
+    load_before = os.getloadavg()[0]
     t0 = time.perf_counter()
     gt, dt = make_set(args.frames, args.seed)
     gen_s = time.perf_counter() - t0
-    times, result = [], None
+    times, cpu, result = [], [], None
     for _ in range(args.repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         result = evaluate(gt, dt)
         times.append(time.perf_counter() - t)
-    files = None
-    if args.files:
-        write_folder(os.path.join(args.files, "label_2"), gt, with_score=False)
-        write_folder(os.path.join(args.files, "pred"), dt, with_score=True)
+        cpu.append(time.process_time() - c)
+    folder = args.files or tempfile.mkdtemp(prefix="monocd_eval_speed_")
+    try:
+        gt_dir, pred_dir = os.path.join(folder, "label_2"), os.path.join(folder, "pred")
+        write_folder(gt_dir, gt, with_score=False)
+        write_folder(pred_dir, dt, with_score=True)
         t = time.perf_counter()
-        res_f = evaluate_folders(os.path.join(args.files, "label_2"), os.path.join(args.files, "pred"))
+        res_f = evaluate_folders(gt_dir, pred_dir)
         car = res_f.ap["Car"]["strict"]["3d"]["R40"]
         files = {"total_s": round(time.perf_counter() - t, 3), "scoring_s": round(res_f.seconds, 3),
                  "car_3d_R40_strict": {k: round(v, 3) for k, v in car.items()}}
+        command = [sys.executable, "-m", "monocd.cli", "eval", "--gt-dir", gt_dir, "--pred-dir", pred_dir]
+        proc = time_process(command, args.process_repeat)
+        reported = [ln for ln in proc.pop("stdout").splitlines() if ln.startswith("scored ")]
+        startup = time_process([sys.executable, "-c", "import monocd.cli; monocd.cli.build_parser()"],
+                               args.process_repeat)
+        proc.update(command="monocd eval --gt-dir DIR/label_2 --pred-dir DIR/pred", reported=reported[-1:],
+                    startup_s=startup["median_s"], startup_cpu_s=startup["median_cpu_s"])
+    finally:
+        if args.files is None:
+            shutil.rmtree(folder, ignore_errors=True)
     n_gt = sum(len(a) for a in gt.values())
     n_dt = sum(len(a) for a in dt.values())
+    median_s = statistics.median(times)
     print(json.dumps({
         "benchmark": "eval_speed", "frames": args.frames, "gt_objects": n_gt, "detections": n_dt,
-        "classes": 3, "metrics": 4, "settings": 2, "recall_points": ["R40", "R11"],
-        "seconds": [round(t, 3) for t in times], "median_s": round(statistics.median(times), 3),
-        "generate_s": round(gen_s, 2), "from_files": files,
+        "label_lines": n_gt + n_dt, "classes": 3, "metrics": 4, "settings": 2, "recall_points": ["R40", "R11"],
+        "seconds": [round(t, 3) for t in times], "median_s": round(median_s, 3),
+        "cpu_s": [round(c, 3) for c in cpu], "median_cpu_s": round(statistics.median(cpu), 3),
+        "generate_s": round(gen_s, 2), "from_files": files, "process": proc,
+        "process_over_scoring": round(proc["median_s"] / median_s, 2),
+        "process_over_scoring_cpu": round(proc["median_cpu_s"] / statistics.median(cpu), 2),
+        "goal_process_over_scoring": 2.0,
         "car_3d_R40_strict": {k: round(v, 3) for k, v in result.ap["Car"]["strict"]["3d"]["R40"].items()},
         "car_bbox_R40_strict": {k: round(v, 3) for k, v in result.ap["Car"]["strict"]["bbox"]["R40"].items()},
         "pedestrian_3d_R40_strict": {k: round(v, 3) for k, v in
                                      result.ap["Pedestrian"]["strict"]["3d"]["R40"].items()},
+        "load_avg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # other jobs on the cores
         "machine": machine_info("cpu"),
     }))
 

@@ -22,8 +22,8 @@ conversion).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -50,24 +50,49 @@ _CLASS[ord(".")], _CLASS[ord("-")], _CLASS[ord("+")] = 1, 2, 3
 _POW10 = 10.0 ** np.arange(_MAX_WIDTH + 2)
 
 
-@dataclass
 class LabelFiles:
     """Label files parsed together, ``F`` files in the order asked for.
 
     ``frames[i]`` holds the objects of the lines of file ``i`` that parsed (all of them in a good file),
     ``lines[i]`` their 1-based line numbers, ``errors[i]`` one error per malformed line in line order (or
-    the single "label file not found" of a missing file; ``found[i]`` is then ``False``). ``known_types`` and
-    ``require_score`` are the options the files were parsed with.
+    the single "label file not found" of a missing file; ``found[i]`` is then ``False``). :meth:`table` has
+    every object in one :class:`LabelArrays`, which is how the bulk parser makes them: the per-file views are
+    only made when asked for. ``known_types`` and ``require_score`` are the options of the parse.
     """
 
-    paths: list[str | Path]
-    frames: list[LabelArrays]
-    lines: list[np.ndarray]  # [F] of [N_i] int64
-    errors: list[list[FileFormatError]]
-    found: list[bool]
-    known_types: tuple[str, ...] | None
-    require_score: bool
-    _table: tuple[LabelArrays, np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    def __init__(self, paths: list[str | Path], errors: list[list[FileFormatError]], found: list[bool], *,
+                 known_types: tuple[str, ...] | None, require_score: bool,
+                 table: tuple[LabelArrays, np.ndarray, np.ndarray] | None = None,
+                 frames: list[LabelArrays] | None = None, lines: list[np.ndarray] | None = None) -> None:
+        self.paths, self.errors, self.found = paths, errors, found
+        self.known_types, self.require_score = known_types, require_score
+        self._table, self._frames, self._lines = table, frames, lines
+
+    @property
+    def frames(self) -> list[LabelArrays]:
+        if self._frames is None:
+            self._frames, self._lines = _split(*self.table(), len(self.paths))
+        return self._frames
+
+    @property
+    def lines(self) -> list[np.ndarray]:  # [F] of [N_i] int64
+        if self._lines is None:
+            self._frames, self._lines = _split(*self.table(), len(self.paths))
+        return self._lines
+
+    def table(self) -> tuple[LabelArrays, np.ndarray, np.ndarray]:
+        """Every object of every file in one :class:`LabelArrays` ([N]), its file index [N] and line [N]."""
+        if self._table is None:
+            frames, lines = self._frames, self._lines
+            counts = [len(a) for a in frames]
+            table = LabelArrays(
+                types=[t for a in frames for t in a.types],
+                **{name: np.concatenate([getattr(a, name) for a in frames]) if frames
+                   else getattr(objects_to_arrays([]), name)
+                   for name in ("truncated", "occluded", "alpha", "box2d", "dims", "location", "ry", "score")})
+            line = np.concatenate(lines) if lines else np.zeros(0, dtype=np.int64)
+            self._table = table, np.repeat(np.arange(len(frames)), counts), line.reshape(sum(counts))
+        return self._table
 
     def first_error(self, *, narrow_types: Sequence[str] | None = None, missing_ok: bool = False
                     ) -> FileFormatError | None:
@@ -78,14 +103,18 @@ class LabelFiles:
         with any type allowed, then scores it with the KITTI types); the file with the first offending line
         is then read again by the per-line reader, so that the error is exactly its message.
         """
-        narrow = None if narrow_types is None else frozenset(narrow_types)
+        unknown: set[int] = set()
+        if narrow_types is not None:
+            table, file_of, _ = self.table()
+            narrow = frozenset(narrow_types)
+            odd = np.fromiter((t not in narrow for t in table.types), dtype=bool, count=len(table))
+            unknown = set(file_of[odd].tolist())
         for i, path in enumerate(self.paths):
             if not self.found[i]:
                 if missing_ok:
                     continue
                 return self.errors[i][0]
-            if narrow is not None and not narrow.issuperset(self.frames[i].types):
-                # the first offending line is an unknown type or the first error found at parse time
+            if i in unknown:  # the first offending line is an unknown type or the first error found at parse time
                 try:
                     read_label(path, require_score=self.require_score, known_types=tuple(narrow_types))
                 except FileFormatError as err:
@@ -94,19 +123,21 @@ class LabelFiles:
                 return self.errors[i][0]
         return None
 
-    def table(self) -> tuple[LabelArrays, np.ndarray, np.ndarray]:
-        """Every object of every file in one :class:`LabelArrays` ([N]), its file index [N] and line [N]."""
-        if self._table is None:
-            counts = [len(a) for a in self.frames]
-            n = sum(counts)
-            table = LabelArrays(
-                types=[t for a in self.frames for t in a.types],
-                **{name: np.concatenate([getattr(a, name) for a in self.frames]) if self.frames
-                   else getattr(objects_to_arrays([]), name)
-                   for name in ("truncated", "occluded", "alpha", "box2d", "dims", "location", "ry", "score")})
-            lines = np.concatenate(self.lines) if self.lines else np.zeros(0, dtype=np.int64)
-            self._table = table, np.repeat(np.arange(len(self.frames)), counts), lines.reshape(n)
-        return self._table
+
+def _split(table: LabelArrays, file_of: np.ndarray, line_of: np.ndarray, n_files: int
+           ) -> tuple[list[LabelArrays], list[np.ndarray]]:
+    """Per-file views of a table whose rows are sorted by file."""
+    bounds = np.cumsum(np.bincount(file_of, minlength=n_files)).tolist()
+    frames, lines = [], []
+    lo = 0
+    for hi in bounds:
+        frames.append(LabelArrays(types=table.types[lo:hi], truncated=table.truncated[lo:hi],
+                                  occluded=table.occluded[lo:hi], alpha=table.alpha[lo:hi],
+                                  box2d=table.box2d[lo:hi], dims=table.dims[lo:hi],
+                                  location=table.location[lo:hi], ry=table.ry[lo:hi], score=table.score[lo:hi]))
+        lines.append(line_of[lo:hi])
+        lo = hi
+    return frames, lines
 
 
 def read_label_files(
@@ -121,30 +152,41 @@ def read_label_files(
     paths = list(paths)  # kept as given (str or Path): making 7538 Path objects costs more than parsing
     types = None if known_types is None else tuple(known_types)
     if not paths:
-        return LabelFiles(paths=[], frames=[], lines=[], errors=[], found=[], known_types=types,
-                          require_score=require_score)
+        return LabelFiles([], [], [], known_types=types, require_score=require_score, frames=[], lines=[])
     raw: list[bytes] = [b""] * len(paths)
     found = [True] * len(paths)
     for i, path in enumerate(paths):
         try:
-            with open(path, "rb") as f:
-                data = f.read()
+            data = _read_bytes(path)
         except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
             found[i] = False
             continue
         if b"\r" in data:  # text-mode reading (universal newlines), as read_text does
             data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
         raw[i] = data
-    frames, lines, exact, table = _parse_fast(raw, require_score=require_score, known_types=types)
-    errors: list[list[FileFormatError]] = [[] for _ in paths]
-    for i in np.flatnonzero(~np.asarray(found, dtype=bool)):
-        errors[i] = [FileFormatError(paths[i], None, _NOT_FOUND)]
-        frames[i], lines[i] = objects_to_arrays([]), np.zeros(0, dtype=np.int64)
-    for i in exact:
+    table, exact = _parse_fast(raw, require_score=require_score, known_types=types)
+    errors: list[list[FileFormatError]] = [[] if ok else [FileFormatError(p, None, _NOT_FOUND)]
+                                           for p, ok in zip(paths, found)]
+    if not exact:
+        return LabelFiles(paths, errors, found, known_types=types, require_score=require_score, table=table)
+    frames, lines = _split(*table, len(paths))
+    for i in sorted(exact):
         if found[i]:
             frames[i], lines[i], errors[i] = _parse_exact(paths[i], require_score=require_score, known_types=types)
-    return LabelFiles(paths=paths, frames=frames, lines=lines, errors=errors, found=found, known_types=types,
-                      require_score=require_score, _table=None if exact else table)
+    return LabelFiles(paths, errors, found, known_types=types, require_score=require_score, frames=frames,
+                      lines=lines)
+
+
+def _read_bytes(path: str | Path) -> bytes:
+    """The file's bytes with the fewest Python objects on the way (half the time of ``open(...).read()``)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        chunks = [os.read(fd, 1 << 16)]
+        while len(chunks[-1]) == 1 << 16:
+            chunks.append(os.read(fd, 1 << 16))
+    finally:
+        os.close(fd)
+    return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
 
 def _parse_exact(path: str | Path, *, require_score: bool, known_types: tuple[str, ...] | None
@@ -176,9 +218,9 @@ def _file_of(positions: np.ndarray, file_start: np.ndarray) -> np.ndarray:
 
 
 def _parse_fast(raw: list[bytes], *, require_score: bool, known_types: tuple[str, ...] | None
-                ) -> tuple[list[LabelArrays], list[np.ndarray], set[int], tuple]:
-    """Every file's objects and lines, the set of files the per-line parser must redo, and all objects in
-    one table (as :meth:`LabelFiles.table`).
+                ) -> tuple[tuple[LabelArrays, np.ndarray, np.ndarray], set[int]]:
+    """All objects in one table with their file and line (as :meth:`LabelFiles.table`), and the set of
+    files the per-line parser must redo.
 
     The files are joined with a newline between them (a line never spans two files), after a few spaces of
     padding so that right-aligned windows of the number parser never start before the buffer.
@@ -235,28 +277,13 @@ def _parse_fast(raw: list[bytes], *, require_score: bool, known_types: tuple[str
         unknown = np.fromiter((t not in known for t in type_names), dtype=bool, count=len(type_names))
         exact.update(np.unique(row_file[unknown]).tolist())
 
-    # split per file
-    n_rows = np.bincount(row_file, minlength=n_files)  # [F]
-    bounds = np.cumsum(n_rows).tolist()
-    truncated = np.ascontiguousarray(fields[:, 0])
-    occ = np.where(bad_row, 0.0, occluded).astype(np.int64)  # bad rows: redone by the exact parser
-    alpha = np.ascontiguousarray(fields[:, 2])
-    box2d = np.ascontiguousarray(fields[:, 3:7])
-    dims = np.ascontiguousarray(fields[:, 7:10])
-    location = np.ascontiguousarray(fields[:, 10:13])
-    ry = np.ascontiguousarray(fields[:, 13])
-    frames: list[LabelArrays] = []
-    lines: list[np.ndarray] = []
-    lo = 0
-    for hi in bounds:
-        frames.append(LabelArrays(types=type_names[lo:hi], truncated=truncated[lo:hi], occluded=occ[lo:hi],
-                                  alpha=alpha[lo:hi], box2d=box2d[lo:hi], dims=dims[lo:hi],
-                                  location=location[lo:hi], ry=ry[lo:hi], score=score[lo:hi]))
-        lines.append(row_line[lo:hi])
-        lo = hi
-    table = LabelArrays(types=type_names, truncated=truncated, occluded=occ, alpha=alpha, box2d=box2d,
-                        dims=dims, location=location, ry=ry, score=score)
-    return frames, lines, exact, (table, row_file, row_line)
+    table = LabelArrays(
+        types=type_names, truncated=np.ascontiguousarray(fields[:, 0]),
+        occluded=np.where(bad_row, 0.0, occluded).astype(np.int64),  # bad rows: redone by the exact parser
+        alpha=np.ascontiguousarray(fields[:, 2]), box2d=np.ascontiguousarray(fields[:, 3:7]),
+        dims=np.ascontiguousarray(fields[:, 7:10]), location=np.ascontiguousarray(fields[:, 10:13]),
+        ry=np.ascontiguousarray(fields[:, 13]), score=score)
+    return (table, row_file, row_line), exact
 
 
 def _type_tokens(big: bytes, start: np.ndarray, end: np.ndarray) -> list[str]:
@@ -285,10 +312,11 @@ def _numbers(big: bytes, b: np.ndarray, start: np.ndarray, end: np.ndarray, toke
     width = int(length[fits].max()) if fits.any() else 0
     ln = np.minimum(length, 255).astype(np.uint8)
     m = len(idx)
-    mantissa = np.zeros(m)  # the digits read as an integer, the point as a 0 digit (exact: < 2**53)
+    mantissa = np.zeros(m)  # the digits read as an integer (exact: below 2**53)
     n_digits = np.zeros(m, dtype=np.uint8)  # digits and points
     n_points = np.zeros(m, dtype=np.uint8)
     point_at = np.zeros(m, dtype=np.uint8)  # digits right of the point
+    seen_point = np.zeros(m, dtype=bool)
     negative = np.zeros(m, dtype=bool)
     bad = ~fits
     last = e - 1
@@ -299,21 +327,17 @@ def _numbers(big: bytes, b: np.ndarray, start: np.ndarray, end: np.ndarray, toke
         lead = ln == j + 1
         digit = (cls == 0) & inside
         point = (cls == 1) & inside
-        mantissa += ((c - np.uint8(48)) * digit) * _POW10[j]
+        weight = np.where(seen_point, _POW10[j - 1], _POW10[j]) if j else _POW10[0]  # digits left of the point
+        mantissa += ((c - np.uint8(48)) * digit) * weight
         n_digits += digit | point
         n_points += point
         np.putmask(point_at, point, np.uint8(j))
+        seen_point |= point
         negative |= lead & (cls == 2)
         bad |= inside & ((cls == 4) | ((cls >= 2) & ~lead))
     bad |= (n_points > 1) | (n_digits == n_points) | (n_digits > _MAX_DIGITS)
-    # drop the point's 0 digit: mantissa = (digits left of it) * 10**k + (the k digits right of it); fmod
-    # is exact and so are the sums and the division by 10 of a multiple of 10 (integers below 2**53)
-    has_point = n_points == 1
-    k = point_at.astype(np.intp)
-    low = np.fmod(mantissa, _POW10[k])
-    high = (mantissa - np.fmod(mantissa, _POW10[k + 1])) / 10.0
-    parsed = np.where(has_point, (high + low) / _POW10[k], mantissa)
-    parsed = np.where(negative, -parsed, parsed)
+    parsed = mantissa / _POW10.take(point_at)  # correctly rounded: both exact, k <= 14
+    np.negative(parsed, out=parsed, where=negative)
     for i in np.flatnonzero(bad).tolist():  # not plain decimals: float decides
         try:
             parsed[i] = float(big[s[i]:e[i]].decode("ascii", "replace"))

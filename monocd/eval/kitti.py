@@ -206,6 +206,15 @@ def _flatten(frames: Sequence[LabelArrays | None]) -> _Flat:
     )
 
 
+def _flat_of(files: LabelFiles) -> _Flat:
+    """The :class:`_Flat` of parsed label files (file ``i`` is frame ``i``): what :func:`_flatten` makes of
+    their per-file frames, without making them."""
+    table, file_of, _ = files.table()
+    return _Flat(frame=file_of.astype(np.int64), type_lower=np.array([t.lower() for t in table.types], dtype=object),
+                 truncated=table.truncated, occluded=table.occluded.astype(np.float64), alpha=table.alpha,
+                 box2d=table.box2d, dims=table.dims, location=table.location, ry=table.ry, score=table.score)
+
+
 def _frame_pairs(frame_a: np.ndarray, frame_b: np.ndarray, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
     """All pairs (i, j) with ``frame_a[i] == frame_b[j]``; both inputs sorted; pairs ordered by (i, j)."""
     count_b = np.bincount(frame_b, minlength=n_frames)
@@ -441,12 +450,21 @@ def evaluate(
             large ones; use it for tiny validation sets, never for numbers compared with papers.
     """
     t0 = time.perf_counter()
-    if sampling not in ("devkit", "recall"):
-        raise MonocdError(f"sampling must be 'devkit' or 'recall', got {sampling!r}")
-    sample = _thresholds if sampling == "devkit" else _recall_thresholds
+    _check_options(classes, metrics=metrics, settings=settings, overlaps=overlaps, sampling=sampling)
     extra = [k for k in dt if k not in gt]
     if extra:
         raise MonocdError(f"{len(extra)} detection frame(s) have no ground truth, e.g. {sorted(extra)[:3]}")
+    frame_ids = list(gt)
+    g = _flatten([gt[k] for k in frame_ids])
+    d = _flatten([dt.get(k) for k in frame_ids])
+    return _evaluate_flat(g, d, len(frame_ids), classes, metrics=metrics, settings=settings, overlaps=overlaps,
+                          sampling=sampling, t0=t0)
+
+
+def _check_options(classes: Sequence[str], *, metrics: Sequence[str], settings: Sequence[str],
+                   overlaps: Mapping[str, Mapping[str, float]], sampling: str) -> None:
+    if sampling not in ("devkit", "recall"):
+        raise MonocdError(f"sampling must be 'devkit' or 'recall', got {sampling!r}")
     for m in metrics:
         if m not in METRICS:
             raise MonocdError(f"unknown metric {m!r}; expected some of {', '.join(METRICS)}")
@@ -457,10 +475,13 @@ def evaluate(
             if c not in overlaps[s]:
                 raise MonocdError(f"no {s} overlap threshold for class {c!r}; "
                                   f"known: {', '.join(overlaps[s])}")
-    frame_ids = list(gt)
-    g = _flatten([gt[k] for k in frame_ids])
-    d = _flatten([dt.get(k) for k in frame_ids])
-    n_frames = len(frame_ids)
+
+
+def _evaluate_flat(g: _Flat, d: _Flat, n_frames: int, classes: Sequence[str], *, metrics: Sequence[str],
+                   settings: Sequence[str], overlaps: Mapping[str, Mapping[str, float]], sampling: str,
+                   t0: float) -> KittiEvalResult:
+    """:func:`evaluate` on frames already flattened (``evaluate_folders`` flattens its parse directly)."""
+    sample = _thresholds if sampling == "devkit" else _recall_thresholds
     thresholds_of = {s: {c: _per_metric(overlaps[s][c], s, c) for c in classes} for s in settings}
     result = KittiEvalResult(num_frames=n_frames, overlaps=thresholds_of)
     if len(d) and np.any(d.alpha == -10):
@@ -572,21 +593,18 @@ def _label_ids(folder: Path) -> list[str]:
 
 
 def read_folder(
-    folder: str | Path, ids: Iterable[str], *, results: bool, missing_ok: bool,
-    labels: LabelFiles | None = None,
+    folder: str | Path, ids: Iterable[str], *, results: bool, missing_ok: bool
 ) -> tuple[dict[str, LabelArrays], list[str]]:
     """Read ``<folder>/<id>.txt`` for every id as :class:`LabelArrays`; returns them and the missing ids.
 
     ``results=True`` reads result files (a 16th score field is required). Missing files are an error
     unless ``missing_ok``. All files are parsed at once (:func:`~monocd.data.label_files.read_label_files`);
-    the first bad one raises the error :func:`~monocd.data.kitti.read_label` would. ``labels``: these files
-    already parsed (with any types allowed; the KITTI types are enforced here).
+    the first bad one raises the error :func:`~monocd.data.kitti.read_label` would.
     """
     ids = list(ids)
-    if labels is None:
-        base = os.fspath(Path(folder))
-        labels = read_label_files([os.path.join(base, f"{i}.txt") for i in ids], require_score=results)
-    err = labels.first_error(narrow_types=KITTI_TYPES, missing_ok=missing_ok)
+    base = os.fspath(Path(folder))
+    labels = read_label_files([os.path.join(base, f"{i}.txt") for i in ids], require_score=results)
+    err = labels.first_error(missing_ok=missing_ok)
     if err is not None:
         raise err
     out = {i: a for i, a, ok in zip(ids, labels.frames, labels.found) if ok}
@@ -629,17 +647,23 @@ def evaluate_folders(
         extra = [i for i in _label_ids(pred_dir) if i not in known]
     else:
         ids = list(dict.fromkeys(split_ids))
-    base = os.fspath(gt_dir)
-    gt_files = read_label_files([os.path.join(base, f"{i}.txt") for i in ids], known_types=None)
+    _check_options(classes, metrics=metrics, settings=settings, overlaps=overlaps, sampling=sampling)
+    gt_files = read_label_files([os.path.join(gt_dir, f"{i}.txt") for i in ids], known_types=None)
     if check_ground_truth is not None:
         check_ground_truth(gt_files)
     if extra:
         raise MonocdError(f"{pred_dir}: {len(extra)} result file(s) have no ground truth in {gt_dir}, "
                           f"e.g. {extra[0]}.txt (pass a split to evaluate a subset)")
-    gt, _ = read_folder(gt_dir, ids, results=False, missing_ok=False, labels=gt_files)
-    dt, missing = read_folder(pred_dir, ids, results=True, missing_ok=True)
-    result = evaluate(gt, dt, classes, metrics=metrics, settings=settings, overlaps=overlaps,
-                      sampling=sampling)
+    err = gt_files.first_error(narrow_types=KITTI_TYPES)
+    if err is None:
+        dt_files = read_label_files([os.path.join(pred_dir, f"{i}.txt") for i in ids], require_score=True)
+        err = dt_files.first_error(missing_ok=True)
+    if err is not None:
+        raise err
+    missing = [i for i, ok in zip(ids, dt_files.found) if not ok]
+    t0 = time.perf_counter()
+    result = _evaluate_flat(_flat_of(gt_files), _flat_of(dt_files), len(ids), classes, metrics=metrics,
+                            settings=settings, overlaps=overlaps, sampling=sampling, t0=t0)
     if missing:
         result.flags.append(f"{len(missing)} of {len(ids)} frames have no result file (no detections), "
                             f"e.g. {missing[0]}")
