@@ -239,13 +239,12 @@ def _parse_fast(raw: list[bytes], *, require_score: bool, known_types: tuple[str
     odd = np.flatnonzero(((b < 32) & (b != 9) & (b != 10)) | (b >= 128))
     exact.update(_file_of(odd, file_start).tolist())
 
-    # tokens: maximal runs of bytes above the space; line of each token from the newlines before it
+    # tokens: maximal runs of bytes above the space; tokens of each line from those before its newline
     edge = np.diff((b <= 32).view(np.int8), prepend=np.int8(1), append=np.int8(1))
     start = np.flatnonzero(edge == -1)  # [T]
     end = np.flatnonzero(edge == 1)  # [T] exclusive
     newline = np.flatnonzero(b == 10)  # [n_lines]; line g ends at newline[g]
-    token_line = np.searchsorted(newline, start)  # [T] global line index
-    per_line = np.bincount(token_line, minlength=len(newline))  # [n_lines] tokens per line
+    per_line = np.diff(np.searchsorted(start, newline), prepend=0)  # [n_lines] tokens per line
     line_file = np.repeat(np.arange(n_files), lines_per_file)  # [n_lines]
     first_line = np.cumsum(lines_per_file) - lines_per_file  # [F]
     rows = np.flatnonzero(per_line)  # [N] the non-blank lines = the objects
@@ -258,13 +257,14 @@ def _parse_fast(raw: list[bytes], *, require_score: bool, known_types: tuple[str
         bad_row |= count == 15
     exact.update(np.unique(row_file[bad_row]).tolist())
 
-    # numbers: every token that is not a line's first
-    value = _numbers(big, b, start, end, token_line)  # [T], nan where float refuses the token
-    cols = first[:, None] + np.arange(1, 15)  # [N, 14]
-    np.minimum(cols, len(start) - 1, out=cols)  # rows of bad length (already sent to the exact parser)
+    # numbers: every token that is not a line's first; row r's k-th token is number first[r] + k - (r + 1)
+    value = np.append(_numbers(big, b, start, end, first), np.nan)  # [M + 1], nan where float refuses
+    base = first - np.arange(len(rows)) - 1  # [N]
+    cols = base[:, None] + np.arange(1, 15)  # [N, 14]
+    np.minimum(cols, len(value) - 1, out=cols)  # rows of bad length (already sent to the exact parser)
     fields = value[cols]  # [N, 14]
     has_score = count == 16
-    score = np.where(has_score, value[np.minimum(first + 15, len(start) - 1)], 1.0)  # [N]
+    score = np.where(has_score, value[np.minimum(base + 15, len(value) - 1)], 1.0)  # [N]
     occluded = fields[:, 1]
     bad_row = ~np.isfinite(fields).all(axis=1) | (has_score & ~np.isfinite(score))
     bad_row |= (occluded != np.trunc(occluded)) | (np.abs(occluded) >= 2.0**63)
@@ -291,20 +291,17 @@ def _type_tokens(big: bytes, start: np.ndarray, end: np.ndarray) -> list[str]:
     return [big[s:e].decode("ascii", "replace") for s, e in zip(start.tolist(), end.tolist())]
 
 
-def _numbers(big: bytes, b: np.ndarray, start: np.ndarray, end: np.ndarray, token_line: np.ndarray
+def _numbers(big: bytes, b: np.ndarray, start: np.ndarray, end: np.ndarray, first: np.ndarray
              ) -> np.ndarray:
-    """``float`` of every token but each line's first ([T] float64; nan where ``float`` raises or the
-    first token of a line).
+    """``float`` of every token but the lines' first ones (indices ``first``), in token order ([M] float64;
+    nan where ``float`` raises).
 
     Plain decimals of at most :data:`_MAX_DIGITS` digits are read in vectorised passes over right-aligned
     byte columns (see the module docstring for why the result is exact); every other token goes through
     ``float``.
     """
-    n = len(start)
-    value = np.full(n, np.nan)
-    numeric = np.ones(n, dtype=bool)
-    numeric[:1] = False
-    numeric[1:] = token_line[1:] == token_line[:-1]  # the first token of a line is its type
+    numeric = np.ones(len(start), dtype=bool)
+    numeric[first] = False  # the first token of a line is its type
     idx = np.flatnonzero(numeric)  # [M]
     s, e = start[idx], end[idx]
     length = e - s  # [M]
@@ -343,5 +340,4 @@ def _numbers(big: bytes, b: np.ndarray, start: np.ndarray, end: np.ndarray, toke
             parsed[i] = float(big[s[i]:e[i]].decode("ascii", "replace"))
         except ValueError:
             parsed[i] = np.nan
-    value[idx] = parsed
-    return value
+    return parsed
