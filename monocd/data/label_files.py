@@ -287,8 +287,10 @@ def _parse_fast(raw: list[bytes], *, require_score: bool, known_types: tuple[str
 
 
 def _type_tokens(big: bytes, start: np.ndarray, end: np.ndarray) -> list[str]:
-    """The tokens ``big[start:end]`` as strings ([N] each)."""
-    return [big[s:e].decode("ascii", "replace") for s, e in zip(start.tolist(), end.tolist())]
+    """The tokens ``big[start:end]`` as strings ([N] each); latin-1 keeps one character per byte (files with
+    other than ASCII go to the exact parser anyway), and slicing one string beats a decode per token."""
+    text = big.decode("latin-1")
+    return [text[s:e] for s, e in zip(start.tolist(), end.tolist())]
 
 
 def _numbers(big: bytes, b: np.ndarray, start: np.ndarray, end: np.ndarray, first: np.ndarray
