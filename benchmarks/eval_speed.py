@@ -8,7 +8,7 @@ the part of the projected box outside the image, occlusion 0/1/2). Detections pe
 4 false positives per frame, scores correlated with the error). Seeded, so every run scores the same set.
 
     .venv/bin/python benchmarks/eval_speed.py [--frames 3769] [--repeat 3] [--process-repeat 3] [--seed 0]
-                                              [--files DIR]
+                                              [--files DIR] [--baseline-root OTHER_CHECKOUT]
 
 Prints one JSON object: the in-process scoring time of each repeat (``evaluate`` on the in-memory set,
 generation not counted), the median, a few AP values as a sanity check, and the machine. The set is also
@@ -18,6 +18,7 @@ whole command ``monocd eval --gt-dir DIR/label_2 --pred-dir DIR/pred`` as a fres
 start, imports, the label check, reading, scoring, printing), wall and CPU time of each repeat. The ratio
 ``process_over_scoring`` (median process wall time / median in-process scoring time) is what issue #23
 asks to bring to 2 or below; ``startup_s`` is the part that is only the interpreter and the imports.
+``--baseline-root`` times the same command from another checkout (``PYTHONPATH`` set to it) on the same files.
 """
 
 from __future__ import annotations
@@ -173,13 +174,18 @@ def write_folder(folder, frames: dict[str, LabelArrays], with_score: bool) -> No
             f.write("".join(ln + "\n" for ln in lines))
 
 
-def time_process(argv: list[str], repeat: int) -> dict:
-    """Wall and CPU time (user + system of the child) of ``argv`` run ``repeat`` times as a fresh process."""
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def time_process(argv: list[str], repeat: int, root: str = REPO) -> dict:
+    """Wall and CPU time (user + system of the child) of ``argv`` run ``repeat`` times as a fresh process,
+    in ``root`` with ``PYTHONPATH=root`` (``python -m monocd.cli`` then runs that checkout's code)."""
+    env = {**os.environ, "PYTHONPATH": root}
     walls, cpus, outputs = [], [], []
     for _ in range(repeat):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
-        out = subprocess.run(argv, capture_output=True, text=True, check=False)
+        out = subprocess.run(argv, capture_output=True, text=True, check=False, env=env, cwd=root)
         walls.append(time.perf_counter() - t)
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
@@ -198,6 +204,9 @@ def main() -> None:
     parser.add_argument("--process-repeat", type=int, default=3, help="whole-process runs of monocd eval")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--files", default=None, help="write the KITTI files here (default: a temporary folder)")
+    parser.add_argument("--baseline-root", default=None, metavar="DIR",
+                        help="also time the same command from another checkout of monocd (e.g. the main branch "
+                             "before a change), right after this one's runs")
     args = parser.parse_args()
     load_before = os.getloadavg()[0]
     t0 = time.perf_counter()
@@ -221,6 +230,11 @@ def main() -> None:
                  "car_3d_R40_strict": {k: round(v, 3) for k, v in car.items()}}
         command = [sys.executable, "-m", "monocd.cli", "eval", "--gt-dir", gt_dir, "--pred-dir", pred_dir]
         proc = time_process(command, args.process_repeat)
+        baseline = None
+        if args.baseline_root:
+            baseline = time_process(command, args.process_repeat, root=os.path.abspath(args.baseline_root))
+            baseline["reported"] = [ln for ln in baseline.pop("stdout").splitlines() if ln.startswith("scored ")]
+            baseline["root"] = args.baseline_root
         reported = [ln for ln in proc.pop("stdout").splitlines() if ln.startswith("scored ")]
         startup = time_process([sys.executable, "-c", "import monocd.cli; monocd.cli.build_parser()"],
                                args.process_repeat)
@@ -237,7 +251,7 @@ def main() -> None:
         "label_lines": n_gt + n_dt, "classes": 3, "metrics": 4, "settings": 2, "recall_points": ["R40", "R11"],
         "seconds": [round(t, 3) for t in times], "median_s": round(median_s, 3),
         "cpu_s": [round(c, 3) for c in cpu], "median_cpu_s": round(statistics.median(cpu), 3),
-        "generate_s": round(gen_s, 2), "from_files": files, "process": proc,
+        "generate_s": round(gen_s, 2), "from_files": files, "process": proc, "baseline_process": baseline,
         "process_over_scoring": round(proc["median_s"] / median_s, 2),
         "process_over_scoring_cpu": round(proc["median_cpu_s"] / statistics.median(cpu), 2),
         "goal_process_over_scoring": 2.0,
