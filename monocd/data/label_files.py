@@ -3,8 +3,8 @@
 Scoring KITTI val reads 2 x 3769 files, about 76,600 lines: parsed line by line in Python
 (:func:`~monocd.data.kitti.parse_label_line`, 15 ``float`` calls each) that took five times as long as the
 scoring itself. :func:`read_label_files` reads every file's bytes, joins them and does the rest with numpy
-over the whole byte buffer: token boundaries from the whitespace mask, each token's line from the newline
-positions, and the numbers from their digits (:func:`_decimals`).
+over the whole byte buffer: token boundaries from the whitespace mask, the tokens of each line from the
+newline positions, and the numbers from their digits (:func:`_numbers`).
 
 The per-line parser stays the reference. The fast path decides nothing that it is not sure of: any file
 with something it does not recognise (a line of the wrong length, a token that is not a plain decimal
@@ -14,8 +14,8 @@ which yields exactly today's objects and error messages (file, line, field, what
 ``float`` accepts but that are not plain decimals (``1e-3``, ``1_0``, more than 15 digits) are converted by
 ``float`` itself, one by one.
 
-Why the numbers are exact: a plain decimal ``[+-]digits[.digits]`` of at most 15 digits is an integer
-mantissa ``m < 2**53`` over ``10**k`` with ``k <= 15``; both are exact doubles, so ``m / 10**k`` is the
+Why the numbers are exact: a plain decimal ``[+-]digits[.digits]`` of at most 15 characters besides the
+sign is an integer mantissa ``m < 10**15 < 2**53`` over ``10**k`` with ``k < 15``; both are exact doubles, so ``m / 10**k`` is the
 correctly rounded value, which is what ``float`` returns (the classic fast path of decimal-to-binary
 conversion).
 """
