@@ -312,29 +312,28 @@ def _numbers(big: bytes, b: np.ndarray, start: np.ndarray, end: np.ndarray, firs
     ln = np.minimum(length, 255).astype(np.uint8)
     m = len(idx)
     mantissa = np.zeros(m)  # the digits read as an integer (exact: below 2**53)
-    n_digits = np.zeros(m, dtype=np.uint8)  # digits and points
+    n_digits = np.zeros(m, dtype=np.uint8)
     n_points = np.zeros(m, dtype=np.uint8)
     point_at = np.zeros(m, dtype=np.uint8)  # digits right of the point
     seen_point = np.zeros(m, dtype=bool)
-    negative = np.zeros(m, dtype=bool)
-    bad = ~fits
-    last = e - 1
     for j in range(width):  # column j: the j-th byte from the token's end
-        c = b.take(last - j)  # [M] (the padding keeps the index inside the buffer)
-        cls = _CLASS.take(c)
+        c = b.take(e - (j + 1))  # [M] (the padding keeps the index inside the buffer)
         inside = ln > j
-        lead = ln == j + 1
-        digit = (cls == 0) & inside
-        point = (cls == 1) & inside
-        weight = np.where(seen_point, _POW10[j - 1], _POW10[j]) if j else _POW10[0]  # digits left of the point
-        mantissa += ((c - np.uint8(48)) * digit) * weight
-        n_digits += digit | point
+        value = c - np.uint8(48)  # wraps around below '0'
+        digit = (value < 10) & inside
+        point = (c == 46) & inside  # '.'
+        weight = np.where(seen_point, _POW10[j - 1], _POW10[j]) if j else 1.0  # 10**(j - 1) left of the point
+        mantissa += (value * digit) * weight
+        n_digits += digit
         n_points += point
         np.putmask(point_at, point, np.uint8(j))
         seen_point |= point
-        negative |= lead & (cls == 2)
-        bad |= inside & ((cls == 4) | ((cls >= 2) & ~lead))
-    bad |= (n_points > 1) | (n_digits == n_points) | (n_digits > _MAX_DIGITS)
+    lead = b.take(s)  # [M] a sign may only be a token's first byte
+    negative = lead == 45  # '-'
+    signed = negative | (lead == 43)  # '+'
+    # a plain decimal: nothing but digits, at most one point and a leading sign, at least one digit
+    bad = ~fits | (n_digits + n_points + signed != ln) | (n_points > 1) | (n_digits == 0)
+    bad |= n_digits + n_points > _MAX_DIGITS  # (implied by the width today; kept so exactness never rests on it)
     parsed = mantissa / _POW10.take(point_at)  # correctly rounded: both exact, k <= 14
     np.negative(parsed, out=parsed, where=negative)
     for i in np.flatnonzero(bad).tolist():  # not plain decimals: float decides
