@@ -177,10 +177,18 @@ def write_folder(folder, frames: dict[str, LabelArrays], with_score: bool) -> No
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def time_process(argv: list[str], repeat: int, root: str = REPO) -> dict:
+def time_process(argv: list[str], repeat: int, pycache: str, root: str = REPO) -> dict:
     """Wall and CPU time (user + system of the child) of ``argv`` run ``repeat`` times as a fresh process,
-    in ``root`` with ``PYTHONPATH=root`` (``python -m monocd.cli`` then runs that checkout's code)."""
-    env = {**os.environ, "PYTHONPATH": root}
+    in ``root`` with ``PYTHONPATH=root`` (``python -m monocd.cli`` then runs that checkout's code), after one
+    untimed run.
+
+    Bytecode is cached as in any normal use, under ``pycache`` (``PYTHONPYCACHEPREFIX``, so that no checkout
+    gets ``__pycache__`` folders): an environment with ``PYTHONDONTWRITEBYTECODE`` would otherwise make every
+    run compile monocd's modules again.
+    """
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env.update(PYTHONPATH=root, PYTHONPYCACHEPREFIX=pycache)
+    subprocess.run(argv, capture_output=True, check=False, env=env, cwd=root)
     walls, cpus, outputs = [], [], []
     for _ in range(repeat):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -229,16 +237,18 @@ def main() -> None:
         files = {"total_s": round(time.perf_counter() - t, 3), "scoring_s": round(res_f.seconds, 3),
                  "car_3d_R40_strict": {k: round(v, 3) for k, v in car.items()}}
         command = [sys.executable, "-m", "monocd.cli", "eval", "--gt-dir", gt_dir, "--pred-dir", pred_dir]
-        proc = time_process(command, args.process_repeat)
+        pycache = os.path.join(folder, "pycache")
+        proc = time_process(command, args.process_repeat, pycache)
         baseline = None
         if args.baseline_root:
-            baseline = time_process(command, args.process_repeat, root=os.path.abspath(args.baseline_root))
+            baseline = time_process(command, args.process_repeat, pycache, root=os.path.abspath(args.baseline_root))
             baseline["reported"] = [ln for ln in baseline.pop("stdout").splitlines() if ln.startswith("scored ")]
             baseline["root"] = args.baseline_root
         reported = [ln for ln in proc.pop("stdout").splitlines() if ln.startswith("scored ")]
         startup = time_process([sys.executable, "-c", "import monocd.cli; monocd.cli.build_parser()"],
-                               args.process_repeat)
+                               args.process_repeat, pycache)
         proc.update(command="monocd eval --gt-dir DIR/label_2 --pred-dir DIR/pred", reported=reported[-1:],
+                    bytecode="cached (PYTHONPYCACHEPREFIX), one untimed run first",
                     startup_s=startup["median_s"], startup_cpu_s=startup["median_cpu_s"])
     finally:
         if args.files is None:
