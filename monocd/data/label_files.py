@@ -107,8 +107,9 @@ class LabelFiles:
         if narrow_types is not None:
             table, file_of, _ = self.table()
             narrow = frozenset(narrow_types)
-            odd = np.fromiter((t not in narrow for t in table.types), dtype=bool, count=len(table))
-            unknown = set(file_of[odd].tolist())
+            if not narrow.issuperset(table.types):
+                odd = np.fromiter((t not in narrow for t in table.types), dtype=bool, count=len(table))
+                unknown = set(file_of[odd].tolist())
         for i, path in enumerate(self.paths):
             if not self.found[i]:
                 if missing_ok:
@@ -229,9 +230,9 @@ def _parse_fast(raw: list[bytes], *, require_score: bool, known_types: tuple[str
     pad = b" " * _MAX_WIDTH
     big = pad + b"\n".join(raw) + b"\n"
     b = np.frombuffer(big, dtype=np.uint8)  # [L]
-    size = np.fromiter((len(r) + 1 for r in raw), dtype=np.int64, count=n_files)  # each with its separator
+    size = np.array([len(r) + 1 for r in raw], dtype=np.int64)  # [F] each with its separator
     file_start = len(pad) + np.cumsum(size) - size  # [F]
-    lines_per_file = np.fromiter((r.count(b"\n") + 1 for r in raw), dtype=np.int64, count=n_files)
+    lines_per_file = np.array([r.count(b"\n") + 1 for r in raw], dtype=np.int64)  # [F]
     exact: set[int] = set()
 
     # bytes whose meaning text-mode parsing would change (control characters str.split / splitlines treat
@@ -274,8 +275,9 @@ def _parse_fast(raw: list[bytes], *, require_score: bool, known_types: tuple[str
     type_names = _type_tokens(big, start[first], end[first])
     if known_types is not None:
         known = frozenset(known_types)
-        unknown = np.fromiter((t not in known for t in type_names), dtype=bool, count=len(type_names))
-        exact.update(np.unique(row_file[unknown]).tolist())
+        if not known.issuperset(type_names):
+            unknown = np.fromiter((t not in known for t in type_names), dtype=bool, count=len(type_names))
+            exact.update(np.unique(row_file[unknown]).tolist())
 
     table = LabelArrays(
         types=type_names, truncated=np.ascontiguousarray(fields[:, 0]),

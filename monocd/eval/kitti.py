@@ -593,6 +593,12 @@ def _label_ids(folder: Path) -> list[str]:
     return sorted(n[:-4] if n != ".txt" else n for n in os.listdir(folder) if n.endswith(".txt"))
 
 
+def _paths(folder: str | Path, ids: Sequence[str]) -> list[str]:
+    """``<folder>/<id>.txt`` for every id, as ``os.path.join`` spells them (one join, then concatenation)."""
+    prefix = os.path.join(folder, "")
+    return [f"{prefix}{i}.txt" for i in ids]
+
+
 def read_folder(
     folder: str | Path, ids: Iterable[str], *, results: bool, missing_ok: bool
 ) -> tuple[dict[str, LabelArrays], list[str]]:
@@ -604,7 +610,7 @@ def read_folder(
     """
     ids = list(ids)
     base = os.fspath(Path(folder))
-    labels = read_label_files([os.path.join(base, f"{i}.txt") for i in ids], require_score=results)
+    labels = read_label_files(_paths(base, ids), require_score=results)
     err = labels.first_error(missing_ok=missing_ok)
     if err is not None:
         raise err
@@ -649,7 +655,7 @@ def evaluate_folders(
     else:
         ids = list(dict.fromkeys(split_ids))
     _check_options(classes, metrics=metrics, settings=settings, overlaps=overlaps, sampling=sampling)
-    gt_files = read_label_files([os.path.join(gt_dir, f"{i}.txt") for i in ids], known_types=None)
+    gt_files = read_label_files(_paths(gt_dir, ids), known_types=None)
     if check_ground_truth is not None:
         check_ground_truth(gt_files)
     if extra:
@@ -657,7 +663,7 @@ def evaluate_folders(
                           f"e.g. {extra[0]}.txt (pass a split to evaluate a subset)")
     err = gt_files.first_error(narrow_types=KITTI_TYPES)
     if err is None:
-        dt_files = read_label_files([os.path.join(pred_dir, f"{i}.txt") for i in ids], require_score=True)
+        dt_files = read_label_files(_paths(pred_dir, ids), require_score=True)
         err = dt_files.first_error(missing_ok=True)
     if err is not None:
         raise err
