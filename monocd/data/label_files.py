@@ -258,14 +258,13 @@ def _parse_fast(raw: list[bytes], *, require_score: bool, known_types: tuple[str
         bad_row |= count == 15
     exact.update(np.unique(row_file[bad_row]).tolist())
 
-    # numbers: every token that is not a line's first; row r's k-th token is number first[r] + k - (r + 1)
-    value = np.append(_numbers(big, b, start, end, first), np.nan)  # [M + 1], nan where float refuses
-    base = first - np.arange(len(rows)) - 1  # [N]
-    cols = base[:, None] + np.arange(1, 15)  # [N, 14]
+    # numbers: every token that is not a line's first
+    value = np.append(_numbers(big, b, start, end, first), np.nan)  # [T + 1], nan where float refuses
+    cols = first[:, None] + np.arange(1, 15)  # [N, 14]
     np.minimum(cols, len(value) - 1, out=cols)  # rows of bad length (already sent to the exact parser)
     fields = value[cols]  # [N, 14]
     has_score = count == 16
-    score = np.where(has_score, value[np.minimum(base + 15, len(value) - 1)], 1.0)  # [N]
+    score = np.where(has_score, value[np.minimum(first + 15, len(value) - 1)], 1.0)  # [N]
     occluded = fields[:, 1]
     bad_row = ~np.isfinite(fields).all(axis=1) | (has_score & ~np.isfinite(score))
     bad_row |= (occluded != np.trunc(occluded)) | (np.abs(occluded) >= 2.0**63)
@@ -297,29 +296,25 @@ def _type_tokens(big: bytes, start: np.ndarray, end: np.ndarray) -> list[str]:
 
 def _numbers(big: bytes, b: np.ndarray, start: np.ndarray, end: np.ndarray, first: np.ndarray
              ) -> np.ndarray:
-    """``float`` of every token but the lines' first ones (indices ``first``), in token order ([M] float64;
-    nan where ``float`` raises).
+    """``float`` of every token but the lines' first ones (indices ``first``, nan there), [T] float64; nan
+    where ``float`` raises.
 
     Plain decimals of at most :data:`_MAX_DIGITS` digits are read in vectorised passes over right-aligned
     byte columns (see the module docstring for why the result is exact); every other token goes through
-    ``float``.
+    ``float``. The types are read as tokens of length 0 (cheaper than selecting the other tokens).
     """
-    numeric = np.ones(len(start), dtype=bool)
-    numeric[first] = False  # the first token of a line is its type
-    idx = np.flatnonzero(numeric)  # [M]
-    s, e = start[idx], end[idx]
-    length = e - s  # [M]
-    fits = length <= _MAX_WIDTH
-    width = int(length[fits].max()) if fits.any() else 0
+    length = end - start  # [T]
     ln = np.minimum(length, 255).astype(np.uint8)
-    m = len(idx)
+    ln[first] = 0
+    width = min(int(ln.max()) if len(ln) else 0, _MAX_WIDTH)
+    m = len(start)
     mantissa = np.zeros(m)  # the digits read as an integer (exact: below 2**53)
     n_digits = np.zeros(m, dtype=np.uint8)
     n_points = np.zeros(m, dtype=np.uint8)
     point_at = np.zeros(m, dtype=np.uint8)  # digits right of the point
     seen_point = np.zeros(m, dtype=bool)
     for j in range(width):  # column j: the j-th byte from the token's end
-        c = b.take(e - (j + 1))  # [M] (the padding keeps the index inside the buffer)
+        c = b.take(end - (j + 1))  # [T] (the padding keeps the index inside the buffer)
         inside = ln > j
         value = c - np.uint8(48)  # wraps around below '0'
         digit = (value < 10) & inside
@@ -330,17 +325,19 @@ def _numbers(big: bytes, b: np.ndarray, start: np.ndarray, end: np.ndarray, firs
         n_points += point
         np.putmask(point_at, point, np.uint8(j))
         seen_point |= point
-    lead = b.take(s)  # [M] a sign may only be a token's first byte
+    lead = b.take(start)  # [T] a sign may only be a token's first byte
     negative = lead == 45  # '-'
     signed = negative | (lead == 43)  # '+'
     # a plain decimal: nothing but digits, at most one point and a leading sign, at least one digit
-    bad = ~fits | (n_digits + n_points + signed != ln) | (n_points > 1) | (n_digits == 0)
+    bad = (length > _MAX_WIDTH) | (n_digits + n_points + signed != ln) | (n_points > 1) | (n_digits == 0)
     bad |= n_digits + n_points > _MAX_DIGITS  # (implied by the width today; kept so exactness never rests on it)
+    bad[first] = False  # the types
     parsed = mantissa / _POW10.take(point_at)  # correctly rounded: both exact, k <= 14
     np.negative(parsed, out=parsed, where=negative)
+    parsed[first] = np.nan
     for i in np.flatnonzero(bad).tolist():  # not plain decimals: float decides
         try:
-            parsed[i] = float(big[s[i]:e[i]].decode("ascii", "replace"))
+            parsed[i] = float(big[start[i]:end[i]].decode("ascii", "replace"))
         except ValueError:
             parsed[i] = np.nan
     return parsed
