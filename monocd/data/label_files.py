@@ -110,6 +110,8 @@ class LabelFiles:
             if not narrow.issuperset(table.types):
                 odd = np.fromiter((t not in narrow for t in table.types), dtype=bool, count=len(table))
                 unknown = set(file_of[odd].tolist())
+        if not unknown and all(self.found) and not any(self.errors):
+            return None
         for i, path in enumerate(self.paths):
             if not self.found[i]:
                 if missing_ok:
@@ -256,7 +258,8 @@ def _parse_fast(raw: list[bytes], *, require_score: bool, known_types: tuple[str
     bad_row = (count < 15) | (count > 16)
     if require_score:
         bad_row |= count == 15
-    exact.update(np.unique(row_file[bad_row]).tolist())
+    if bad_row.any():
+        exact.update(np.unique(row_file[bad_row]).tolist())
 
     # numbers: every token that is not a line's first
     value = np.append(_numbers(big, b, start, end, first), np.nan)  # [T + 1], nan where float refuses
@@ -268,7 +271,8 @@ def _parse_fast(raw: list[bytes], *, require_score: bool, known_types: tuple[str
     occluded = fields[:, 1]
     bad_row = ~np.isfinite(fields).all(axis=1) | (has_score & ~np.isfinite(score))
     bad_row |= (occluded != np.trunc(occluded)) | (np.abs(occluded) >= 2.0**63)
-    exact.update(np.unique(row_file[bad_row]).tolist())
+    if bad_row.any():
+        exact.update(np.unique(row_file[bad_row]).tolist())
 
     # types: the first token of each line, decoded once per distinct spelling
     type_names = _type_tokens(big, start[first], end[first])
