@@ -131,6 +131,7 @@ def test_a_synthetic_set_parses_exactly_as_the_per_line_parser(tmp_path):
     GOOD.replace(" 1.85 ", "\x0b1.85\x1f"),  # vertical tab, unit separator: whitespace for str.split
     GOOD.replace("1.85", "1\u00a02"),  # a no-break space (not ASCII)
     GOOD.replace("58.49", "\u0665\u0668.49"),  # Arabic-Indic digits: float() reads them
+    "\n".join([GOOD, DONTCARE] * 500),  # 85 kB: more than one read of the file
 ])
 def test_edge_cases_parse_exactly_as_the_per_line_parser(tmp_path, text):
     path = tmp_path / "000042.txt"
