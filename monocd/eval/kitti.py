@@ -54,14 +54,16 @@ file order only where two of them compete for the same detection (elsewhere orde
 from __future__ import annotations
 
 import json
+import os
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from monocd.data.kitti import LabelArrays, objects_to_arrays, read_label
+from monocd.data.kitti import KITTI_TYPES, LabelArrays
+from monocd.data.label_files import LabelFiles, read_label_files
 from monocd.errors import MonocdError
 from monocd.eval.iou import bev_and_3d_iou_pairs, box2d_overlap_pairs
 
@@ -202,6 +204,15 @@ def _flatten(frames: Sequence[LabelArrays | None]) -> _Flat:
         box2d=cat("box2d", (4,)), dims=cat("dims", (3,)), location=cat("location", (3,)), ry=cat("ry", ()),
         score=np.concatenate(scores) if scores else np.zeros(0),
     )
+
+
+def _flat_of(files: LabelFiles) -> _Flat:
+    """The :class:`_Flat` of parsed label files (file ``i`` is frame ``i``): what :func:`_flatten` makes of
+    their per-file frames, without making them."""
+    table, file_of, _ = files.table()
+    return _Flat(frame=file_of.astype(np.int64), type_lower=np.array([t.lower() for t in table.types], dtype=object),
+                 truncated=table.truncated, occluded=table.occluded.astype(np.float64), alpha=table.alpha,
+                 box2d=table.box2d, dims=table.dims, location=table.location, ry=table.ry, score=table.score)
 
 
 def _frame_pairs(frame_a: np.ndarray, frame_b: np.ndarray, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
@@ -439,12 +450,21 @@ def evaluate(
             large ones; use it for tiny validation sets, never for numbers compared with papers.
     """
     t0 = time.perf_counter()
-    if sampling not in ("devkit", "recall"):
-        raise MonocdError(f"sampling must be 'devkit' or 'recall', got {sampling!r}")
-    sample = _thresholds if sampling == "devkit" else _recall_thresholds
+    _check_options(classes, metrics=metrics, settings=settings, overlaps=overlaps, sampling=sampling)
     extra = [k for k in dt if k not in gt]
     if extra:
         raise MonocdError(f"{len(extra)} detection frame(s) have no ground truth, e.g. {sorted(extra)[:3]}")
+    frame_ids = list(gt)
+    g = _flatten([gt[k] for k in frame_ids])
+    d = _flatten([dt.get(k) for k in frame_ids])
+    return _evaluate_flat(g, d, len(frame_ids), classes, metrics=metrics, settings=settings, overlaps=overlaps,
+                          sampling=sampling, t0=t0)
+
+
+def _check_options(classes: Sequence[str], *, metrics: Sequence[str], settings: Sequence[str],
+                   overlaps: Mapping[str, Mapping[str, float]], sampling: str) -> None:
+    if sampling not in ("devkit", "recall"):
+        raise MonocdError(f"sampling must be 'devkit' or 'recall', got {sampling!r}")
     for m in metrics:
         if m not in METRICS:
             raise MonocdError(f"unknown metric {m!r}; expected some of {', '.join(METRICS)}")
@@ -455,10 +475,13 @@ def evaluate(
             if c not in overlaps[s]:
                 raise MonocdError(f"no {s} overlap threshold for class {c!r}; "
                                   f"known: {', '.join(overlaps[s])}")
-    frame_ids = list(gt)
-    g = _flatten([gt[k] for k in frame_ids])
-    d = _flatten([dt.get(k) for k in frame_ids])
-    n_frames = len(frame_ids)
+
+
+def _evaluate_flat(g: _Flat, d: _Flat, n_frames: int, classes: Sequence[str], *, metrics: Sequence[str],
+                   settings: Sequence[str], overlaps: Mapping[str, Mapping[str, float]], sampling: str,
+                   t0: float) -> KittiEvalResult:
+    """:func:`evaluate` on frames already flattened (``evaluate_folders`` flattens its parse directly)."""
+    sample = _thresholds if sampling == "devkit" else _recall_thresholds
     thresholds_of = {s: {c: _per_metric(overlaps[s][c], s, c) for c in classes} for s in settings}
     result = KittiEvalResult(num_frames=n_frames, overlaps=thresholds_of)
     if len(d) and np.any(d.alpha == -10):
@@ -566,7 +589,14 @@ def evaluate(
 
 
 def _label_ids(folder: Path) -> list[str]:
-    return sorted(p.stem for p in folder.glob("*.txt"))
+    """The stems of ``folder``'s ``*.txt`` files, sorted (``Path.glob`` made one Path per file: 4x slower)."""
+    return sorted(n[:-4] if n != ".txt" else n for n in os.listdir(folder) if n.endswith(".txt"))
+
+
+def _paths(folder: str | Path, ids: Sequence[str]) -> list[str]:
+    """``<folder>/<id>.txt`` for every id, as ``os.path.join`` spells them (one join, then concatenation)."""
+    prefix = os.path.join(folder, "")
+    return [f"{prefix}{i}.txt" for i in ids]
 
 
 def read_folder(
@@ -575,19 +605,17 @@ def read_folder(
     """Read ``<folder>/<id>.txt`` for every id as :class:`LabelArrays`; returns them and the missing ids.
 
     ``results=True`` reads result files (a 16th score field is required). Missing files are an error
-    unless ``missing_ok``.
+    unless ``missing_ok``. All files are parsed at once (:func:`~monocd.data.label_files.read_label_files`);
+    the first bad one raises the error :func:`~monocd.data.kitti.read_label` would.
     """
-    folder = Path(folder)
-    out: dict[str, LabelArrays] = {}
-    missing: list[str] = []
-    for i in ids:
-        path = folder / f"{i}.txt"
-        if not path.is_file():
-            if missing_ok:
-                missing.append(i)
-                continue
-            raise MonocdError(f"{path}: label file not found")
-        out[i] = objects_to_arrays(read_label(path, require_score=results))
+    ids = list(ids)
+    base = os.fspath(Path(folder))
+    labels = read_label_files(_paths(base, ids), require_score=results)
+    err = labels.first_error(missing_ok=missing_ok)
+    if err is not None:
+        raise err
+    out = {i: a for i, a, ok in zip(ids, labels.frames, labels.found) if ok}
+    missing = [i for i, ok in zip(ids, labels.found) if not ok]
     return out, missing
 
 
@@ -601,6 +629,7 @@ def evaluate_folders(
     settings: Sequence[str] = SETTINGS,
     overlaps: Mapping[str, Mapping[str, float]] = OVERLAPS,
     sampling: str = "devkit",
+    check_ground_truth: Callable[[LabelFiles], None] | None = None,
 ) -> KittiEvalResult:
     """Score a folder of KITTI result files (``<id>.txt``, 16 fields with the score) against ``label_2``.
 
@@ -608,27 +637,40 @@ def evaluate_folders(
     frames are not read), else every ``*.txt`` of ``gt_dir`` (then a result file without ground truth is
     an error). A frame without a result file has no detections; the count of such frames is added to
     ``flags``. ``sampling`` as in :func:`evaluate`. A malformed result line raises
-    :class:`~monocd.errors.FileFormatError` naming file and line.
+    :class:`~monocd.errors.FileFormatError` naming file and line. ``check_ground_truth`` is called with the
+    parsed ground-truth files (any type allowed) before anything else uses them, e.g. the label check of
+    ``monocd eval`` (:func:`monocd.data.check.check_label_files`), so the files are parsed only once.
     """
     gt_dir, pred_dir = Path(gt_dir), Path(pred_dir)
     for p, what in ((gt_dir, "ground-truth"), (pred_dir, "prediction")):
         if not p.is_dir():
             raise MonocdError(f"{p}: {what} folder not found")
+    extra: list[str] = []
     if split_ids is None:
         ids = _label_ids(gt_dir)
         if not ids:
             raise MonocdError(f"{gt_dir}: no label files (*.txt)")
         known = set(ids)
         extra = [i for i in _label_ids(pred_dir) if i not in known]
-        if extra:
-            raise MonocdError(f"{pred_dir}: {len(extra)} result file(s) have no ground truth in {gt_dir}, "
-                              f"e.g. {extra[0]}.txt (pass a split to evaluate a subset)")
     else:
         ids = list(dict.fromkeys(split_ids))
-    gt, _ = read_folder(gt_dir, ids, results=False, missing_ok=False)
-    dt, missing = read_folder(pred_dir, ids, results=True, missing_ok=True)
-    result = evaluate(gt, dt, classes, metrics=metrics, settings=settings, overlaps=overlaps,
-                      sampling=sampling)
+    _check_options(classes, metrics=metrics, settings=settings, overlaps=overlaps, sampling=sampling)
+    gt_files = read_label_files(_paths(gt_dir, ids), known_types=None)
+    if check_ground_truth is not None:
+        check_ground_truth(gt_files)
+    if extra:
+        raise MonocdError(f"{pred_dir}: {len(extra)} result file(s) have no ground truth in {gt_dir}, "
+                          f"e.g. {extra[0]}.txt (pass a split to evaluate a subset)")
+    err = gt_files.first_error(narrow_types=KITTI_TYPES)
+    if err is None:
+        dt_files = read_label_files(_paths(pred_dir, ids), require_score=True)
+        err = dt_files.first_error(missing_ok=True)
+    if err is not None:
+        raise err
+    missing = [i for i, ok in zip(ids, dt_files.found) if not ok]
+    t0 = time.perf_counter()
+    result = _evaluate_flat(_flat_of(gt_files), _flat_of(dt_files), len(ids), classes, metrics=metrics,
+                            settings=settings, overlaps=overlaps, sampling=sampling, t0=t0)
     if missing:
         result.flags.append(f"{len(missing)} of {len(ids)} frames have no result file (no detections), "
                             f"e.g. {missing[0]}")
