@@ -292,6 +292,9 @@ class Host(nn.Module):
     loss_names: ClassVar[tuple[str, ...]] = ()
     #: own terms that read the merged depth, hence change when the complementary depths join the merge
     comp_dependent_terms: ClassVar[tuple[str, ...]] = ()
+    #: decoded fields besides the depth, location and yaw that read the merged depth (e.g. a 2D box projected
+    #: from the 3D box)
+    comp_dependent_outputs: ClassVar[tuple[str, ...]] = ()
     #: own terms that exist only with the complementary depths (e.g. a sigma the merge needs and the host lacks)
     comp_only_terms: ClassVar[tuple[str, ...]] = ()
     LossWeights: ClassVar[type] = NoOptions

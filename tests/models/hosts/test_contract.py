@@ -110,7 +110,8 @@ def test_complementary_switch_changes_only_what_it_should(name, synth_root):
     D, G = len(host.branch_names), host.num_comp_depths
     assert d_on["depths"].shape[-1] == D + G and d_off["depths"].shape[-1] == D
     torch.testing.assert_close(d_on["depths"][..., :D], d_off["depths"])
-    for key in ("valid", "cls", "heat", "box2d", "dims", "alpha", "peak", "y_glo", "horizon_line"):
+    for key in {"valid", "cls", "heat", "box2d", "dims", "alpha", "peak", "y_glo", "horizon_line"} - set(
+            host.comp_dependent_outputs):
         torch.testing.assert_close(d_on[key], d_off[key], equal_nan=True, msg=key)
 
 
