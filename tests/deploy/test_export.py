@@ -137,7 +137,8 @@ def test_graph_is_valid_and_uses_the_route(exported, profile, route):
     assert ("DeformConv" in ops) == (profile == "released" and route == "native")
     assert ("GridSample" in ops) == (profile == "released" and route == "standard")
     assert {"TopK", "MaxPool", "GatherElements"} <= ops  # the peak stage in-graph
-    edge_fusion = profile not in ("monodle", "monocon")  # MonoFlex's edge fusion: a fixed-size scatter-add
+    _, model, _, _ = exported(profile, route)
+    edge_fusion = getattr(model.heads, "edge_fusion", None) is not None  # MonoFlex's: a fixed-size scatter-add
     assert ("ScatterElements" in ops) == edge_fusion
     # one input list for every host (a host without edge fusion ignores the edge loop)
     assert [i.name for i in proto.graph.input] == ["image", "edge_indices", "edge_len", "pad", "image_size"]
@@ -146,8 +147,7 @@ def test_graph_is_valid_and_uses_the_route(exported, profile, route):
     meta = {p.key: p.value for p in proto.metadata_props}
     assert meta["monocd.route"] == route and json.loads(meta["monocd.canvas"]) == list(CANVAS)
     assert json.loads(meta["monocd.config"])["model"]["neck"] == ("dcn" if profile == "released" else "plain")
-    assert json.loads(meta["monocd.config"])["model"]["host"] == {"monodle": "monodle", "monocon": "monocon"}.get(
-        profile, "monoflex")
+    assert json.loads(meta["monocd.config"])["model"]["host"] == (profile if profile in HOSTS else "monoflex")
 
 
 @pytest.mark.parametrize(("profile", "route"), CASES)
