@@ -10,11 +10,13 @@ from monocd.models.hosts.base import Host
 from monocd.models.hosts.monocon import MonoConHost
 from monocd.models.hosts.monodle import MonoDLEHost
 from monocd.models.hosts.monoflex import MonoFlexHost
+from monocd.models.hosts.smoke import SMOKEHost
 
 HOSTS: dict[str, type] = {
     "monoflex": MonoFlexHost,
     "monodle": MonoDLEHost,
     "monocon": MonoConHost,
+    "smoke": SMOKEHost,
 }
 
 
