@@ -178,7 +178,7 @@ def main() -> None:
     try:
         from monocd.models.hosts import host_class
 
-        decode = host_class(args.host).decode
+        decode = host_class(args.host).decode_kw  # keyword form: DecodeOptions from the keywords
     except ImportError as err:  # the decoder is another module; the benchmark still times the network
         decode = None
         result["decode_note"] = f"decoding skipped: {err}"
@@ -282,16 +282,17 @@ def extra_rows(model: MonoCD, x: dict, args: argparse.Namespace, device: torch.d
 
     from monocd.deploy.export import export_onnx
     from monocd.deploy.onnx_runner import OnnxNetwork, decode_onnx_outputs
-    from monocd.models.decode import extract_peaks, gather_at, valid_region_mask
     from monocd.models.hosts import host_class
+    from monocd.models.hosts.base import DecodeOptions
+    from monocd.models.peaks import extract_peaks, gather_at, valid_region_mask
 
     if device.type != "cpu":
         result["onnx_note"] = "onnxruntime rows are CPU-only in this script"
         return {}
     threads = args.ort_threads or args.threads
     image, ei, el = x["image"], x["edge_indices"], x["edge_len"]
-    kwargs = {"P2": x["P2"], "pad": x["pad"], "image_size": x["image_size"],
-              "dim_mean": torch.tensor(CAR_MEAN_HWL, device=device), "complementary": not args.no_complementary}
+    camera = {"P2": x["P2"], "pad": x["pad"], "image_size": x["image_size"]}
+    options = DecodeOptions(dim_mean=torch.tensor(CAR_MEAN_HWL, device=device), complementary=not args.no_complementary)
     decode_fn = host_class(args.host).decode
     pad, size = x["pad"], x["image_size"]
     set_variant(model, "fast", device)
@@ -336,7 +337,8 @@ def extra_rows(model: MonoCD, x: dict, args: argparse.Namespace, device: torch.d
         result["onnxruntime"]["max_abs_diff_vs_torch"][name] = max(diffs)
         result["onnxruntime"]["peak_index_mismatch"][name] = int((out["indices"] != pix).sum())
         t_dec = median_time(lambda out=out, s=session: decode_onnx_outputs(
-            out, decode_fn=decode_fn, peak_keys=s.peak_keys, map_size=s.map_size, **kwargs), max(args.repeat, 5),
+            out, decode_fn=decode_fn, peak_keys=s.peak_keys, map_size=s.map_size, options=options, **camera),
+            max(args.repeat, 5),
             device)
         profile = ("released weights, DCN neck" if net is model
                    else "plain-conv neck (another network: its own training)")

@@ -9,7 +9,8 @@ import torch
 import torch.nn.functional as F
 
 from monocd.errors import MonocdError
-from monocd.models.heads import ComplementaryBranch, EdgeFusion, FusedStems, MonoFlexHead
+from monocd.models.heads import ComplementaryBranch, FusedStems
+from monocd.models.hosts.monoflex import EdgeFusion, MonoFlexHead
 
 NET_KEYS = {"heatmap", "box2d", "offset_3d", "keypoints", "keypoint_log_sigma", "dims", "ori_cls", "ori_offset",
             "depth", "depth_log_sigma"}

@@ -12,7 +12,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from monocd.errors import MonocdError
 from monocd.models.complementary import ComplementaryBranch
 from monocd.models.decode import gather_at
-from monocd.models.heads import FusedStems, MonoFlexHead, patches_at
+from monocd.models.heads import FusedStems, patches_at
+from monocd.models.hosts.monoflex import MonoFlexHead
 from tests.models.test_heads import _edges, _randomize_bn
 
 

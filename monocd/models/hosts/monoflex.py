@@ -1,6 +1,6 @@
 """The MonoFlex host (Zhang et al., CVPR 2021) as MonoCD carries it (spec §3-§6): MonoCD's own host.
 
-Heads: :class:`~monocd.models.heads.MonoFlexHead` (class heatmap, 2D box, 3D offset, 10 keypoints, 3
+Heads: :class:`MonoFlexHead` (class heatmap, 2D box, 3D offset, 10 keypoints, 3
 keypoint-depth sigmas, dims, MultiBin orientation, direct depth + sigma, edge fusion); its activations
 (:mod:`monocd.models.decode`) and targets (:func:`monocd.data.targets.encode_targets`). Contract
 (:class:`HostObjects`): D = 4 depths (direct, keypoint centre, corners 0/2, corners 1/3), S = 5 vertical
@@ -23,9 +23,10 @@ from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
 from monocd.data.targets import encode_targets as _encode_targets
+from monocd.errors import MonocdError
 from monocd.geometry import Calibration, box_corners, keypoint_depths_released, ry_from_alpha
 from monocd.models.complementary import (
     ComplementaryBranch,
@@ -43,7 +44,12 @@ from monocd.models.decode import (
     keypoint_group_visible,
     monoflex_objects,
 )
-from monocd.models.heads import MonoFlexHead
+from monocd.models.heads import (
+    HEATMAP_BIAS,
+    FusedStems,
+    output_conv,
+    pointwise,
+)
 from monocd.models.hosts.base import (
     ComplementaryTerms,
     DecodeOptions,
@@ -55,6 +61,192 @@ from monocd.models.hosts.base import (
 )
 from monocd.models.peaks import gather_at, pixel_xy
 from monocd.models.terms import focal_loss, giou_loss_ltrb, masked_sum, uncertain_depth_loss
+
+# Regression groups of the host in the release's order: (stem name, ((output key, channels), ...)).
+LOCAL_GROUPS: tuple[tuple[str, tuple[tuple[str, int], ...]], ...] = (
+    ("box2d", (("box2d", 4),)),
+    ("offset_3d", (("offset_3d", 2),)),
+    ("keypoints", (("keypoints", 20),)),
+    ("keypoint_log_sigma", (("keypoint_log_sigma", 3),)),
+    ("dims", (("dims", 3),)),
+    ("orientation", (("ori_cls", 8), ("ori_offset", 8))),
+    ("depth", (("depth", 1),)),
+    ("depth_log_sigma", (("depth_log_sigma", 1),)),
+)
+
+
+def _edge_branch(channels: int, out_channels: int) -> nn.Sequential:
+    # Index layout (0 conv, 1 BN, 2 no activation, 3 output conv) as in the release, for the converter.
+    return nn.Sequential(
+        nn.Conv1d(channels, channels, 3, padding=1, padding_mode="replicate"),
+        nn.BatchNorm1d(channels, momentum=0.1),
+        nn.Identity(),
+        nn.Conv1d(channels, out_channels, 1),
+    )
+
+
+class EdgeFusion(nn.Module):
+    """Learned corrections for the pixels on the border of the valid image region (spec §3.4).
+
+    The class-stem and offset-stem features are read at the border loop ``edge_indices`` (integer (x, y)
+    output pixels, so a gather is the exact equivalent of the release's ``grid_sample`` at pixel
+    centres), run through a 1-D conv branch each along the loop, and added to the heatmap logits and
+    the raw 3D offset at the first ``edge_len`` loop slots of each image. The padding slots (pixel
+    (0, 0)) take part in the Conv1d / BN1d like in the release, and are masked out of the addition.
+    """
+
+    def __init__(self, head_conv: int, num_classes: int) -> None:
+        super().__init__()
+        self.heatmap = _edge_branch(head_conv, num_classes)
+        self.offset = _edge_branch(head_conv, 2)
+
+    def forward(
+        self,
+        cls_feature: torch.Tensor,  # [B, Wc, H, W]
+        offset_feature: torch.Tensor,  # [B, Wc, H, W]
+        heatmap: torch.Tensor,  # [B, C, H, W] logits
+        offset: torch.Tensor,  # [B, 2, H, W] raw
+        edge_indices: torch.Tensor,  # [B, E, 2] int64 (x, y) out px
+        edge_len: torch.Tensor,  # [B] int64
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return (self.fuse(self.heatmap, cls_feature, heatmap, edge_indices, edge_len),
+                self.fuse(self.offset, offset_feature, offset, edge_indices, edge_len))
+
+    @staticmethod
+    def loop_pixels(edge_indices: torch.Tensor, width: int) -> torch.Tensor:
+        """Flat output pixels ``[B, E]`` of the border loop ``edge_indices [B, E, 2]`` (x, y)."""
+        return edge_indices[..., 1].long() * width + edge_indices[..., 0].long()
+
+    @staticmethod
+    def correction(branch: nn.Sequential, loop_feature: torch.Tensor, edge_len: torch.Tensor) -> torch.Tensor:
+        """``branch`` along the loop, ``[B, Wc, E] -> [B, out, E]``, zero on the padding slots."""
+        e = loop_feature.shape[-1]
+        valid = torch.arange(e, device=loop_feature.device)[None] < edge_len.to(loop_feature.device)[:, None]
+        return branch(loop_feature) * valid[:, None].to(loop_feature.dtype)  # [B, out, E]
+
+    def fuse(self, branch: nn.Sequential, feature: torch.Tensor, raw: torch.Tensor, edge_indices: torch.Tensor,
+             edge_len: torch.Tensor) -> torch.Tensor:
+        """``raw [B, c, H, W]`` plus ``branch``'s correction from ``feature [B, Wc, H, W]`` on the loop."""
+        b, wc, h, w = feature.shape
+        e = edge_indices.shape[1]
+        if e == 0:
+            return raw
+        idx = self.loop_pixels(edge_indices, w)  # [B, E]
+        loop = feature.reshape(b, wc, h * w).gather(2, idx[:, None].expand(b, wc, e))  # [B, Wc, E]
+        delta = self.correction(branch, loop, edge_len).to(raw.dtype)  # [B, c, E]
+        c = raw.shape[1]
+        return raw.reshape(b, c, h * w).scatter_add(2, idx[:, None].expand(b, c, e), delta).view(b, c, h, w)
+
+    def offset_at(self, offset_stems: FusedStems, features: torch.Tensor, pix: torch.Tensor,
+                  edge_indices: torch.Tensor, edge_len: torch.Tensor) -> torch.Tensor:
+        """Eval mode: the 3D offset's correction at flat pixels ``pix [B, K]``, ``[B, K, 2]``: the offset stem
+        computed on the loop only (``offset_stems.at``), the branch along it, and each loop slot's correction
+        summed onto the pixels it lies on (what ``fuse``'s scatter-add leaves there)."""
+        e = edge_indices.shape[1]
+        if e == 0:
+            return pix.new_zeros((*pix.shape, 2), dtype=features.dtype)
+        idx = self.loop_pixels(edge_indices, features.shape[-1])  # [B, E]
+        loop = offset_stems.at(features, idx, ("offset_3d",))["offset_3d"].transpose(1, 2)  # [B, Wc, E]
+        delta = self.correction(self.offset, loop, edge_len)  # [B, 2, E]
+        on_loop = (pix[:, :, None] == idx[:, None, :]).to(delta.dtype)  # [B, K, E]
+        return on_loop @ delta.transpose(1, 2)  # [B, K, 2]
+
+
+class MonoFlexHead(nn.Module):
+    """Class heatmap + local regression groups (+ edge fusion), optionally carrying MonoCD's branch.
+
+    ``forward(features, edge_indices, edge_len)`` returns the raw maps of ``docs/interfaces.md``;
+    with ``complementary`` set (a :class:`ComplementaryBranch`) also ``horizon`` and ``comp_log_sigma``.
+    """
+
+    def __init__(
+        self,
+        in_channels: int = 64,
+        num_classes: int = 1,
+        head_conv: int = 256,
+        edge_fusion: bool = True,
+        complementary: ComplementaryBranch | None = None,
+    ) -> None:
+        super().__init__()
+        self.num_classes = num_classes
+        self.head_conv = head_conv
+        self.complementary = complementary
+        extra = complementary.stem_names if complementary is not None and complementary.stems is None else ()
+        self.stems = FusedStems(in_channels, head_conv, ("cls",) + tuple(g for g, _ in LOCAL_GROUPS) + extra)
+        self.cls_out = nn.Conv2d(head_conv, num_classes, 1, bias=True)
+        nn.init.constant_(self.cls_out.bias, HEATMAP_BIAS)
+        self.outputs = nn.ModuleDict(
+            {key: output_conv(head_conv, ch, key) for _, outs in LOCAL_GROUPS for key, ch in outs}
+        )
+        self.group_of = {key: g for g, outs in LOCAL_GROUPS for key, _ in outs}
+        self.edge_fusion = EdgeFusion(head_conv, num_classes) if edge_fusion else None
+
+    def forward(
+        self,
+        features: torch.Tensor,  # [B, 64, Ho, Wo]
+        edge_indices: torch.Tensor | None = None,  # [B, E, 2] int64
+        edge_len: torch.Tensor | None = None,  # [B] int64
+    ) -> dict[str, torch.Tensor]:
+        stems = self.stems(features)
+        out = {"heatmap": self.cls_out(stems["cls"])}  # [B, C, Ho, Wo]
+        for key, conv in self.outputs.items():
+            out[key] = conv(stems[self.group_of[key]])
+        if self.edge_fusion is not None:
+            self._check_edges(edge_indices, edge_len)
+            out["heatmap"], out["offset_3d"] = self.edge_fusion(
+                stems["cls"], stems["offset_3d"], out["heatmap"], out["offset_3d"], edge_indices, edge_len
+            )
+        if self.complementary is not None:
+            out.update(self.complementary(features, stems if self.complementary.stems is None else None))
+        return out
+
+    #: the outputs :meth:`dense_maps` computes over the whole map (the peak search and the horizon fit read them)
+    DENSE_KEYS: tuple[str, ...] = ("heatmap", "horizon")
+
+    def dense_maps(
+        self,
+        features: torch.Tensor,  # [B, 64, Ho, Wo]
+        edge_indices: torch.Tensor | None = None,  # [B, E, 2] int64
+        edge_len: torch.Tensor | None = None,  # [B] int64
+    ) -> dict[str, torch.Tensor]:
+        """Eval mode: only the outputs of :attr:`DENSE_KEYS` (``heatmap``, edge fused, and ``horizon`` with the
+        complementary branch), equal to :meth:`forward`'s; 2 of the 11 released stems instead of all."""
+        names = tuple(n for n in ("cls", "horizon") if n in self.stems.names)
+        stems = self.stems.dense(features, names)
+        heatmap = self.cls_out(stems["cls"])  # [B, C, Ho, Wo]
+        if self.edge_fusion is not None:
+            self._check_edges(edge_indices, edge_len)
+            heatmap = self.edge_fusion.fuse(self.edge_fusion.heatmap, stems["cls"], heatmap, edge_indices, edge_len)
+        out = {"heatmap": heatmap}
+        if self.complementary is not None:
+            out["horizon"] = self.complementary.horizon_map(features, stems)  # [B, 1, Ho, Wo]
+        return out
+
+    def maps_at(
+        self,
+        features: torch.Tensor,  # [B, 64, Ho, Wo]
+        pix: torch.Tensor,  # [B, K] int64 flat output pixels
+        edge_indices: torch.Tensor | None = None,  # [B, E, 2] int64
+        edge_len: torch.Tensor | None = None,  # [B] int64
+    ) -> dict[str, torch.Tensor]:
+        """Eval mode: every output of :meth:`forward` but :attr:`DENSE_KEYS`, computed at ``pix`` only:
+        ``key: [B, K, ch]``, equal to ``gather_at(forward(...)[key], pix)`` (the 3D offset's edge correction
+        from its stem on the border loop). The exported graph's per-object heads
+        (:class:`monocd.deploy.export.PeakGraph`): about 80 of the released network's 198 GFLOPs less."""
+        names = tuple(n for n in self.stems.names if n not in ("cls", "horizon"))
+        at = self.stems.at(features, pix, names)  # name: [B, K, W]
+        out = {key: pointwise(conv, at[self.group_of[key]]) for key, conv in self.outputs.items()}
+        if self.edge_fusion is not None:
+            self._check_edges(edge_indices, edge_len)
+            out["offset_3d"] = out["offset_3d"] + self.edge_fusion.offset_at(self.stems, features, pix, edge_indices,
+                                                                             edge_len)
+        if self.complementary is not None:
+            out.update(self.complementary.comp_at(features, pix, at))
+        return out
+
+    def _check_edges(self, edge_indices: torch.Tensor | None, edge_len: torch.Tensor | None) -> None:
+        if edge_indices is None or edge_len is None:
+            raise MonocdError("edge fusion is enabled: forward needs edge_indices and edge_len (spec §2.6)")
 
 
 @dataclass(frozen=True)
