@@ -35,6 +35,10 @@ MODULES = (
     "monocd/eval/kitti.py",
     "monocd/eval/iou.py",
     "monocd/eval/complementarity.py",
+    "monocd/data/augment.py",
+    "monocd/data/targets.py",
+    "monocd/engine/predictor.py",
+    "monocd/deploy/onnx_runner.py",
 )
 KILLED = {1, 3, 36, -24, 24, 152, 255}  # killed by a failing test, or a timeout (mutmut's exit codes)
 SURVIVED = {0}

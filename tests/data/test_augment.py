@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -100,3 +101,61 @@ def test_flipped_box_projects_onto_flipped_image():
     np.testing.assert_allclose(plane2, plane * [-1, 1, 1, 1])
     np.testing.assert_allclose(flip_labels(lab2, W).box2d, labels.box2d, atol=1e-9)
     np.testing.assert_allclose(flip_p2(P2, W), P, atol=1e-9)
+
+
+def hand_labels():
+    """One object of every class (and a DontCare row), values chosen so that each flipped field is
+    easy to write out by hand below."""
+    from monocd.data.kitti import LabelArrays
+    return LabelArrays(
+        types=["Car", "Pedestrian", "Cyclist", "DontCare"],
+        truncated=np.array([0.2, 0.0, 0.5, -1.0]),
+        occluded=np.array([1, 0, 2, -1], np.int64),
+        alpha=np.array([-1.2, 0.5, 0.0, -10.0]),
+        box2d=np.array([[100.0, 150.0, 300.0, 250.0], [700.5, 160.25, 720.75, 230.0],
+                        [0.0, 100.0, 1241.0, 374.0], [10.0, 20.0, 30.0, 40.0]]),
+        dims=np.array([[1.5, 1.6, 3.9], [1.8, 0.6, 0.8], [1.7, 0.6, 1.8], [-1.0, -1.0, -1.0]]),
+        location=np.array([[-3.0, 1.7, 15.0], [2.0, 1.6, 10.0], [0.0, 1.5, 30.0], [-1000.0, -1000.0, -1000.0]]),
+        ry=np.array([-1.4, 0.3, math.pi / 2, -10.0]),
+        score=np.array([0.9, 0.8, 0.7, 1.0]),
+    )
+
+
+def test_flip_labels_flips_every_field_of_every_class_by_hand():
+    """Every field of ``flip_labels`` against labels flipped by hand (W = 1242, so u -> 1241 - u):
+    x -> -x, ry and alpha -> pi - angle wrapped to [-pi, pi), 2D box x1, x2 -> 1241 - x2, 1241 - x1;
+    type, truncation, occlusion, dims and score unchanged. Alpha is checked on its own (the encoder
+    recomputes alpha from ry, so a flip that left alpha alone passed every target test)."""
+    labels = hand_labels()
+    before = {k: np.copy(getattr(labels, k)) for k in ("alpha", "box2d", "location", "ry")}
+    out = flip_labels(labels, 1242)
+    assert out.types == ["Car", "Pedestrian", "Cyclist", "DontCare"]
+    np.testing.assert_array_equal(out.truncated, [0.2, 0.0, 0.5, -1.0])
+    np.testing.assert_array_equal(out.occluded, [1, 0, 2, -1])
+    np.testing.assert_array_equal(out.dims, labels.dims)
+    np.testing.assert_array_equal(out.score, [0.9, 0.8, 0.7, 1.0])
+    np.testing.assert_allclose(out.box2d, [[941.0, 150.0, 1141.0, 250.0], [520.25, 160.25, 540.5, 230.0],
+                                           [0.0, 100.0, 1241.0, 374.0], [1211.0, 20.0, 1231.0, 40.0]], atol=1e-12)
+    np.testing.assert_allclose(out.location, [[3.0, 1.7, 15.0], [-2.0, 1.6, 10.0], [0.0, 1.5, 30.0],
+                                              [1000.0, -1000.0, -1000.0]], atol=1e-12)
+    # pi - (-1.4) = pi + 1.4 wraps to 1.4 - pi; pi - 0.3; pi - pi/2 = pi/2; pi + 10 wraps to 10 - 3 pi
+    np.testing.assert_allclose(out.ry, [1.4 - math.pi, math.pi - 0.3, math.pi / 2, 10 - 3 * math.pi], atol=1e-12)
+    # pi + 1.2 wraps to 1.2 - pi; pi - 0.5; pi - 0 = pi wraps to -pi (the interval is [-pi, pi))
+    np.testing.assert_allclose(out.alpha, [1.2 - math.pi, math.pi - 0.5, -math.pi, 10 - 3 * math.pi], atol=1e-12)
+    for k, v in before.items():  # the input is not modified in place
+        np.testing.assert_array_equal(getattr(labels, k), v)
+
+
+
+def test_flip_labels_of_an_odd_width_and_twice_is_the_identity():
+    """Width 375 (odd): the centre column 187 maps onto itself; flipping twice gives the labels back."""
+    labels = hand_labels()
+    out = flip_labels(labels, 375)
+    np.testing.assert_allclose(out.box2d[0], [374 - 300.0, 150.0, 374 - 100.0, 250.0])
+    centred = dataclasses.replace(labels, box2d=np.array([[187.0, 0.0, 187.0, 1.0]] * 4))
+    np.testing.assert_array_equal(flip_labels(centred, 375).box2d, centred.box2d)
+    back = flip_labels(out, 375)
+    for k in ("box2d", "location"):
+        np.testing.assert_allclose(getattr(back, k), getattr(labels, k), atol=1e-12)
+    for k in ("alpha", "ry"):  # the DontCare -10 comes back wrapped: -10 + 4 pi
+        np.testing.assert_allclose(getattr(back, k), [*getattr(labels, k)[:3], 4 * math.pi - 10], atol=1e-12)
