@@ -146,9 +146,12 @@ def edge_indices(image_size: tuple[int, int], pad: tuple[int, int], down_ratio: 
     return out, max(len(loop) - 1, 0)
 
 
-def gaussian_radius(height: np.ndarray, width: np.ndarray, min_overlap: float = 0.7) -> np.ndarray:
-    """CenterNet's heatmap radius for boxes ``[N]`` (out px): the smallest of the three CornerNet cases'
-    roots, each in the CenterNet form ``(b + sqrt(b^2 - 4ac)) / 2`` (spec §2.1)."""
+def gaussian_radius_cases(height: np.ndarray, width: np.ndarray, min_overlap: float = 0.7) -> np.ndarray:
+    """The three CornerNet cases' roots ``[3, N]`` for boxes ``[N]`` (out px), each in CenterNet's form
+    ``(b + sqrt(b^2 - 4ac)) / 2`` (spec §2.1): cases 2 and 3 keep CenterNet's ``/ 2`` where the quadratic
+    formula has ``/ (2a)``. Kept apart from :func:`gaussian_radius` so the quirk can be pinned: for every
+    ``0 < min_overlap < 1`` case 3 is the smallest root, and a "corrected" case 2 (``/ 8``) would stay
+    above it (by at least 1.45x), so the radius alone cannot show it."""
     h, w, o = np.asarray(height, float), np.asarray(width, float), min_overlap
     b1, c1 = h + w, w * h * (1 - o) / (1 + o)
     r1 = (b1 + np.sqrt(np.maximum(b1 ** 2 - 4 * c1, 0))) / 2
@@ -156,7 +159,13 @@ def gaussian_radius(height: np.ndarray, width: np.ndarray, min_overlap: float = 
     r2 = (b2 + np.sqrt(np.maximum(b2 ** 2 - 16 * c2, 0))) / 2
     a3, b3, c3 = 4 * o, -2 * o * (h + w), (o - 1) * w * h
     r3 = (b3 + np.sqrt(np.maximum(b3 ** 2 - 4 * a3 * c3, 0))) / 2
-    return np.minimum(np.minimum(r1, r2), r3)
+    return np.stack((r1, r2, r3))
+
+
+def gaussian_radius(height: np.ndarray, width: np.ndarray, min_overlap: float = 0.7) -> np.ndarray:
+    """CenterNet's heatmap radius for boxes ``[N]`` (out px): the smallest of
+    :func:`gaussian_radius_cases`' three roots (spec §2.1)."""
+    return gaussian_radius_cases(height, width, min_overlap).min(0)
 
 
 @lru_cache(maxsize=256)

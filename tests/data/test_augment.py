@@ -159,3 +159,45 @@ def test_flip_labels_of_an_odd_width_and_twice_is_the_identity():
         np.testing.assert_allclose(getattr(back, k), getattr(labels, k), atol=1e-12)
     for k in ("alpha", "ry"):  # the DontCare -10 comes back wrapped: -10 + 4 pi
         np.testing.assert_allclose(getattr(back, k), [*getattr(labels, k)[:3], 4 * math.pi - 10], atol=1e-12)
+
+
+def test_flip_labels_of_one_object_and_of_none():
+    """A frame with one object is flipped too (kills ``flip_labels`` mutant 2, an early return at
+    ``len == 1``); a frame with none comes back as an equal, empty copy (mutant 3)."""
+    from monocd.data.kitti import objects_to_arrays as to_arrays
+    one = dataclasses.replace(hand_labels())
+    one = dataclasses.replace(one, types=one.types[1:2], truncated=one.truncated[1:2], occluded=one.occluded[1:2],
+                              alpha=one.alpha[1:2], box2d=one.box2d[1:2], dims=one.dims[1:2],
+                              location=one.location[1:2], ry=one.ry[1:2], score=one.score[1:2])
+    out = flip_labels(one, 1242)
+    np.testing.assert_allclose(out.location, [[-2.0, 1.6, 10.0]])
+    np.testing.assert_allclose(out.alpha, [math.pi - 0.5])
+    empty = to_arrays([])
+    out = flip_labels(empty, 1242)
+    assert out is not empty and len(out) == 0 and out.box2d.shape == (0, 4) and out.location.shape == (0, 3)
+
+
+def test_flips_return_float64_for_float32_and_integer_inputs():
+    """Labels, P2 and planes are flipped in float64 whatever dtype they arrive in: a float32 or integer
+    array would otherwise flip in its own dtype (``pi - alpha`` rounded to float32, integer boxes). Kills
+    the ``np.asarray(x, None)`` / dropped-dtype mutants of ``flip_labels`` (18, 20, 27, 29, 33, 35, 39, 41),
+    ``flip_p2`` (5, 7) and ``flip_plane_np`` (4, 6)."""
+    lab = hand_labels()
+    lab32 = dataclasses.replace(lab, alpha=lab.alpha.astype(np.float32), location=lab.location.astype(np.float32),
+                                ry=lab.ry.astype(np.float32), box2d=lab.box2d.astype(np.int64))
+    out = flip_labels(lab32, 1242)
+    for k in ("alpha", "box2d", "location", "ry"):
+        assert getattr(out, k).dtype == np.float64, k
+    # pi - float32(0.5) in float64 is exact to 1e-15; the float32 flip would be off by ~1e-7
+    assert out.alpha[1] == math.pi - float(np.float32(0.5))
+    np.testing.assert_array_equal(out.box2d[0], [941.0, 150.0, 1141.0, 250.0])
+    P = np.array([[721.5377, 0.0, 609.5593, 44.85728], [0.0, 721.5377, 172.854, 0.2163791],
+                  [0.0, 0.0, 1.0, 0.002745884]], np.float32)
+    P2 = flip_p2(P, 1242)
+    assert P2.dtype == np.float64
+    np.testing.assert_allclose(flip_p2(P2, 1242), P.astype(np.float64), rtol=0, atol=1e-9)
+    plane = np.array([0.01, -1.0, 0.02, 1.65], np.float32)
+    flipped = flip_plane_np(plane)
+    assert flipped.dtype == np.float64
+    np.testing.assert_array_equal(flipped, plane.astype(np.float64) * [-1, 1, 1, 1])
+    assert flip_plane_np(np.array([0, -1, 0, 2])).dtype == np.float64

@@ -11,6 +11,8 @@ from monocd.data.targets import (
     edge_indices,
     encode_targets,
     gaussian_kernel,
+    gaussian_radius,
+    gaussian_radius_cases,
     horizon_heatmap,
 )
 from monocd.errors import MonocdError
@@ -276,3 +278,87 @@ def test_horizon_heatmap_steep_and_absent_lines():
     assert (hz.max(0)[inside] == 1).all() and (hz == 1).sum() == inside.sum()
     g = gaussian_kernel(2, 2)
     assert g.shape == (5, 5) and g[2, 2] == 1 and g[2, 0] == pytest.approx(math.exp(-4 / (2 * (5 / 6) ** 2)))
+
+
+# CenterNet's radius rule by hand (spec §2.1): for a box h x w and overlap o, the three CornerNet
+# quadratics a r^2 - b r + c = 0 are
+#   case 1: a = 1,    b = h + w,          c = w h (1 - o) / (1 + o)
+#   case 2: a = 4,    b = 2 (h + w),      c = (1 - o) w h
+#   case 3: a = 4 o,  b = -2 o (h + w),   c = (o - 1) w h
+# and CenterNet takes r = (b + sqrt(b^2 - 4 a c)) / 2 for each (the quadratic formula would divide cases
+# 2 and 3 by 2a), then the smallest. Written out for three boxes:
+RADIUS_CASES = [
+    # (h, w, o): (r1, r2, r3)
+    ((10.0, 10.0, 0.7), (10 + math.sqrt(100 - 300 / 17),  # (20 + sqrt(400 - 1200/17)) / 2
+                         20 + math.sqrt(280),  # (40 + sqrt(1600 - 480)) / 2
+                         -14 + math.sqrt(280))),  # (-28 + sqrt(784 + 336)) / 2
+    ((20.0, 5.0, 0.3), (12.5 + math.sqrt(156.25 - 700 / 13),  # (25 + sqrt(625 - 2800/13)) / 2
+                        25 + math.sqrt(345),  # (50 + sqrt(2500 - 1120)) / 2
+                        -7.5 + math.sqrt(140.25))),  # (-15 + sqrt(225 + 336)) / 2
+    ((3.0, 40.0, 0.1), (21.5 + math.sqrt(462.25 - 1080 / 11),  # (43 + sqrt(1849 - 4320/11)) / 2
+                        43 + math.sqrt(1417),  # (86 + sqrt(7396 - 1728)) / 2
+                        -4.3 + math.sqrt(61.69))),  # (-8.6 + sqrt(73.96 + 172.8)) / 2
+]
+
+
+@pytest.mark.parametrize("box, roots", RADIUS_CASES)
+def test_gaussian_radius_cases_are_centernets_three_roots(box, roots):
+    """Each of the three roots against the hand values above, CenterNet's ``/ 2`` kept in cases 2 and 3:
+    a case 2 "corrected" to ``/ (2a)`` gives a quarter of the pinned value and fails here (it cannot
+    fail on the radius itself: case 3 stays the smallest, see the next test)."""
+    h, w, o = box
+    got = gaussian_radius_cases(np.array([h]), np.array([w]), o)
+    assert got.shape == (3, 1)
+    np.testing.assert_allclose(got[:, 0], roots, rtol=1e-12)
+    # the argument order is (height, width): case 1 and 2 are symmetric, so only the product matters,
+    # but the radius is asked as gaussian_radius(box h, box w); swapping gives the same roots
+    np.testing.assert_allclose(gaussian_radius_cases(np.array([w]), np.array([h]), o)[:, 0], roots, rtol=1e-12)
+
+
+def test_gaussian_radius_takes_the_smallest_root_which_is_case_3():
+    """The radius is the smallest root, here always case 3 (``r3 = 2 s (sqrt(o) - o)`` for a square of
+    side s); the default overlap is 0.7; a zero-height box has radius 0; a batch is computed elementwise."""
+    hs = np.array([b[0] for b, _ in RADIUS_CASES])
+    ws = np.array([b[1] for b, _ in RADIUS_CASES])
+    for (h, w, o), roots in RADIUS_CASES:
+        r = gaussian_radius(np.array([h]), np.array([w]), o)
+        assert r[0] == pytest.approx(min(roots), rel=1e-12) and min(roots) == roots[2]
+    np.testing.assert_allclose(gaussian_radius(hs, ws, 0.7), [
+        -14 + math.sqrt(280),  # 10 x 10
+        (-0.7 * 50 + math.sqrt(0.49 * 2500 + 4 * 2.8 * 0.3 * 100)) / 2,  # 20 x 5 at o = 0.7
+        (-0.7 * 86 + math.sqrt(0.49 * 86 ** 2 + 4 * 2.8 * 0.3 * 120)) / 2,  # 3 x 40 at o = 0.7
+    ], rtol=1e-12)
+    assert gaussian_radius(np.array([10.0]), np.array([10.0]))[0] == pytest.approx(-14 + math.sqrt(280), rel=1e-12)
+    for s, o in ((8.0, 0.25), (12.0, 0.5), (4.0, 0.9)):
+        assert gaussian_radius(np.array([s]), np.array([s]), o)[0] == pytest.approx(2 * s * (math.sqrt(o) - o),
+                                                                                      rel=1e-12)
+    assert gaussian_radius(np.array([0.0]), np.array([30.0]), 0.7)[0] == 0.0
+
+
+@pytest.mark.parametrize("cls_name", CLASSES3)
+def test_heatmap_peak_radius_is_int_of_the_case_3_root_of_the_output_box(cls_name):
+    """Where the radius is used (a non-truncated object, MonoFlex path): the Gaussian drawn into the
+    object's class channel spans ``int(r)`` output pixels either side of the centre, ``r`` the case-3 root
+    of the 2D box target in output pixels (``(box + pad) / 4``), with sigma ``(2 r + 1) / 6``."""
+    _, P, plane = load("000001")
+    dims = {"Car": (1.5, 1.6, 3.9), "Pedestrian": (1.8, 0.6, 0.8), "Cyclist": (1.7, 0.6, 1.8)}[cls_name]
+    obj = car(1.0, 12.0, ry=0.4, P=P, dims=dims)
+    obj = KittiObject(cls_name, obj.truncated, obj.occluded, obj.alpha, obj.box2d, obj.dims, obj.location, obj.ry)
+    t = encode_targets(objects_to_arrays([obj]), P, plane, (1242, 375), classes=CLASSES3,
+                       filters=FilterConfig.lenient())
+    assert t["mask"][0] and not t["trunc"][0]
+    k = CLASSES3.index(cls_name)
+    box_out = (t["box2d"][0].astype(np.float64) + [19, 4, 19, 4]) / 4  # pad (19, 4) for 1242x375 on 1280x384
+    h, w = box_out[3] - box_out[1], box_out[2] - box_out[0]
+    o = 0.7
+    r3 = (-2 * o * (h + w) + math.sqrt(4 * o * o * (h + w) ** 2 + 16 * o * (1 - o) * w * h)) / 2
+    r = int(r3)
+    assert r >= 2  # a non-trivial radius for each class at 12 m
+    cx, cy = t["center"][0]
+    heat = t["heatmap"][k]
+    row, col = heat[cy], heat[:, cx]
+    assert (np.nonzero(row)[0] == np.arange(cx - r, cx + r + 1)).all()
+    assert (np.nonzero(col)[0] == np.arange(cy - r, cy + r + 1)).all()
+    sigma = (2 * r + 1) / 6
+    assert row[cx + r] == pytest.approx(math.exp(-r * r / (2 * sigma * sigma)), rel=1e-6)
+    assert t["heatmap"][[i for i in range(3) if i != k]].max() == 0  # nothing in the other classes
