@@ -103,7 +103,7 @@ def test_focal_loss_gradient_by_hand_and_none_beyond_the_clamp():
     assert int(n_pos) == 2
     total.backward()
     for idx in [(0, 0, 0), (0, 0, 1), (0, 0, 2), (0, 1, 1)]:
-        p = 1 / (1 + math.exp(-float(x[idx])))
+        p = 1 / (1 + math.exp(-float(x.detach()[idx])))
         if float(t[idx]) == 1.0:
             expect = 2 * p * (1 - p) ** 2 * math.log(p) - (1 - p) ** 3
         else:
