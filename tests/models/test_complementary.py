@@ -124,3 +124,45 @@ def test_branch_with_own_stems_and_one_depth():
     out = branch(torch.randn(2, 16, 6, 10))
     assert out["comp_log_sigma"].shape == (2, 1, 6, 10)
     assert out["horizon"].shape == (2, 1, 6, 10)
+
+
+@pytest.mark.parametrize("sum_invalid", [False, True])
+def test_compensated_depth_loss_gradients_by_hand(sum_invalid):
+    """Spec §5.8, weight w = 0.1: d/dz = w sign(z - z*) e^-u / n_valid on a valid group, exactly 0 on an
+    invalid one (z_comp.detach()); d/du = w (1 - |z - z*| e^-u) / n_valid, resp. -w |z - z*| e^-u / n_invalid
+    (the release's sum: no / n_invalid)."""
+    z = torch.tensor([[[12.0, 9.0, 30.0]]], dtype=torch.float64, requires_grad=True)  # [1, 1, 3]
+    u = torch.tensor([[[0.5, -0.3, 0.1]]], dtype=torch.float64, requires_grad=True)
+    gt = torch.tensor([[10.0]], dtype=torch.float64)
+    valid = torch.tensor([[[True, True, False]]])
+    n_ok, n_bad = torch.tensor(2.0, dtype=torch.float64), torch.tensor(3.0, dtype=torch.float64)
+    loss = compensated_depth_loss(z, u, gt, group_valid=valid, group_invalid=~valid, n_valid=n_ok, n_invalid=n_bad,
+                                  weight=0.1, sum_invalid=sum_invalid)
+    loss.backward()
+    e = [math.exp(-0.5), math.exp(0.3), math.exp(-0.1)]
+    div = 1.0 if sum_invalid else 3.0
+    assert float(loss.detach()) == pytest.approx(0.1 * ((2 * e[0] + 0.5 + 1 * e[1] - 0.3) / 2 + 20 * e[2] / div),
+                                                 rel=1e-12)
+    assert z.grad[0, 0].tolist() == pytest.approx([0.1 * e[0] / 2, -0.1 * e[1] / 2, 0.0], rel=1e-12)
+    assert float(z.grad[0, 0, 2]) == 0.0
+    assert u.grad[0, 0].tolist() == pytest.approx([0.1 * (1 - 2 * e[0]) / 2, 0.1 * (1 - 1 * e[1]) / 2,
+                                                   -0.1 * 20 * e[2] / div], rel=1e-12)
+
+
+def test_detached_inputs_pass_no_gradient_but_the_sigma_still_learns():
+    """``detach_inputs`` (``model.comp_gradient=false``): the complementary depth is a constant to the
+    segment rows and the height (their gradient stays None), and the loss still trains the sigma."""
+    seg = torch.tensor([[[250.0, 200.0]]], dtype=torch.float64, requires_grad=True)
+    h = torch.tensor([1.5], dtype=torch.float64, requires_grad=True)
+    obj = HostObjects(depths=h[:, None], log_sigmas=h[:, None], height=h, seg_v=seg, groups=((0,),),
+                      ground_uv=seg[:, 0])
+    calib = Calibration(KITTI_P2.double())
+    z = complementary_depths_for(obj, torch.tensor([1.65], dtype=torch.float64), calib, detach_inputs=True)
+    u = torch.zeros(1, 1, dtype=torch.float64, requires_grad=True)
+    one = torch.tensor(1.0, dtype=torch.float64)
+    loss = compensated_depth_loss(z[:, None], u[:, None], torch.tensor([[5.0]], dtype=torch.float64),
+                                  group_valid=torch.tensor([[[True]]]), group_invalid=torch.tensor([[[False]]]),
+                                  n_valid=one, n_invalid=one, weight=0.1)
+    loss.backward()
+    assert seg.grad is None and h.grad is None
+    assert float(u.grad[0, 0]) == pytest.approx(0.1 * (1 - abs(float(z[0, 0]) - 5.0)), rel=1e-12)

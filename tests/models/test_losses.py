@@ -324,3 +324,117 @@ def test_comp_gradient_off_stops_the_complementary_depths_at_keypoints_and_heigh
     torch.testing.assert_close(off["comp_log_sigma"], on["comp_log_sigma"])
     for name in on_terms:  # the forward values are unchanged
         torch.testing.assert_close(off_terms[name], on_terms[name])
+
+
+# -- gradient paths the spec prescribes (spec §5.7 - §5.11), on the hand-checked tiny batch -------------------
+# test_loss_values.tiny_case: object 0 at out pixel (x, y) = (2, 2) with depth groups [valid, valid, invalid],
+# object 1 (truncated) at (5, 1) with [valid, invalid, invalid], an empty slot at (0, 0).
+GROUP_KEYPOINTS = ((8, 9), (0, 4, 2, 6), (1, 5, 3, 7))  # spec §2.3
+TINY_OBJECTS = (((2, 2), (True, True, False)), ((1, 5), (True, False, False)))  # ((y, x), depth_valid)
+
+
+def _tiny_grads(term: str, **kw):
+    from tests.models.test_loss_values import losses as tiny_losses
+    from tests.models.test_loss_values import tiny_case
+    out, batch = tiny_case()
+    out = {k: v.clone().requires_grad_(True) for k, v in out.items()}
+    terms = tiny_losses(out, batch, **kw)
+    (sum(terms.values()) if term == "total" else terms[term]).backward()
+    return out, batch, terms, {k: (torch.zeros_like(v) if v.grad is None else v.grad) for k, v in out.items()}
+
+
+def _nonzero_channels(grad: torch.Tensor) -> dict[tuple[int, int], list[int]]:
+    """``{(y, x): [channels with a nonzero gradient]}`` of a ``[1, C, Ho, Wo]`` gradient."""
+    nz = (grad[0] != 0).nonzero().tolist()
+    pixels = sorted({(y, x) for _, y, x in nz})
+    return {p: sorted(c for c, y, x in nz if (y, x) == p) for p in pixels}
+
+
+@pytest.mark.parametrize("y_source", ["plane", "horizon"])
+@pytest.mark.parametrize("term, sigma_key", [("keypoint_depth_loss", "keypoint_log_sigma"),
+                                             ("compensated_depth_loss", "comp_log_sigma")])
+def test_invalid_depth_groups_reach_only_their_sigma(term, sigma_key, y_source):
+    """Spec §5.7 / §5.8: an invalid group's depth is detached, so the keypoints of an invalid group get no
+    gradient from its depth term (only the rows v of the valid groups' keypoints do, x never), the 3D
+    height gets it through the valid groups (dims channel h only), the sigmas of every group get it (the
+    invalid ones are pushed up), and nothing else is reached: not the direct depth, not the horizon map
+    (the training ground plane comes without gradient, spec §5.8), not the other branch's sigmas."""
+    out, _, _, g = _tiny_grads(term, y_source=y_source)
+    expect_kp = {p: sorted(2 * k + 1 for grp, ok in zip(GROUP_KEYPOINTS, valid) if ok for k in grp)
+                 for p, valid in TINY_OBJECTS}
+    assert _nonzero_channels(g["keypoints"]) == dict(sorted(expect_kp.items()))
+    assert _nonzero_channels(g["dims"]) == {(1, 5): [0], (2, 2): [0]}
+    # comp sigma of object 1, group 1 is 12, clamped to 10: no gradient there (spec §4.4)
+    sig = {(1, 5): [0, 2] if sigma_key == "comp_log_sigma" else [0, 1, 2], (2, 2): [0, 1, 2]}
+    assert _nonzero_channels(g[sigma_key]) == sig
+    for key in out:
+        if key not in ("keypoints", "dims", sigma_key):
+            assert float(g[key].abs().sum()) == 0.0, key
+
+
+def test_keypoint_depth_sigma_gradients_by_hand():
+    """d keypoint_depth_loss / du per group, u the keypoint log sigma at the object's pixel, with the
+    keypoint depths computed by hand (z = mean over the group's edges of fy H / (v_b - v_t) - tz, v the
+    image row of a predicted keypoint): 0.2 (1 - |z - z*| e^-u) / 3 for the 3 valid groups, and
+    -0.2 |z - z*| e^-u / 3 for the 3 invalid ones (no +u term)."""
+    import math
+    out, batch, _, g = _tiny_grads("keypoint_depth_loss", y_source="plane")
+    P, pad = batch["P2"][0].double(), batch["pad"][0].double()
+    fy, tz = float(P[1, 1]), float(P[2, 3])
+    mean_h = {0: 1.5, 1: 1.75}  # test_loss_values.MEAN, class 0 and 1
+    edges = (((8, 9),), ((0, 4), (2, 6)), ((1, 5), (3, 7)))
+    for m, ((y, x), valid) in enumerate(TINY_OBJECTS):
+        kp = out["keypoints"].detach().double()[0, :, y, x].reshape(10, 2)
+        H = math.exp(float(out["dims"].detach()[0, 0, y, x])) * mean_h[int(batch["cls"][0, m])]
+        v = [(y + float(kp[k, 1])) * 4 - float(pad[1]) for k in range(10)]
+        z_gt = float(batch["depth"][0, m])
+        for j, ok in enumerate(valid):
+            z = sum(fy * H / (v[b] - v[t]) - tz for b, t in edges[j]) / len(edges[j])
+            z = min(max(z, 0.1), 100.0)
+            u = float(out["keypoint_log_sigma"].detach()[0, j, y, x])
+            err = abs(z - z_gt) * math.exp(-u)
+            expect = 0.2 * (1 - err) / 3 if ok else -0.2 * err / 3
+            assert float(g["keypoint_log_sigma"][0, j, y, x]) == pytest.approx(expect, rel=1e-4), (m, j)
+
+
+def test_soft_depth_reaches_every_branch_and_sigma():
+    """Spec §5.9: the 7-depth soft depth has no validity mask, so its loss reaches the rows of all 10
+    keypoints (invalid groups included), the height, the direct depth and every sigma that is not clamped
+    (object 0's direct log sigma is -11, clamped to -10; object 1's comp sigma of group 1 is 12)."""
+    out, _, _, g = _tiny_grads("weighted_avg_depth_loss", y_source="horizon")
+    rows = [2 * k + 1 for k in range(10)]
+    assert _nonzero_channels(g["keypoints"]) == {(1, 5): rows, (2, 2): rows}
+    assert _nonzero_channels(g["dims"]) == {(1, 5): [0], (2, 2): [0]}
+    assert _nonzero_channels(g["depth"]) == {(1, 5): [0], (2, 2): [0]}
+    assert _nonzero_channels(g["depth_log_sigma"]) == {(1, 5): [0]}
+    assert _nonzero_channels(g["keypoint_log_sigma"]) == {(1, 5): [0, 1, 2], (2, 2): [0, 1, 2]}
+    assert _nonzero_channels(g["comp_log_sigma"]) == {(1, 5): [0, 2], (2, 2): [0, 1, 2]}
+    for key in ("heatmap", "horizon", "box2d", "offset_3d", "ori_cls", "ori_offset"):
+        assert float(g[key].abs().sum()) == 0.0, key
+
+
+def test_horizon_map_is_trained_by_the_horizon_loss_alone():
+    """Spec §4 / §5.8: the predicted horizon reaches the complementary depths only through a fit without
+    gradient, so the sum of every other term gives the horizon map no gradient, and the total's gradient
+    there equals horizon_hm_loss's alone."""
+    from tests.models.test_loss_values import losses as tiny_losses
+    out, batch, _, g_total = _tiny_grads("total", y_source="horizon")
+    _, _, _, g_hz = _tiny_grads("horizon_hm_loss", y_source="horizon")
+    assert float(g_total["horizon"].abs().sum()) > 0
+    torch.testing.assert_close(g_total["horizon"], g_hz["horizon"], rtol=0, atol=0)
+    out = {k: v.detach().clone().requires_grad_(True) for k, v in out.items()}
+    rest = tiny_losses(out, batch, y_source="horizon")
+    sum(v for k, v in rest.items() if k != "horizon_hm_loss").backward()
+    assert out["horizon"].grad is None or float(out["horizon"].grad.abs().sum()) == 0.0
+
+
+def test_empty_slot_pixel_gets_no_regression_gradient():
+    """Values read at an empty slot (here pixel (0, 0)) are detached (losses.py): no term reaches any
+    regression map there; only the heatmaps (focal losses over every pixel) do."""
+    _, _, _, g = _tiny_grads("total", y_source="horizon")
+    for key, grad in g.items():
+        at = float(grad[0, :, 0, 0].abs().sum())
+        if key in ("heatmap", "horizon"):
+            assert at > 0, key
+        else:
+            assert at == 0.0, key
