@@ -2,12 +2,14 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from monocd.data.kitti import KittiObject, objects_to_arrays, read_label, read_p2, read_plane
 from monocd.data.targets import (
     FilterConfig,
     TargetConfig,
     border_intersection,
+    draw_gaussian,
     edge_indices,
     encode_targets,
     gaussian_kernel,
@@ -298,6 +300,10 @@ RADIUS_CASES = [
     ((3.0, 40.0, 0.1), (21.5 + math.sqrt(462.25 - 1080 / 11),  # (43 + sqrt(1849 - 4320/11)) / 2
                         43 + math.sqrt(1417),  # (86 + sqrt(7396 - 1728)) / 2
                         -4.3 + math.sqrt(61.69))),  # (-8.6 + sqrt(73.96 + 172.8)) / 2
+    # a box under one out px: every discriminant is below 1 (the roots scale with the box: 1/100 of 10 x 10)
+    ((0.1, 0.1, 0.7), (0.1 + math.sqrt(0.01 - 0.003 / 1.7),  # (0.2 + sqrt(0.04 - 0.012/1.7)) / 2
+                       0.2 + math.sqrt(0.028),  # (0.4 + sqrt(0.16 - 0.048)) / 2
+                       -0.14 + math.sqrt(0.028))),  # (-0.28 + sqrt(0.0784 + 0.0336)) / 2
 ]
 
 
@@ -313,13 +319,15 @@ def test_gaussian_radius_cases_are_centernets_three_roots(box, roots):
     # the argument order is (height, width): case 1 and 2 are symmetric, so only the product matters,
     # but the radius is asked as gaussian_radius(box h, box w); swapping gives the same roots
     np.testing.assert_allclose(gaussian_radius_cases(np.array([w]), np.array([h]), o)[:, 0], roots, rtol=1e-12)
+    if o == 0.7:  # the default overlap
+        np.testing.assert_allclose(gaussian_radius_cases(np.array([h]), np.array([w]))[:, 0], roots, rtol=1e-12)
 
 
 def test_gaussian_radius_takes_the_smallest_root_which_is_case_3():
     """The radius is the smallest root, here always case 3 (``r3 = 2 s (sqrt(o) - o)`` for a square of
     side s); the default overlap is 0.7; a zero-height box has radius 0; a batch is computed elementwise."""
-    hs = np.array([b[0] for b, _ in RADIUS_CASES])
-    ws = np.array([b[1] for b, _ in RADIUS_CASES])
+    hs = np.array([b[0] for b, _ in RADIUS_CASES[:3]])
+    ws = np.array([b[1] for b, _ in RADIUS_CASES[:3]])
     for (h, w, o), roots in RADIUS_CASES:
         r = gaussian_radius(np.array([h]), np.array([w]), o)
         assert r[0] == pytest.approx(min(roots), rel=1e-12) and min(roots) == roots[2]
@@ -362,3 +370,51 @@ def test_heatmap_peak_radius_is_int_of_the_case_3_root_of_the_output_box(cls_nam
     sigma = (2 * r + 1) / 6
     assert row[cx + r] == pytest.approx(math.exp(-r * r / (2 * sigma * sigma)), rel=1e-6)
     assert t["heatmap"][[i for i in range(3) if i != k]].max() == 0  # nothing in the other classes
+
+
+def test_lenient_filters_are_monoflex_defaults():
+    """``FilterConfig.lenient``: no occlusion / truncation / box-height / depth filter beyond z > 0 (kills
+    its mutants 9 and 10, a 1 px minimum box height or a 1 m minimum depth)."""
+    assert FilterConfig.lenient() == FilterConfig(max_occlusion=None, max_truncation=None, min_box_height=0.0,
+                                                  min_depth=0.0, max_depth=math.inf)
+
+
+@pytest.mark.parametrize("cx, cy", [(0, 0), (7, 4), (0, 4), (7, 0)])
+def test_draw_gaussian_clipped_at_each_corner_is_the_kernels_part(cx, cy):
+    """A radius-2 Gaussian centred on a corner of an 8 x 5 map is the matching 3 x 3 quarter of the 5 x 5
+    kernel (kills ``draw_gaussian`` 22, a first row of 1, and 41, a wrong bottom bound of the slice)."""
+    heat = np.zeros((5, 8), np.float32)
+    draw_gaussian(heat, cx, cy, 2, 2)
+    g = gaussian_kernel(2, 2)
+    ys = slice(2, 5) if cy == 0 else slice(0, 3)
+    xs = slice(2, 5) if cx == 0 else slice(0, 3)
+    expect = np.zeros_like(heat)
+    expect[max(cy - 2, 0):cy + 3, max(cx - 2, 0):cx + 3] = g[ys, xs]
+    np.testing.assert_array_equal(heat, expect)
+    assert heat[cy, cx] == 1.0
+
+
+@pytest.mark.parametrize("cx, cy", [(-10, 2), (20, 2), (3, -10), (3, 20), (-3, 2), (10, 2)])
+def test_draw_gaussian_outside_the_map_draws_nothing(cx, cy):
+    """A centre 3 or more px beyond the 8 x 5 map (radius 2) leaves it unchanged, without an error
+    (kills ``draw_gaussian`` 30: returning only when both ranges are empty)."""
+    heat = np.zeros((5, 8), np.float32)
+    draw_gaussian(heat, cx, cy, 2, 2)
+    assert heat.max() == 0.0
+
+
+def test_encode_targets_takes_torch_calibration_and_plane():
+    """``P2`` and the plane may be torch tensors (float32 here): the targets equal those of the float64 numpy
+    inputs rounded the same way (kills ``_as_numpy`` 1); a wrong shape is named in the error (8)."""
+    from monocd.data.targets import _as_numpy
+    labels, P, plane = load("000001")
+    P32, plane32 = P.astype(np.float32), np.asarray(plane, np.float32)
+    a = encode_targets(labels, P32.astype(np.float64), plane32.astype(np.float64), (1242, 375))
+    b = encode_targets(labels, torch.from_numpy(P32), torch.from_numpy(plane32), (1242, 375))
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    arr = _as_numpy(torch.tensor([1.0, 2.0, 3.0, 4.0]), (4,), "plane")
+    assert arr.dtype == np.float64 and arr.tolist() == [1.0, 2.0, 3.0, 4.0]
+    assert _as_numpy(np.zeros(4, np.float32), (4,), "plane").dtype == np.float64
+    with pytest.raises(ValueError, match=r"plane must have shape \(4,\), got \(3,\)"):
+        _as_numpy(np.zeros(3), (4,), "plane")
