@@ -418,3 +418,55 @@ def test_encode_targets_takes_torch_calibration_and_plane():
     assert _as_numpy(np.zeros(4, np.float32), (4,), "plane").dtype == np.float64
     with pytest.raises(ValueError, match=r"plane must have shape \(4,\), got \(3,\)"):
         _as_numpy(np.zeros(3), (4,), "plane")
+
+
+def test_border_intersection_by_hand():
+    """``border_intersection`` on a 100 x 50 image (border x = 0, x = 99, y = 0, y = 49) line by line,
+    each crossing written out (t the line parameter from p towards q):
+
+    - slanted from the left, p (-10, 20) q (0, 30): x = 0 at t = 1, y = 30 (kills ``p - t d``, 35);
+    - from the right, p (150, 30) q (90, 30): x = 99, y = 30;
+    - from above, p (40, -20) q (40, 10): y = 0, x = 40; from below, p (60, 80) q (60, 40): y = 49
+      (the bottom edge at H - 1: 29, 30, 118);
+    - through the corner (0, 49) from p (-10, 59): x = 0 at t = 1 (the first of the tied edges);
+    - exactly eps = 1e-6 outside each side: still on the border (46, 49, 54, 57, 58), clipped onto it
+      (107, 115, 117);
+    - 0.5 px outside (x = -0.5, x = 100.5, y = 49.5) or passing the corner (-6.375, 49) / (106.375, 49):
+      missed, ``found`` False, the point the x = 0 crossing clipped into the image (40, 42 - 45, 48, 51, 59,
+      108); a line at y = 48.5 is found (60).
+    Vertical and horizontal lines divide by zero: no floating-point warning may escape (12 - 15)."""
+    import warnings
+
+    eps = 1e-6
+    lines = [  # p, q, point, edge, found
+        ((-10, 20), (0, 30), (0, 30), 0, True),
+        ((150, 30), (90, 30), (99, 30), 1, True),
+        ((40, -20), (40, 10), (40, 0), 2, True),
+        ((60, 80), (60, 40), (60, 49), 3, True),
+        ((-10, 59), (0, 49), (0, 49), 0, True),
+        ((-eps, -5), (-eps, 5), (0, 0), 2, True),  # x = -eps
+        ((100 - 1 + eps, -5), (100 - 1 + eps, 5), (99, 0), 2, True),  # x = W - 1 + eps
+        ((-1, -eps), (1, -eps), (0, 0), 0, True),  # y = -eps
+        ((-1, 50 - 1 + eps), (1, 50 - 1 + eps), (0, 49), 0, True),  # y = H - 1 + eps
+        ((-0.5, -5), (-0.5, 5), (0, 49), 0, False),  # x = 0 "crossing" at t = +inf: y = +inf, clipped
+        ((100.5, -5), (100.5, 5), (0, 0), 0, False),  # t = -inf there: y = -inf, clipped
+        ((-5, 49.5), (5, 49.5), (0, 49), 0, False),  # the x = 0 crossing (0, 49.5), clipped
+        ((-10, 20), (-5, 60), (0, 49), 0, False),  # crosses y = 49 at x = -6.375; x = 0 at y = 100
+        ((110, 20), (105, 60), (0, 49), 0, False),  # crosses y = 49 at x = 106.375; x = 0 at y = 900
+        ((-10, 30), (-5, -10), (0, 0), 0, False),  # x = 0 at t = 2, y = -50
+        ((-5, 48.5), (5, 48.5), (0, 48.5), 0, True),
+    ]
+    p = np.array([line[0] for line in lines], float)
+    q = np.array([line[1] for line in lines], float)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        point, edge, found = border_intersection(p, q, (100, 50))
+    assert edge.dtype == np.int64 and found.dtype == bool and point.shape == (len(lines), 2)
+    for i, (_, _, pt, e, ok) in enumerate(lines):
+        assert bool(found[i]) is ok, i
+        assert int(edge[i]) == e, i
+        np.testing.assert_allclose(point[i], pt, rtol=0, atol=1e-9, err_msg=str(i))
+    # no line at all: empty results of the right shapes and dtypes (87, 103)
+    point, edge, found = border_intersection(np.zeros((0, 2)), np.zeros((0, 2)), (100, 50))
+    assert point.shape == (0, 2) and edge.shape == (0,) and found.shape == (0,)
+    assert edge.dtype == np.int64 and found.dtype == bool
