@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -470,3 +471,80 @@ def test_border_intersection_by_hand():
     point, edge, found = border_intersection(np.zeros((0, 2)), np.zeros((0, 2)), (100, 50))
     assert point.shape == (0, 2) and edge.shape == (0,) and found.shape == (0,)
     assert edge.dtype == np.int64 and found.dtype == bool
+
+
+def test_encode_targets_integer_fields_are_int64_and_inputs_are_named_in_errors():
+    """``pad``, ``image_size``, ``edge_len`` and ``center`` are int64 whatever the platform default (kills
+    ``encode_targets`` 77, 79, 84, 86, 131, 133 and the ``center.astype(None)`` mutant); a P2 or plane
+    of the wrong shape is named in the error (27, 33, 34, 38, 43, 44)."""
+    labels, P, plane = load("000001")
+    t = encode_targets(labels, P, plane, (1242, 375))
+    for key in ("pad", "image_size", "edge_len", "center", "cls"):
+        assert t[key].dtype == np.int64, key
+    assert t["pad"].tolist() == [19, 4] and t["image_size"].tolist() == [1242, 375]
+    with pytest.raises(ValueError, match=r"^P2 must have shape \(3, 4\), got \(3, 3\)$"):
+        encode_targets(labels, P[:, :3], plane, (1242, 375))
+    with pytest.raises(ValueError, match=r"^ground_plane must have shape \(4,\), got \(3,\)$"):
+        encode_targets(labels, P, plane[:3], (1242, 375))
+
+
+def test_encode_targets_passes_the_horizon_radius():
+    """``horizon_radius`` reaches the horizon heatmap (kills ``encode_targets`` 106): radius 1 and 3 draw
+    exactly what :func:`horizon_heatmap` draws with them."""
+    from monocd.data.targets import horizon_heatmap as hh
+    from monocd.geometry import Calibration, plane_to_horizon
+    labels, P, plane = load("000001")
+    k, b = (float(v) for v in plane_to_horizon(torch.as_tensor(plane, dtype=torch.float64),
+                                               Calibration(torch.as_tensor(P, dtype=torch.float64))))
+    for r in (1, 3):
+        t = encode_targets(labels, P, plane, (1242, 375), horizon_radius=r)
+        np.testing.assert_array_equal(t["horizon_heatmap"][0], hh(k, (b + 4 - k * 19) / 4, (320, 96), r))
+    assert not np.array_equal(encode_targets(labels, P, plane, (1242, 375), horizon_radius=1)["horizon_heatmap"],
+                              encode_targets(labels, P, plane, (1242, 375), horizon_radius=3)["horizon_heatmap"])
+
+
+@pytest.mark.parametrize("field, value, filters", [
+    ("occluded", 1, FilterConfig(max_occlusion=1)),  # kept at occlusion == max (202)
+    ("truncated", 0.3, FilterConfig(max_truncation=0.3)),  # kept at truncation == max (206)
+    ("z", 12.0, FilterConfig(min_depth=12.0)),  # kept at z == min_depth (217)
+    ("z", 12.0, FilterConfig(max_depth=12.0)),  # kept at z == max_depth (218)
+    ("box_height", 40.0, FilterConfig(min_box_height=40.0)),  # kept at box height == min (212)
+])
+def test_filters_keep_objects_exactly_at_their_limits(field, value, filters):
+    """Spec §1.2: the strict filters drop ``occluded > max``, ``truncated > max``, box height ``< min`` and
+    ``z`` outside ``[min, max]``: an object exactly at a limit is kept, one just past it is dropped."""
+    _, P, plane = load("000001")
+    base = car(1.0, 12.0, P=P)
+
+    def with_value(v):
+        o = base
+        if field == "occluded":
+            o = KittiObject("Car", 0.0, int(v), 0.0, o.box2d, o.dims, o.location, o.ry)
+        elif field == "truncated":
+            o = KittiObject("Car", float(v), 0, 0.0, o.box2d, o.dims, o.location, o.ry)
+        elif field == "z":
+            o = car(1.0, float(v), P=P)
+        else:  # a label box of the given height (the encoder uses it for the height filter)
+            x1, y1, x2, _ = o.box2d
+            o = KittiObject("Car", 0.0, 0, 0.0, (x1, y1, x2, y1 + float(v)), o.dims, o.location, o.ry)
+        return encode_targets(objects_to_arrays([o]), P, plane, (1242, 375), filters=filters)["mask"].sum()
+
+    assert with_value(value) == 1
+    past = {"occluded": value + 1, "truncated": value + 0.01, "box_height": value - 0.01,
+            "z": value - 0.01 if filters.min_depth == value else value + 0.01}[field]
+    assert with_value(past) == 0
+
+
+def test_float32_labels_encode_like_float64_labels():
+    """Label arrays in float32 are read as float64 (kills ``encode_targets`` 156 - 191, ``np.asarray(x,
+    None)``): the targets equal those of the same values given in float64."""
+    labels, P, plane = load("000001")
+    lab32 = dataclasses.replace(labels, location=labels.location.astype(np.float32),
+                                dims=labels.dims.astype(np.float32), ry=labels.ry.astype(np.float32),
+                                box2d=labels.box2d.astype(np.float32), truncated=labels.truncated.astype(np.float32))
+    lab64 = dataclasses.replace(labels, **{k: getattr(lab32, k).astype(np.float64)
+                                           for k in ("location", "dims", "ry", "box2d", "truncated")})
+    a = encode_targets(lab64, P, plane, (1242, 375), classes=CLASSES3)
+    b = encode_targets(lab32, P, plane, (1242, 375), classes=CLASSES3)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
