@@ -101,3 +101,24 @@ def test_three_class_export_decodes_every_class_like_torch(three_class_export):
             assert torch.equal(det_o[key], value), (host, key)
         else:
             torch.testing.assert_close(det_o[key], value, rtol=1e-4, atol=1e-4, equal_nan=True, msg=f"{host} {key}")
+
+
+def test_dense_outputs_of_a_batch_keeps_shapes_and_passes_whole_maps():
+    """Two images: each image's peaks land in its own maps ``[B, ch, Ho, Wo]`` (kills ``dense_outputs`` 39,
+    an expand over a batch of 1, and 51 / 52, reshapes without Ho or Wo); a whole map ``<key>_map`` is
+    passed through as ``<key>`` (90, 91)."""
+    Ho, Wo = 2, 3
+    horizon = torch.arange(2 * Ho * Wo, dtype=torch.float32).reshape(2, 1, Ho, Wo)
+    outputs = {"indices": torch.tensor([[4, 1], [0, 5]]), "classes": torch.tensor([[0, 2], [1, 1]]),
+               "scores": torch.tensor([[0.9, 0.6], [0.5, 0.4]]),
+               "offset_3d": torch.tensor([[[1.0, 2.0], [3.0, 4.0]], [[5.0, 6.0], [7.0, 8.0]]]),
+               "horizon_map": horizon}
+    maps = dense_outputs(outputs, peak_keys=("offset_3d",), map_size=(Ho, Wo), num_classes=3)
+    assert maps["offset_3d"].shape == (2, 2, Ho, Wo) and maps["heatmap"].shape == (2, 3, Ho, Wo)
+    off = maps["offset_3d"].reshape(2, 2, -1)
+    assert off[0, :, 4].tolist() == [1.0, 2.0] and off[0, :, 1].tolist() == [3.0, 4.0]
+    assert off[1, :, 0].tolist() == [5.0, 6.0] and off[1, :, 5].tolist() == [7.0, 8.0]
+    assert off[0, :, [0, 2, 3, 5]].abs().sum() == 0 and off[1, :, [1, 2, 3, 4]].abs().sum() == 0
+    heat = maps["heatmap"].reshape(2, 3, -1)
+    assert float(heat[1, 1, 0]) == pytest.approx(0.0, abs=1e-6) and (heat[1, 0] == -30).all()
+    assert maps["horizon"] is horizon and set(maps) == {"offset_3d", "heatmap", "horizon"}
