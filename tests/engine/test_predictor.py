@@ -124,3 +124,31 @@ def test_padded_path_equals_decode_on_the_original_calibration(predictor, frame)
     result = predictor(crop, Pc)
     assert result.fit == "padded"
     assert_objects(result.objects, expect, expect["box2d"])
+
+
+def test_camera_height_reaches_the_plane_and_the_depths(predictor, frame):
+    """``camera_height`` (``predict --camera-height``) is the plane's d (paper Eq. 11: plane = (m F, -F,
+    n F, camera height)), and the complementary depths change with it (kills ``Predictor.__init__``
+    17 - 20)."""
+    image, P = frame
+    default = predictor(image, P)
+    other = Predictor(predictor.cfg, predictor.model, camera_height=1.3)(image, P)
+    assert default.ground_plane[3] == pytest.approx(predictor.cfg.decode.camera_height)
+    assert other.ground_plane[3] == pytest.approx(1.3)
+    np.testing.assert_allclose(other.ground_plane[:3], default.ground_plane[:3], rtol=1e-6)  # same horizon
+    assert not np.allclose(other.branch_depths[:, 4:], default.branch_depths[:, 4:])  # the complementary ones
+    np.testing.assert_allclose(other.branch_depths[:, :4], default.branch_depths[:, :4], rtol=1e-6)
+
+
+def test_plane_source_falls_back_to_the_predicted_horizon(predictor, frame):
+    """A single image has no ground-truth plane: a config decoding with ``y_source: plane`` predicts as
+    with ``horizon`` (kills ``Predictor.__init__`` 23 - 30)."""
+    image, P = frame
+    cfg = load_config("configs/tiny_cpu.yaml", [*OVERRIDES, "decode.y_source=plane"])
+    pred = Predictor(cfg, predictor.model)
+    assert pred.kwargs["y_source"] == "horizon"
+    a, b = pred(image, P), predictor(image, P)
+    assert a.ground_plane == pytest.approx(b.ground_plane)
+    np.testing.assert_allclose([o.location for o in a.objects], [o.location for o in b.objects], rtol=1e-6)
+    fixed = Predictor(load_config("configs/tiny_cpu.yaml", [*OVERRIDES, "decode.y_source=fixed"]), predictor.model)
+    assert fixed.kwargs["y_source"] == "fixed"  # other sources are kept
