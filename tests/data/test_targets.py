@@ -548,3 +548,40 @@ def test_float32_labels_encode_like_float64_labels():
     b = encode_targets(lab32, P, plane, (1242, 375), classes=CLASSES3)
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_canvas_layout_limits_and_messages():
+    """An image exactly the canvas size fits (kills ``canvas_layout`` 16, 17); a canvas whose width alone
+    is not a multiple of the down ratio is refused with its size in the message (11, 14); the suggested
+    canvas is rounded up to the down ratio in integers (28, 37)."""
+    from monocd.data.targets import canvas_layout
+    assert canvas_layout((1280, 384), (1280, 384), 4) == ((0, 0), (320, 96))
+    with pytest.raises(MonocdError, match=r"^canvas 1282x384 must be a multiple of the down ratio 4$"):
+        canvas_layout((1242, 375), (1282, 384), 4)
+    with pytest.raises(MonocdError, match=r"at least 1301x390 \(multiples of 4, e\.g\. 1304x392\)$"):
+        canvas_layout((1301, 390), (1280, 384), 4)
+
+
+def test_valid_region_and_edge_loop_by_hand():
+    """``valid_region`` of a 255 x 77 image at pad (0, 0), ratio 4: (0, 0, 254 // 4, 76 // 4) = (0, 0, 63, 19),
+    integers (kills 7, 10, 16); at pad (19, 4) of 1242 x 375: (ceil(19/4), ceil(4/4), 1260 // 4, 378 // 4).
+    A one-pixel valid region has an edge loop of one point and length 0 (``edge_indices`` 97)."""
+    from monocd.data.targets import valid_region
+    r = valid_region((255, 77), (0, 0), 4)
+    assert r == (0, 0, 63, 19) and all(type(v) is int for v in r)
+    r = valid_region((1242, 375), (19, 4), 4)
+    assert r == (5, 1, 315, 94) and all(type(v) is int for v in r)
+    loop, n = edge_indices((1, 1), (0, 0), 4, (1, 1))
+    assert n == 0 and loop.dtype == np.int64 and loop.tolist() == [[0, 0], [0, 0], [0, 0], [0, 0]]
+
+
+def test_horizon_heatmap_default_radius_absent_and_far_lines():
+    """Radius 2 by default (kills ``horizon_heatmap`` 1); a line with a NaN intercept or slope is absent
+    (9); a line 1e30 px above or below the map draws nothing and casts no NaN / overflow (23, 24)."""
+    import warnings
+    np.testing.assert_array_equal(horizon_heatmap(0.1, 5.0, (40, 12)), horizon_heatmap(0.1, 5.0, (40, 12), 2))
+    assert not np.array_equal(horizon_heatmap(0.1, 5.0, (40, 12)), horizon_heatmap(0.1, 5.0, (40, 12), 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for k, b in ((0.0, math.nan), (math.nan, 3.0), (0.0, 1e30), (0.0, -1e30)):
+            assert horizon_heatmap(k, b, (40, 12)).max() == 0.0, (k, b)
