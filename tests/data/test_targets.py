@@ -585,3 +585,43 @@ def test_horizon_heatmap_default_radius_absent_and_far_lines():
         warnings.simplefilter("error")
         for k, b in ((0.0, math.nan), (math.nan, 3.0), (0.0, 1e30), (0.0, -1e30)):
             assert horizon_heatmap(k, b, (40, 12)).max() == 0.0, (k, b)
+
+
+def _cut_car(P, box2d, truncated):
+    """The car of ``test_centre_outside_image_uses_border_intersection`` (projected centre left of the
+    image, so its label box is the 2D box) with the given label box and truncation."""
+    o = car(-5.6, 6.0, ry=0.3, P=P)
+    return KittiObject("Car", truncated, 0, 0.0, box2d, o.dims, o.location, o.ry)
+
+
+@pytest.mark.parametrize("box2d, truncated, kept", [
+    ((0.0, 150.0, 30.0, 170.0), 0.9, False),  # truncation == 0.9 and smaller side == 20: dropped (304, 315)
+    ((0.0, 150.0, 30.0, 170.0), 0.89, True),  # truncation under 0.9: kept
+    ((5.0, 150.0, 20.0, 190.0), 0.95, False),  # 15 wide, 40 high: dropped (309, 310)
+    ((5.0, 150.0, 45.0, 165.0), 0.95, False),  # 40 wide, 15 high: dropped (312, 314)
+    ((100.0, 150.0, 160.0, 200.0), 0.95, True),  # 60 x 50: kept (311: x2 - y1 = 10)
+    ((0.0, 150.0, 30.0, 170.01), 0.99, True),  # smaller side 20.01: kept
+])
+def test_annotation_filter_of_cut_boxes(box2d, truncated, kept):
+    """Spec §1.2 step 5: an object with ``truncated >= 0.9`` whose 2D box has a side ``<= 20`` px is
+    dropped (kills ``encode_targets`` 299, 301, 304, 309 - 315), by hand per box; the strict and lenient
+    filters apply it alike."""
+    _, P, plane = load("000001")
+    t = encode_targets(objects_to_arrays([_cut_car(P, box2d, truncated)]), P, plane, (1242, 375),
+                       filters=FilterConfig.lenient())
+    assert bool(t["mask"][0]) is kept
+    if kept:
+        np.testing.assert_allclose(t["box2d"][0], box2d, atol=1e-4)  # the label box is the target box
+
+
+def test_boundary_heatmap_ratio_defaults_to_one_half():
+    """A truncated object's Gaussian is 1-D along its border with radius ``int(0.5 * extent)`` by default
+    (kills ``encode_targets`` 3, a default of 1.5): the default equals ``heatmap_ratio=0.5`` and differs
+    from 1.5."""
+    _, P, plane = load("000001")
+    labels = objects_to_arrays([car(-5.6, 6.0, ry=0.3, P=P)])
+    default = encode_targets(labels, P, plane, (1242, 375))
+    np.testing.assert_array_equal(default["heatmap"], encode_targets(labels, P, plane, (1242, 375),
+                                                                     heatmap_ratio=0.5)["heatmap"])
+    wide = encode_targets(labels, P, plane, (1242, 375), heatmap_ratio=1.5)["heatmap"]
+    assert (wide > 0).sum() > (default["heatmap"] > 0).sum() > 1
