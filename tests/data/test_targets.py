@@ -625,3 +625,16 @@ def test_boundary_heatmap_ratio_defaults_to_one_half():
                                                                      heatmap_ratio=0.5)["heatmap"])
     wide = encode_targets(labels, P, plane, (1242, 375), heatmap_ratio=1.5)["heatmap"]
     assert (wide > 0).sum() > (default["heatmap"] > 0).sum() > 1
+
+
+def test_consider_outside_false_drops_cut_objects_and_anno_drops_stay_dropped():
+    """With ``consider_outside=False`` the car whose projected centre is left of the image is dropped
+    (kills ``encode_targets`` 372); with the default a cut car dropped by the annotation filter is not
+    revived by its in-image box centre (373)."""
+    _, P, plane = load("000001")
+    labels = objects_to_arrays([car(-5.6, 6.0, ry=0.3, P=P)])
+    assert encode_targets(labels, P, plane, (1242, 375), filters=FilterConfig.lenient())["mask"].sum() == 1
+    strict = dataclasses.replace(FilterConfig.lenient(), consider_outside=False)
+    assert encode_targets(labels, P, plane, (1242, 375), filters=strict)["mask"].sum() == 0
+    small = objects_to_arrays([_cut_car(P, (5.0, 150.0, 20.0, 190.0), 0.95)])
+    assert encode_targets(small, P, plane, (1242, 375), filters=FilterConfig.lenient())["mask"].sum() == 0
