@@ -344,22 +344,23 @@ def test_gaussian_radius_takes_the_smallest_root_which_is_case_3():
     assert gaussian_radius(np.array([0.0]), np.array([30.0]), 0.7)[0] == 0.0
 
 
+@pytest.mark.parametrize("o", [0.7, 0.3])
 @pytest.mark.parametrize("cls_name", CLASSES3)
-def test_heatmap_peak_radius_is_int_of_the_case_3_root_of_the_output_box(cls_name):
+def test_heatmap_peak_radius_is_int_of_the_case_3_root_of_the_output_box(cls_name, o):
     """Where the radius is used (a non-truncated object, MonoFlex path): the Gaussian drawn into the
     object's class channel spans ``int(r)`` output pixels either side of the centre, ``r`` the case-3 root
-    of the 2D box target in output pixels (``(box + pad) / 4``), with sigma ``(2 r + 1) / 6``."""
+    of the 2D box target in output pixels (``(box + pad) / 4``), with sigma ``(2 r + 1) / 6``; the
+    ``min_overlap`` given is the one used (kills ``encode_targets`` 513)."""
     _, P, plane = load("000001")
     dims = {"Car": (1.5, 1.6, 3.9), "Pedestrian": (1.8, 0.6, 0.8), "Cyclist": (1.7, 0.6, 1.8)}[cls_name]
     obj = car(1.0, 12.0, ry=0.4, P=P, dims=dims)
     obj = KittiObject(cls_name, obj.truncated, obj.occluded, obj.alpha, obj.box2d, obj.dims, obj.location, obj.ry)
     t = encode_targets(objects_to_arrays([obj]), P, plane, (1242, 375), classes=CLASSES3,
-                       filters=FilterConfig.lenient())
+                       filters=FilterConfig.lenient(), min_overlap=o)
     assert t["mask"][0] and not t["trunc"][0]
     k = CLASSES3.index(cls_name)
     box_out = (t["box2d"][0].astype(np.float64) + [19, 4, 19, 4]) / 4  # pad (19, 4) for 1242x375 on 1280x384
     h, w = box_out[3] - box_out[1], box_out[2] - box_out[0]
-    o = 0.7
     r3 = (-2 * o * (h + w) + math.sqrt(4 * o * o * (h + w) ** 2 + 16 * o * (1 - o) * w * h)) / 2
     r = int(r3)
     assert r >= 2  # a non-trivial radius for each class at 12 m
@@ -638,3 +639,35 @@ def test_consider_outside_false_drops_cut_objects_and_anno_drops_stay_dropped():
     assert encode_targets(labels, P, plane, (1242, 375), filters=strict)["mask"].sum() == 0
     small = objects_to_arrays([_cut_car(P, (5.0, 150.0, 20.0, 190.0), 0.95)])
     assert encode_targets(small, P, plane, (1242, 375), filters=FilterConfig.lenient())["mask"].sum() == 0
+
+
+def test_a_far_pedestrian_with_radius_under_one_is_a_single_peak():
+    """A pedestrian at 60 m has an output box of about 1.7 x 4.4 px: its case-3 root is under 1, so the
+    radius is 0 and the heatmap holds the peak pixel alone (kills ``encode_targets`` 506, a minimum radius
+    of 1)."""
+    _, P, plane = load("000001")
+    o = car(1.0, 60.0, P=P, dims=(1.8, 0.6, 0.8))
+    o = KittiObject("Pedestrian", 0.0, 0, 0.0, o.box2d, o.dims, o.location, o.ry)
+    t = encode_targets(objects_to_arrays([o]), P, plane, (1242, 375), classes=CLASSES3,
+                       filters=FilterConfig.lenient())
+    b = (t["box2d"][0].astype(np.float64) + [19, 4, 19, 4]) / 4
+    h, w = b[3] - b[1], b[2] - b[0]
+    r3 = (-1.4 * (h + w) + math.sqrt(1.96 * (h + w) ** 2 + 16 * 0.7 * 0.3 * w * h)) / 2
+    assert 0 < r3 < 1
+    assert (t["heatmap"] > 0).sum() == 1 and t["heatmap"][1].max() == 1.0
+
+
+def test_truncated_car_gaussian_is_vertical_with_half_the_box_extent():
+    """Spec §1.5: the car cut by the left border gets a 1-D Gaussian along that border, radius
+    ``ry = int(0.5 min(cy - y1, y2 - cy))`` of its output box (rx set to 0): the nonzero heat is the centre
+    column, rows cy - ry .. cy + ry (kills ``encode_targets`` 553, 555, 561 - 563)."""
+    _, P, plane = load("000001")
+    t = encode_targets(objects_to_arrays([car(-5.6, 6.0, ry=0.3, P=P)]), P, plane, (1242, 375))
+    assert t["trunc"][0]
+    cx, cy = (int(v) for v in t["center"][0])
+    b = (t["box2d"][0].astype(np.float64) + [19, 4, 19, 4]) / 4
+    ry = int(0.5 * min(cy - b[1], b[3] - cy))
+    assert ry >= 2
+    rows, cols = np.nonzero(t["heatmap"][0])
+    assert set(cols.tolist()) == {cx}
+    assert rows.tolist() == list(range(cy - ry, cy + ry + 1))
