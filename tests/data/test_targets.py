@@ -660,7 +660,9 @@ def test_a_far_pedestrian_with_radius_under_one_is_a_single_peak():
 def test_truncated_car_gaussian_is_vertical_with_half_the_box_extent():
     """Spec §1.5: the car cut by the left border gets a 1-D Gaussian along that border, radius
     ``ry = int(0.5 min(cy - y1, y2 - cy))`` of its output box (rx set to 0): the nonzero heat is the centre
-    column, rows cy - ry .. cy + ry (kills ``encode_targets`` 553, 555, 561 - 563)."""
+    column, rows cy - ry .. cy + ry. (The centre sits on the border, so the extent towards it is under one
+    output pixel and rx is 0 already: mutants of the rx arithmetic and of the 1-D switch, ``encode_targets``
+    530 - 563, survive this test; they need a box reaching past the border.)"""
     _, P, plane = load("000001")
     t = encode_targets(objects_to_arrays([car(-5.6, 6.0, ry=0.3, P=P)]), P, plane, (1242, 375))
     assert t["trunc"][0]
