@@ -2,7 +2,7 @@
 #   make demo   - the main job: synthetic data -> train on CPU -> eval -> analysis -> report folder
 #                 (make demo-long: the longer, better run)
 #   make test   - the test suite (plus ruff), with the deploy extra (ONNX export / onnxruntime parity tests)
-#   make mutation - mutation testing of the core with its fast tests (slow: not in CI; docs/testing.md)
+#   make mutation - mutation testing of the core with its fast tests (slow: not in CI; docs/reference/testing.md)
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python

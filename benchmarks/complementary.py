@@ -2,7 +2,7 @@
 
     python benchmarks/complementary.py                  # CPU, sized to --budget-min (default 80) by a probe
     python benchmarks/complementary.py --smoke          # tiny sizes, a few steps (CI)
-    python benchmarks/complementary.py --from-json docs/complementary.json   # only rewrite the report
+    python benchmarks/complementary.py --from-json docs/results/complementary.json   # only rewrite the report
 
 What it would show if the paper were wrong: MonoCD's merged depth no better than the baseline's, or no better
 than the control's (the horizon head trained, no complementary depth: then a gain is the extra supervision of
@@ -15,7 +15,7 @@ with identical data order and seeds (``--seeds``): the baseline continued, the c
 (``model.horizon_only``), full MonoCD and, when the probe says the budget allows (or ``--variants``), the
 trained Table 3 / Table 4 variants (y from the fixed camera height; the z_glo form). Every number is on the
 ``valtest`` frames; differences are paired (same objects, same frames, same seeds) with bootstrap 95 %
-intervals. Writes ``docs/complementary.md`` and ``docs/complementary.json``; prints one JSON object.
+intervals. Writes ``docs/results/complementary.md`` and ``docs/results/complementary.json``; prints one JSON object.
 """
 
 from __future__ import annotations
@@ -249,7 +249,7 @@ def report(r: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    P.add_common_arguments(p, work="runs/bench_kitti", out="docs/complementary.md")
+    P.add_common_arguments(p, work="runs/bench_kitti", out="docs/results/complementary.md")
     p.add_argument("--variants", action=argparse.BooleanOptionalAction, default=None,
                    help="train the Table 3 / 4 variants too (default: when the probe says they fit)")
     p.add_argument("--plan", type=lambda t: tuple(int(v) for v in t.split(",")), default=None, metavar="WARM,FINE",

@@ -1,6 +1,6 @@
 """Oracle study: what the exact geometry gives the keypoint and complementary depths under measured input errors.
 
-    .venv/bin/python benchmarks/oracle.py [--cars 60000] [--size 416x128] [--markdown docs/oracle.md]
+    .venv/bin/python benchmarks/oracle.py [--cars 60000] [--size 416x128] [--markdown docs/results/oracle.md]
 
 For each scene profile (``kitti``, ``stress``) and each error setting, KITTI-like cars are drawn with their
 exact centre keypoints (:mod:`monocd.eval.oracle`), the input errors are injected, and per drop-below-camera
@@ -8,7 +8,7 @@ bin the keypoint (Eq. 13) and complementary (Eq. 14) depths are scored: MAE, ESO
 errors have opposite signs), their error correlation, and the gain of merging them (Eq. 2 with oracle sigmas,
 and the minimum-variance merge) over the keypoint depth alone.
 
-The "measured" error sizes are those of the trained MonoCD (paper) models of ``docs/complementary.json``
+The "measured" error sizes are those of the trained MonoCD (paper) models of ``docs/results/complementary.json``
 (``--measured``; the mean over its seeds of the centre keypoints' common-mode and differential row MAE, the 3D
 height MAE and the y_glo MAE, at the benchmark's 416x128 images), turned into normal standard deviations
 (sd = MAE * sqrt(pi / 2)). A small grid around them: each source alone, y exact, all x0.5 and x2. Prints one
@@ -37,7 +37,7 @@ MODEL = "MonoCD (paper)"
 
 
 def measured_errors(path: Path) -> tuple[InputErrors, dict]:
-    """The MonoCD (paper) models' input errors of ``docs/complementary.json``, MAE averaged over seeds."""
+    """The MonoCD (paper) models' input errors of ``docs/results/complementary.json``, MAE averaged over seeds."""
     data = json.loads(path.read_text())
     runs = [r["diagnostics"]["error_sources"] for r in data["models"][MODEL]]
 
@@ -95,8 +95,8 @@ def markdown(result: dict, command: str) -> str:
          "under the error model (linearised). Merge: Eq. 2 (1/sigma weights) with the oracle sigmas; "
          "best: the minimum-variance linear merge, which also knows the two errors' covariance. Gain: % of the "
          "keypoint depth's MAE removed by the merge. ESOP: % of cars whose two errors have opposite signs.", "",
-         f"Measured error sizes: the {m['model']} models of `docs/complementary.json` ({m['seeds']} seeds, "
-         f"{m['image_size'][0]}x{m['image_size'][1]} images, see `docs/complementary.md`): MAE of the common-mode "
+         f"Measured error sizes: the {m['model']} models of `docs/results/complementary.json` ({m['seeds']} seeds, "
+         f"{m['image_size'][0]}x{m['image_size'][1]} images, see `docs/results/complementary.md`): MAE of the common-mode "
          f"row error {m['mae']['row_common_px']:.2f} px, differential (segment length) "
          f"{m['mae']['row_diff_px']:.2f} px, H {m['mae']['height_m']:.3f} m, y_glo {m['mae']['y_glo_m']:.3f} m; "
          "as normal sds (x sqrt(pi/2)): " + ", ".join(f"{k} {v:.3f}" for k, v in result["measured_sd"].items())
@@ -141,7 +141,7 @@ See the module docstring of `monocd/eval/oracle.py` for the first-order algebra 
   N > 0.3 m. Over all cars Eq. 2 with oracle sigmas removes about a third of the keypoint depth's MAE (the
   "measured" rows, "all": 36 % on `kitti`, 31 % on `stress`, where a quarter of the cars have N < 0.3 m and
   there the merge loses, their Eq. 14 errors of tens of metres leaking into it). This is the yardstick for a
-  trained model's 7-vs-4 branch gain (`docs/complementary.md`, "Inside each model"). Near and above N = 0
+  trained model's 7-vs-4 branch gain (`docs/results/complementary.md`, "Inside each model"). Near and above N = 0
   even the oracle merge loses: its linearised sigmas are wrong where Eq. 14 is far from linear.
 - **Label offsets** (the `kitti` profile's N(0, 5 cm) bottoms off the plane) alone already give Eq. 14 about
   1.5 m MAE (the "none" rows of `kitti`; Eq. 13 stays exact): the floor of any y_glo read off a plane.
@@ -157,8 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", default="416x128", help="image size WxH (default: the benchmark's, where the "
                                                       "errors were measured)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--measured", type=Path, default=Path("docs/complementary.json"))
-    ap.add_argument("--markdown", type=Path, default=None, help="write the summary here (e.g. docs/oracle.md)")
+    ap.add_argument("--measured", type=Path, default=Path("docs/results/complementary.json"))
+    ap.add_argument("--markdown", type=Path, default=None, help="write the summary here (e.g. docs/results/oracle.md)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     start = time.perf_counter()

@@ -2,7 +2,7 @@
 
     python benchmarks/table2.py                      # CPU, sized to --budget-min (default 80) by a probe
     python benchmarks/table2.py --smoke              # tiny sizes, a few steps (CI)
-    python benchmarks/table2.py --from-json docs/table2.json
+    python benchmarks/table2.py --from-json docs/results/table2.json
 
 The paper's claim (Table 2): adding the complementary branch to MonoDLE, MonoFlex and MonoCon improves each.
 If it were wrong here, the "+ complementary" arm of a host would be no better (or worse) than the host alone,
@@ -11,7 +11,7 @@ shared host baseline warm-started (for MonoFlex until its merge beats every bran
 single-depth hosts MonoDLE and MonoCon have no merge to check, so their warm start has the planned length),
 then both arms fine-tuned from it with the same seeds and data order. Every host uses the benchmark's data,
 backbone (ResNet-18), plain neck and solver (``configs/bench/``), so the hosts differ in their heads, targets,
-losses and decoders only, not in their papers' training recipes. Writes ``docs/table2.md`` / ``.json``.
+losses and decoders only, not in their papers' training recipes. Writes ``docs/results/table2.md`` / ``.json``.
 """
 
 from __future__ import annotations
@@ -199,7 +199,7 @@ def report(r: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    P.add_common_arguments(p, work="runs/bench_table2", out="docs/table2.md")
+    P.add_common_arguments(p, work="runs/bench_table2", out="docs/results/table2.md")
     p.add_argument("--hosts", nargs="+", default=list(HOSTS), choices=list(HOSTS))
     p.add_argument("--warm-init", default=None, metavar="CKPT",
                    help="start each host's warm start from the backbone and neck of this checkpoint (e.g. the "

@@ -11,7 +11,7 @@ data:
   synthetic_val_fraction: 0.2      # 288 train, 72 val: 2 epochs = 144 iterations at batch 4
   synthetic_size: [416, 128]
   synthetic_seed: 2024
-  # KITTI-like scenes (the generator's default profile, docs/synthetic.md): road tilt, depth histogram,
+  # KITTI-like scenes (the generator's default profile, docs/reference/synthetic.md): road tilt, depth histogram,
   # label offsets from the plane and a mostly hidden horizon as on KITTI
   synthetic_profile: kitti
   synthetic_classes: [Car]         # car-only scenes: more positives per step

@@ -1,7 +1,7 @@
-"""Per-module table of a mutmut 3 run (``make mutation``; docs/testing.md).
+"""Per-module table of a mutmut 3 run (``make mutation``; docs/reference/testing.md).
 
 Reads the ``*.meta`` result files mutmut writes under ``mutants/`` and the list of mutants judged
-equivalent (``docs/mutation/equivalent.txt``: one ``name  # reason`` per line; a reason starting with
+equivalent (``docs/results/mutation/equivalent.txt``: one ``name  # reason`` per line; a reason starting with
 ``device:`` marks a device move that a CPU-only run cannot observe), and prints a Markdown table: per module
 the mutants generated, killed (a test failed, or the mutant timed out), survived, without covering tests,
 not yet checked, equivalent, device-only, and the kill rate of the checked mutants that are neither.
@@ -10,7 +10,7 @@ not yet checked, equivalent, device-only, and the kill rate of the checked mutan
 ``--logs`` reads the final listings of ``mutmut run`` instead (its last lines, one ``<emoji> <mutant>``
 per mutant), in the order given: a later log's result for a mutant replaces an earlier one. That is how a
 module's run and the re-run of its survivors by name (after tests were added for them) combine into one
-figure; ``docs/mutation/logs/`` holds the logs behind docs/testing.md's table.
+figure; ``docs/results/mutation/logs/`` holds the logs behind docs/reference/testing.md's table.
 
     python scripts/mutation_report.py [--mutants mutants] [--survivors]
     python scripts/mutation_report.py --logs LOG [LOG ...] [--survivors]
@@ -76,7 +76,7 @@ def read_equivalent(path: Path) -> dict[str, str]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mutants", default="mutants")
-    ap.add_argument("--equivalent", default="docs/mutation/equivalent.txt")
+    ap.add_argument("--equivalent", default="docs/results/mutation/equivalent.txt")
     ap.add_argument("--survivors", action="store_true")
     ap.add_argument("--logs", nargs="+", type=Path, help="final listings of mutmut run, oldest first")
     args = ap.parse_args()

@@ -12,7 +12,7 @@ data:
   synthetic_seed: 2024
   synthetic_classes: [Car]
   synthetic_max_objects: 10
-  synthetic_profile: kitti   # KITTI-like roads, mostly hidden horizon (docs/synthetic.md); `stress` = the old scenes
+  synthetic_profile: kitti   # KITTI-like roads, mostly hidden horizon (docs/reference/synthetic.md); `stress` = the old scenes
   canvas: [416, 128]
   classes: [Car]
   filters: {min_box_height: 8, max_depth: 65}   # KITTI's 25 px filter, scaled to the 1/3-size images

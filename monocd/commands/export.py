@@ -2,7 +2,7 @@
 [--dynamic] [--fp16]``: the network with its peak stage as an ONNX model (:mod:`monocd.deploy.export`).
 
 The model's inputs, outputs and the post-processing that turns them into boxes are documented in
-``docs/interfaces.md`` ("ONNX model"); the run configuration travels in the model's metadata, so
+``docs/reference/interfaces.md`` ("ONNX model"); the run configuration travels in the model's metadata, so
 ``monocd predict --onnx model.onnx`` needs nothing else.
 """
 

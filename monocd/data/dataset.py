@@ -1,4 +1,4 @@
-"""A PyTorch dataset over any KITTI-format root, producing the Batch table of ``docs/interfaces.md``.
+"""A PyTorch dataset over any KITTI-format root, producing the Batch table of ``docs/reference/interfaces.md``.
 
 Layout (the benchmark's own; the synthetic generator writes the same)::
 

@@ -2,7 +2,7 @@
 
 :func:`encode_targets` takes the objects of a frame (KITTI label convention: bottom-face centre, dims
 ``(h, w, l)``), its ``P2``, ground plane and image size, and returns the per-image rows of the Batch table
-of ``docs/interfaces.md`` (no batch dimension, numpy arrays). Every formula on boxes, cameras and planes
+of ``docs/reference/interfaces.md`` (no batch dimension, numpy arrays). Every formula on boxes, cameras and planes
 comes from :mod:`monocd.geometry`; this module only decides which objects become targets and rasterises
 them.
 
@@ -287,7 +287,7 @@ def encode_targets(
     keypoint_visible_modify: bool = True,
     horizon_radius: int = 2,
 ) -> dict[str, np.ndarray]:
-    """Targets of one image: the Batch table of ``docs/interfaces.md`` without ``image`` / ``frame_id`` and
+    """Targets of one image: the Batch table of ``docs/reference/interfaces.md`` without ``image`` / ``frame_id`` and
     without the batch dimension (numpy; :func:`monocd.data.dataset.collate` stacks them).
 
     Args:

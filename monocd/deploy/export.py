@@ -1,7 +1,7 @@
 """ONNX export of a detector network with its peak stage in the graph (``monocd export``).
 
 The exported graph is :class:`PeakGraph`: the network (whatever :func:`monocd.engine.build.build_model`
-returns: a module whose forward gives a dict of raw maps, ``docs/interfaces.md`` "Network output"), then
+returns: a module whose forward gives a dict of raw maps, ``docs/reference/interfaces.md`` "Network output"), then
 the peak extraction of the decoder (:func:`monocd.models.decode.extract_peaks`: sigmoid, 3x3 max-pool
 NMS, top-K over the class heatmap, searched only on the real image's cells), then every other raw map
 read at the K peaks. With a host whose heads can compute their per-object outputs at given pixels
@@ -10,7 +10,7 @@ need over the whole image (``dense_maps``: the class heatmap and the horizon) an
 peaks alone (``sparse_heads``, the default): the same outputs with about 80 fewer GFLOPs of head stems at
 1280x384; ``raw_maps`` or ``sparse_heads=False`` computes every head densely. What is left to do on the host is per-detection arithmetic (the host's decoder read at
 those pixels, :func:`monocd.deploy.onnx_runner.decode_onnx_outputs`, or its C++ equivalent described in
-``docs/interfaces.md`` "ONNX model") plus the horizon fit over the whole ``horizon_map``. The graph is
+``docs/reference/interfaces.md`` "ONNX model") plus the horizon fit over the whole ``horizon_map``. The graph is
 generic over hosts: every per-pixel map the network returns is read at the peaks.
 
 Graph inputs: ``image [B, 3, H, W]`` float32, ``pad [B, 2]`` and ``image_size [B, 2]`` int64 (the image's

@@ -208,7 +208,7 @@ def _fmt(v) -> str:
 
 
 def format_markdown(res: AnalysisResult) -> str:
-    """The study as Markdown tables (the report and ``docs/complementary.md`` use it)."""
+    """The study as Markdown tables (the report and ``docs/results/complementary.md`` use it)."""
     L: list[str] = []
     d = res.depth
     if d.get("objects"):

@@ -59,7 +59,7 @@ class DataSettings:
 
 @dataclass(frozen=True)
 class ModelSettings:
-    # the detector carrying the complementary branch: a key of the registry monocd.models.hosts.HOSTS (docs/hosts.md)
+    # the detector carrying the complementary branch: a key of the registry monocd.models.hosts.HOSTS (docs/reference/hosts.md)
     host: str = "monoflex"
     # the host's constructor / decode options (its Options dataclass, e.g. monoflex: {edge_fusion: true},
     # monodle: {size_residual: false}, monocon: {norm: an}); checked against the host's fields
@@ -68,7 +68,7 @@ class ModelSettings:
     # False (an ablation): the complementary depths' losses reach only their sigmas and y's sources, not the
     # keypoints or the 3D height (which they train in the release)
     comp_gradient: bool = True
-    # paper ablations (docs/hosts.md), for training and decode: where y comes from (Table 3: horizon = "gl.",
+    # paper ablations (docs/reference/hosts.md), for training and decode: where y comes from (Table 3: horizon = "gl.",
     # fixed = "fi." 1.65 m, plane = "gt." ground-truth plane, local = "lo." the host's own bottom centre) and
     # the complementary form (Table 4: eq14 | z_glo | eq15)
     y_source: Literal["horizon", "fixed", "plane", "local"] = "horizon"

@@ -10,7 +10,7 @@ threshold, and padding cells picked to fill K, are kept in the padded ``[B, K]``
 
 This module holds the MonoFlex host's activation helpers (:func:`decode_dims`, :func:`decode_direct_depth`,
 :func:`decode_alpha`, :func:`branch_depths`, its segments and record), shared by its loss and its decoder so
-that training and inference read the raw channels the same way (layout: ``docs/interfaces.md``, "Network
+that training and inference read the raw channels the same way (layout: ``docs/reference/interfaces.md``, "Network
 output"); :func:`decode`, the MonoFlex decoder in keyword form (the pipeline itself is the host base
 class's, :mod:`monocd.models.hosts.base`); and the KITTI result lines of any host's detections. The
 host-neutral readout (``gather_at``, ``heat_peaks``, ...) lives in :mod:`monocd.models.peaks` and is

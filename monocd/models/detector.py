@@ -6,7 +6,7 @@ state-dict prefix ``heads.``). ``complementary=True`` attaches MonoCD's
 :class:`~monocd.models.complementary.ComplementaryBranch` to it; ``complementary=False`` gives the plain host
 (for MonoFlex the MonoFlex baseline: no horizon head, the decoder combines 4 depths instead of 7).
 
-The forward returns the raw maps listed in ``docs/interfaces.md`` ("Network output"); activations,
+The forward returns the raw maps listed in ``docs/reference/interfaces.md`` ("Network output"); activations,
 class means and depth transforms belong to the loss and the decoder.
 """
 
@@ -112,7 +112,7 @@ class MonoCD(nn.Module):
         image: torch.Tensor,  # [B, 3, H, W], H and W multiples of 32
         edge_indices: torch.Tensor | None = None,  # [B, E, 2] int64 (x, y) out px
         edge_len: torch.Tensor | None = None,  # [B] int64
-    ) -> dict[str, torch.Tensor]:  # raw maps [B, ch, H/4, W/4], see docs/interfaces.md
+    ) -> dict[str, torch.Tensor]:  # raw maps [B, ch, H/4, W/4], see docs/reference/interfaces.md
         return self.heads(self.features(image), edge_indices, edge_len)
 
     def features(self, image: torch.Tensor) -> torch.Tensor:  # [B, 3, H, W] -> [B, 64, H/4, W/4]

@@ -13,7 +13,7 @@ but one large GEMM instead of N small ones.
   the three complementary depths. Its 3x3 stems may live in the host's fused stem (``own_stems=False``)
   or in its own.
 
-Outputs are raw pre-activation maps named as in ``docs/interfaces.md`` ("Network output"). Dimensions
+Outputs are raw pre-activation maps named as in ``docs/reference/interfaces.md`` ("Network output"). Dimensions
 are ordered (h, w, l) (the release's (l, h, w) rows are permuted by the converter).
 """
 

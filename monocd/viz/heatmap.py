@@ -2,7 +2,7 @@
 padded canvas) drawn over the original image.
 
 Output pixel ``(x, y)`` sits at padded pixel ``(down_ratio x, down_ratio y)`` and so at image pixel
-``(down_ratio x - pad_x, down_ratio y - pad_y)`` (the convention of the targets, docs/interfaces.md); the map
+``(down_ratio x - pad_x, down_ratio y - pad_y)`` (the convention of the targets, docs/reference/interfaces.md); the map
 is upsampled with exactly that affine map before cropping away the padding.
 """
 

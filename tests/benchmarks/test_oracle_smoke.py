@@ -16,7 +16,7 @@ def test_oracle_benchmark_smoke(tmp_path, capsys):
     assert bench.main(["--cars", "3000", "--measured", str(ROOT / "docs" / "complementary.json"),
                        "--markdown", str(md)]) == 0
     out = json.loads(capsys.readouterr().out)
-    # the measured sizes are the MonoCD (paper) models' MAEs of docs/complementary.json, as normal sds
+    # the measured sizes are the MonoCD (paper) models' MAEs of docs/results/complementary.json, as normal sds
     mae = out["measured"]["mae"]
     assert 0.3 < mae["row_common_px"] < 2 and 1 < mae["row_diff_px"] < 4 and 0.05 < mae["height_m"] < 0.2
     assert abs(out["measured_sd"]["height_m"] - mae["height_m"] * 1.2533141) < 1e-6

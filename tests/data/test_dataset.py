@@ -12,7 +12,7 @@ from monocd.data.targets import FilterConfig, TargetConfig, encode_targets
 from monocd.errors import FileFormatError, MonocdError
 from tests.conftest import FIXTURE_IDS
 
-# The Batch table of docs/interfaces.md: key -> (shape without B, dtype); M = 40, C = 1, 96 x 320 output.
+# The Batch table of docs/reference/interfaces.md: key -> (shape without B, dtype); M = 40, C = 1, 96 x 320 output.
 BATCH = {
     "image": ((3, 384, 1280), torch.float32), "P2": ((3, 4), torch.float32), "pad": ((2,), torch.int64),
     "image_size": ((2,), torch.int64), "ground_plane": ((4,), torch.float32),

@@ -1,5 +1,5 @@
 """Test helpers for the model stages: a hand-made scene as a "Batch" dict and the converter that turns
-targets into the network outputs a perfect network would produce (``docs/interfaces.md``).
+targets into the network outputs a perfect network would produce (``docs/reference/interfaces.md``).
 
 ``targets_to_outputs`` works on any Batch (the hand-made one here or ``monocd.data`` encoded targets), so
 the loss, decode and network tests can share it.

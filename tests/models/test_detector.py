@@ -1,4 +1,4 @@
-"""The composed network: output contract (docs/interfaces.md), profiles, baseline switch, gradients."""
+"""The composed network: output contract (docs/reference/interfaces.md), profiles, baseline switch, gradients."""
 
 from __future__ import annotations
 

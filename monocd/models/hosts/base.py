@@ -1,6 +1,6 @@
 """The host base class: what a center-based detector writes to run in :class:`~monocd.models.detector.MonoCD`
 and carry MonoCD's complementary branch (:mod:`monocd.models.complementary`). This docstring is the contract;
-``docs/hosts.md`` and ``docs/interfaces.md`` link here.
+``docs/reference/hosts.md`` and ``docs/reference/interfaces.md`` link here.
 
 A host is "its own heads, targets, loss terms and per-object readout" on the neck's stride-4 map (the
 backbone and neck are built by ``MonoCD``). :class:`Host` owns everything the hosts share, as template
@@ -24,7 +24,7 @@ methods in the shape of mmdetection3d's ``BaseMono3DDenseHead.loss -> loss_by_fe
     peaks in the real image's region (or at given ``indices``) -> :meth:`Host.peak_objects` (host: the
     record plus dims, alpha, 2D box, projected 3D centre) -> ground plane and ``y_glo`` -> complementary
     depths -> uncertainty merge (paper Eq. 2) -> :meth:`Host.confidence` -> 3D location and yaw. Returns
-    the "Decoded detections" dict of ``docs/interfaces.md``; ``depths`` / ``sigmas`` list the host's ``D``
+    the "Decoded detections" dict of ``docs/reference/interfaces.md``; ``depths`` / ``sigmas`` list the host's ``D``
     branches, then the ``G`` complementary ones.
 
 What a host writes
@@ -505,7 +505,7 @@ class Host(nn.Module):
         indices: Tensor | None = None,  # [B, K] flat output pixels: decode there instead of at the peaks
         index_cls: Tensor | None = None,  # [B, K] their classes
     ) -> dict[str, Tensor]:
-        """Detections of a batch padded to ``K = max_detections`` (``docs/interfaces.md``, "Decoded
+        """Detections of a batch padded to ``K = max_detections`` (``docs/reference/interfaces.md``, "Decoded
         detections"); peaks only on the real image (the padding's heat is zeroed before the search and a
         padding cell picked to fill K is not valid); at ``indices`` there is no max-pool and no top-K.
         Without a plane ``y_glo``, ``horizon_line`` and ``ground_plane`` are NaN (``y_source='local'``:

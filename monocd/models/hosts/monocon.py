@@ -327,7 +327,7 @@ def monocon_targets(batch: dict[str, Tensor], *, num_classes: int, out_size: tup
     return out
 
 
-#: Batch keys :func:`monocon_targets` adds (``docs/interfaces.md``, "Batch", MonoCon host).
+#: Batch keys :func:`monocon_targets` adds (``docs/reference/interfaces.md``, "Batch", MonoCon host).
 TARGET_KEYS: tuple[str, ...] = (
     "mc_heatmap", "mc_kpt_heatmap", "mc_index", "mc_wh", "mc_offset_2d", "mc_keypoints", "mc_kpt_index",
     "mc_kpt_offset", "mc_kpt_inside", "mc_ori_bin", "mc_ori_res")

@@ -35,7 +35,7 @@ Losses (weights all 1, as released), normalised like the rest of the package by 
   ``meanshape: True`` (its issue #30: negative residuals flip the gradient); we always divide by ``D*``.
 - ``heading_loss``: cross entropy over the 12 bins + L1 of the ground-truth bin's residual.
 
-Targets come from the shared Batch (``docs/interfaces.md``); :func:`monodle_targets` adds what MonoDLE needs
+Targets come from the shared Batch (``docs/reference/interfaces.md``); :func:`monodle_targets` adds what MonoDLE needs
 on top (2D-box centre offset and size, 12-bin heading, size target, the 2D / 3D masks). Differences to
 the release's data pipeline, each forced by the shared encoder or our augmentation:
 

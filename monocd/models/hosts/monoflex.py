@@ -155,7 +155,7 @@ class EdgeFusion(nn.Module):
 class MonoFlexHead(nn.Module):
     """Class heatmap + local regression groups (+ edge fusion), optionally carrying MonoCD's branch.
 
-    ``forward(features, edge_indices, edge_len)`` returns the raw maps of ``docs/interfaces.md``;
+    ``forward(features, edge_indices, edge_len)`` returns the raw maps of ``docs/reference/interfaces.md``;
     with ``complementary`` set (a :class:`ComplementaryBranch`) also ``horizon`` and ``comp_log_sigma``.
     """
 
