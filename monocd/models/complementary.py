@@ -42,7 +42,7 @@ from monocd.models.horizon_fit import fit_horizon
 from monocd.models.terms import focal_loss, uncertain_depth_loss
 
 __all__ = [
-    "COMP_FORMS", "ComplementaryBranch", "bottom_center_uv", "HostObjects", "PLANE_SOURCES", "PaperHorizonHead", "Y_SOURCES",
+    "COMP_FORMS", "ComplementaryBranch", "bottom_center_uv", "center_objects", "HostObjects", "PLANE_SOURCES", "PaperHorizonHead", "Y_SOURCES",
     "clamp_depth", "complementary_depths_for", "compensated_depth_loss", "ground_height", "ground_planes",
     "grouped_depths", "horizon_hm_loss", "local_ground_height", "merge_depths", "keypoint_bottom_uv", "out_to_img", "training_y_glo",
 ]
@@ -271,6 +271,28 @@ def bottom_center_uv(center_uv: Tensor, depth: Tensor, height: Tensor, calib: Ca
     centre = calib.unproject(center_uv[..., 0], center_uv[..., 1], depth)  # [.., 3]
     down = torch.stack((torch.zeros_like(height), height / 2, torch.zeros_like(height)), dim=-1)
     return calib.project(centre + down)[0]
+
+
+def center_objects(
+    depth: Tensor,  # [..] the host's direct depth (m)
+    log_sigma: Tensor,  # [..] its log sigma (on the Laplace scale of the complementary sigmas)
+    height: Tensor,  # [..] predicted 3D height H (m)
+    center_uv: Tensor,  # [.., 2] img px of the projected 3D box centre
+    calib: Calibration,  # batch shape broadcasting to [..]
+    image_size: Tensor | None = None,  # [B, 2] (W, H), with [..] = [B, N]
+) -> HostObjects:
+    """The :class:`HostObjects` of a host without keypoints: D = 1 (its direct depth), S = 1 segment with
+    bottom = top = the projected 3D-centre row (Eq. 14 at the box centre), G = 1; ``y_glo`` at the bottom-face
+    centre at the direct depth (:func:`bottom_center_uv`: a depth error moves it only along the object's
+    vertical); ``seg_valid [.., 1]`` (with ``image_size``): the 3D centre projects inside the image."""
+    seg_valid = None
+    if image_size is not None:
+        lim = (image_size.to(center_uv) - 1)[:, None, :]  # [B, 1, 2]
+        seg_valid = ((center_uv >= 0) & (center_uv <= lim)).all(-1, keepdim=True)  # [B, N, 1]
+    v = center_uv[..., 1]
+    return HostObjects(depths=depth[..., None], log_sigmas=log_sigma[..., None], height=height,
+                       seg_v=torch.stack((v, v), dim=-1)[..., None, :], groups=((0,),),
+                       ground_uv=bottom_center_uv(center_uv, depth, height, calib), seg_valid=seg_valid)
 
 
 def keypoint_bottom_uv(batch: dict[str, Tensor], *, down_ratio: int = 4, doubled_center: bool = False,

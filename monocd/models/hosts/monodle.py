@@ -71,7 +71,7 @@ from monocd.geometry import Calibration, wrap_angle
 from monocd.models.complementary import (
     ComplementaryBranch,
     HostObjects,
-    bottom_center_uv,
+    center_objects,
     keypoint_bottom_uv,
     out_to_img,
 )
@@ -228,20 +228,6 @@ def decode_dims(raw: Tensor, cls: Tensor, dim_mean: Tensor, size_residual: bool)
     return raw.clamp(min=MIN_DIM)
 
 
-def monodle_objects(depth: Tensor, log_sigma: Tensor, height: Tensor, center_v: Tensor, ground_uv: Tensor,
-                    seg_valid: Tensor | None = None) -> HostObjects:
-    """MonoDLE's :class:`HostObjects` (leading dims ``[..]``): D = 1 (the direct depth), S = 1 segment with
-    bottom = top = the projected 3D-centre row ``center_v`` (Eq. 14 at the box centre), G = 1.
-
-    ``log_sigma`` is MonoDLE's c = log sigma of its loss ``sqrt(2) e^-c |d - d*| + c``; the record holds
-    ``c - log sqrt(2)``, the log of the Laplace scale b that the complementary depth's loss
-    ``|d - d*| e^-u + u`` learns as u, so the merge (Eq. 2) weighs both on the same scale.
-    """
-    return HostObjects(depths=depth[..., None], log_sigmas=(log_sigma - LOG_SQRT2)[..., None], height=height,
-                       seg_v=torch.stack((center_v, center_v), dim=-1)[..., None, :], groups=((0,),),
-                       ground_uv=ground_uv, seg_valid=seg_valid)
-
-
 # ---------------------------------------------------------------------------------------------------------
 # the host
 # ---------------------------------------------------------------------------------------------------------
@@ -328,9 +314,9 @@ class MonoDLEHost(MonoDLEHead, Host):
         size_residual = cls.options_of(o.host_options).size_residual
         height = decode_dims(raw_size, ctx.gt("cls", torch.long), o.dim_mean, size_residual)[..., 0]  # [B, M]
         center_uv = out_to_img(center + off3d, pad, o.down_ratio)  # [B, M, 2] img px
-        # the record's ground point: the predicted bottom centre at the direct depth (y_source 'local')
-        objects = monodle_objects(z, raw_depth[..., 1], height, center_uv[..., 1],
-                                  bottom_center_uv(center_uv, z, height, ctx.calib))
+        # the record's ground point: the predicted bottom centre at the direct depth (y_source 'local'); the
+        # record holds c - log sqrt(2), the log Laplace scale b the complementary sigmas learn (module doc)
+        objects = center_objects(z, raw_depth[..., 1] - LOG_SQRT2, height, center_uv, ctx.calib)
         trunc = ctx.gt("trunc", torch.bool)
         return TargetObjects(
             objects=objects, ground_uv=keypoint_bottom_uv(ctx.batch, down_ratio=o.down_ratio, device=ctx.device),
@@ -380,7 +366,11 @@ class MonoDLEHost(MonoDLEHead, Host):
     @classmethod
     def host_objects(cls, outputs: dict[str, Tensor], *, index: Tensor, classes: Tensor, pad: Tensor, P2: Tensor,
                      image_size: Tensor | None, options: DecodeOptions) -> HostObjects:
-        """The contract record of the objects at ``index`` (``[B, N]``), from the predictions alone.
+        """The contract record of the objects at ``index`` (``[B, N]``), from the predictions alone
+        (:func:`~monocd.models.complementary.center_objects`): D = 1, the direct depth, with MonoDLE's
+        c = log sigma of its loss ``sqrt(2) e^-c |d - d*| + c`` held as ``c - log sqrt(2)``, the log of the
+        Laplace scale b that the complementary depth's loss ``|d - d*| e^-u + u`` learns as u, so the merge
+        (Eq. 2) weighs both on the same scale; S = 1, the projected 3D-centre row.
 
         ``ground_uv`` (where ``y_glo`` is read) is the bottom-face centre: the projected 3D centre unprojected
         at the direct depth, moved down by h/2 and projected again (full ``P2``). For a box at its true depth
@@ -401,12 +391,8 @@ class MonoDLEHost(MonoDLEHead, Host):
         z = decode_direct_depth(raw_depth[..., 0], o.depth_range)  # [B, N]
         h = decode_dims(at("size_3d"), classes, o.dim_mean, cls.options_of(o.host_options).size_residual)[..., 0]
         center_uv = out_to_img(peak + at("offset_3d"), pad.to(peak)[:, None, :], o.down_ratio)  # [B, N, 2] img px
-        bottom_uv = bottom_center_uv(center_uv, z, h, Calibration(P2.to(peak)[:, None]))
-        seg_valid = None
-        if image_size is not None:
-            lim = (image_size.to(peak) - 1)[:, None, :]  # [B, 1, 2]
-            seg_valid = ((center_uv >= 0) & (center_uv <= lim)).all(-1, keepdim=True)  # [B, N, 1]
-        return monodle_objects(z, raw_depth[..., 1], h, center_uv[..., 1], bottom_uv, seg_valid)
+        return center_objects(z, raw_depth[..., 1] - LOG_SQRT2, h, center_uv, Calibration(P2.to(peak)[:, None]),
+                              image_size)
 
     @classmethod
     def peak_objects(cls, ctx: PeakContext) -> PeakObjects:

@@ -91,7 +91,7 @@ from monocd.geometry import Calibration, box_corners, project_boxes_2d, ry_from_
 from monocd.models.complementary import (
     ComplementaryBranch,
     HostObjects,
-    bottom_center_uv,
+    center_objects,
     keypoint_bottom_uv,
     out_to_img,
 )
@@ -326,18 +326,6 @@ def disentangled_corners(pred: dict[str, Tensor], gt: dict[str, Tensor], *, cent
 # ---------------------------------------------------------------------------------------------------------
 # host objects
 # ---------------------------------------------------------------------------------------------------------
-def smoke_objects(depth: Tensor, log_sigma: Tensor | None, height: Tensor, center_v: Tensor, ground_uv: Tensor,
-                  seg_valid: Tensor | None = None) -> HostObjects:
-    """SMOKE's :class:`HostObjects` (leading dims ``[..]``): D = 1 (the direct depth; ``log_sigma`` is the
-    log Laplace scale of ``depth_log_sigma``, zeros without the branch), S = 1 segment with bottom = top =
-    the projected 3D-centre row ``center_v`` (Eq. 14 at the box centre), G = 1."""
-    if log_sigma is None:
-        log_sigma = torch.zeros_like(depth)
-    return HostObjects(depths=depth[..., None], log_sigmas=log_sigma[..., None], height=height,
-                       seg_v=torch.stack((center_v, center_v), dim=-1)[..., None, :], groups=((0,),),
-                       ground_uv=ground_uv, seg_valid=seg_valid)
-
-
 # ---------------------------------------------------------------------------------------------------------
 # the host
 # ---------------------------------------------------------------------------------------------------------
@@ -404,8 +392,8 @@ class SMOKEHost(SMOKEHead, Host):
             log_sigma = ctx.read("depth_log_sigma")[..., 0].clamp(*o.uncertainty_range)  # [B, M]
         z_dir = z.clamp(*o.depth_range)
         center_uv = out_to_img(ctx.gt("center") + off, ctx.pad[:, None, :], o.down_ratio)  # [B, M, 2] img px
-        objects = smoke_objects(z_dir, log_sigma, dims[..., 0], center_uv[..., 1],
-                                bottom_center_uv(center_uv, z_dir, dims[..., 0], ctx.calib))
+        objects = center_objects(z_dir, torch.zeros_like(z_dir) if log_sigma is None else log_sigma, dims[..., 0],
+                                 center_uv, ctx.calib)
         trunc = ctx.gt("trunc", torch.bool)
         return TargetObjects(
             objects=objects, ground_uv=keypoint_bottom_uv(ctx.batch, down_ratio=o.down_ratio, device=ctx.device),
@@ -466,12 +454,8 @@ class SMOKEHost(SMOKEHead, Host):
         log_sigma = at("depth_log_sigma")[..., 0] if "depth_log_sigma" in outputs else None
         h = decode_smoke_dims(at("dims"), classes, o.dim_mean)[..., 0]
         center_uv = out_to_img(peak + at("offset_3d"), pad.to(peak)[:, None, :], o.down_ratio)  # [B, N, 2] img px
-        bottom_uv = bottom_center_uv(center_uv, z, h, Calibration(P2.to(peak)[:, None]))
-        seg_valid = None
-        if image_size is not None:
-            lim = (image_size.to(peak) - 1)[:, None, :]  # [B, 1, 2]
-            seg_valid = ((center_uv >= 0) & (center_uv <= lim)).all(-1, keepdim=True)  # [B, N, 1]
-        return smoke_objects(z, log_sigma, h, center_uv[..., 1], bottom_uv, seg_valid)
+        u = torch.zeros_like(z) if log_sigma is None else log_sigma  # SMOKE's sigma exists only with the branch
+        return center_objects(z, u, h, center_uv, Calibration(P2.to(peak)[:, None]), image_size)
 
     @classmethod
     def peak_objects(cls, ctx: PeakContext) -> PeakObjects:
