@@ -13,7 +13,7 @@ def test_oracle_benchmark_smoke(tmp_path, capsys):
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     md = tmp_path / "oracle.md"
-    assert bench.main(["--cars", "3000", "--measured", str(ROOT / "docs" / "complementary.json"),
+    assert bench.main(["--cars", "3000", "--measured", str(ROOT / "docs" / "results" / "complementary.json"),
                        "--markdown", str(md)]) == 0
     out = json.loads(capsys.readouterr().out)
     # the measured sizes are the MonoCD (paper) models' MAEs of docs/results/complementary.json, as normal sds
