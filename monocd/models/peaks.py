@@ -6,13 +6,15 @@ They know nothing of any host's heads (MonoFlex's activations live in :mod:`mono
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from monocd.models.terms import sigmoid_clamped
 
-__all__ = ["extract_peaks", "gather_at", "heat_peaks", "pixel_xy", "valid_region_mask"]
+__all__ = ["extract_peaks", "gather_at", "heat_peaks", "pixel_xy", "readout", "valid_region_mask"]
 
 
 def gather_at(feature: Tensor, index: Tensor) -> Tensor:
@@ -21,6 +23,19 @@ def gather_at(feature: Tensor, index: Tensor) -> Tensor:
     flat = feature.reshape(B, C, -1)
     idx = index.clamp(0, flat.shape[-1] - 1)[:, None, :].expand(B, C, index.shape[1])
     return flat.gather(2, idx).transpose(1, 2)
+
+
+def readout(outputs: dict[str, Tensor], index: Tensor) -> tuple[Tensor, Tensor, Callable[[str], Tensor]]:
+    """``(pix, peak, at)`` for reading a network output at flat output pixels ``index [B, N]``: ``pix`` the
+    pixels as int64 ``[B, N]``, ``peak`` their (x, y) ``[B, N, 2]`` float32 out px, ``at(key)`` the map
+    ``outputs[key]`` there, ``[B, N, ch]`` float32 (every host's ``host_objects`` opens with these)."""
+    pix = index.to(torch.long)
+    peak = pixel_xy(pix, outputs["heatmap"].shape[-1])
+
+    def at(key: str) -> Tensor:
+        return gather_at(outputs[key].float(), pix)
+
+    return pix, peak, at
 
 
 def valid_region_mask(*, pad: Tensor, image_size: Tensor, down_ratio: int, out_size: tuple[int, int]) -> Tensor:

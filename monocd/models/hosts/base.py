@@ -401,6 +401,13 @@ class Host(nn.Module):
         raise MonocdError(f"the {self.name} host has no sparse heads (dense_maps / maps_at): export it with "
                           "--dense-heads")
 
+    def with_branch(self, out: dict[str, Tensor], features: Tensor) -> dict[str, Tensor]:
+        """``out`` (the host's raw maps) plus the complementary branch's (``horizon``, ``comp_log_sigma``) when a
+        branch with its own stems is attached; the forward of a host that does not fuse the branch's stems."""
+        if self.complementary is not None:
+            out.update(self.complementary(features))
+        return out
+
     @property
     def heatmap_conv(self) -> nn.Conv2d:
         """The output convolution of the class heatmap (its bias sets the focal-loss prior)."""

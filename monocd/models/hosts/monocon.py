@@ -58,7 +58,7 @@ from monocd.models.hosts.base import (
     PeakObjects,
     TargetObjects,
 )
-from monocd.models.peaks import gather_at, pixel_xy
+from monocd.models.peaks import gather_at, readout
 from monocd.models.terms import focal_loss, masked_sum
 
 NUM_KEYPOINTS = 9  # 8 corners (monocd.geometry.box_corners order) + the projected 3D box centre
@@ -460,10 +460,7 @@ class MonoConHost(MonoConHead, Host):
 
     def forward(self, features: Tensor, edge_indices: Tensor | None = None, edge_len: Tensor | None = None,
                 aux: bool | None = None) -> dict[str, Tensor]:
-        out = super().forward(features, aux)
-        if self.complementary is not None:
-            out.update(self.complementary(features))
-        return out
+        return self.with_branch(super().forward(features, aux), features)
 
     encode_targets = staticmethod(encode_targets)
 
@@ -573,12 +570,7 @@ class MonoConHost(MonoConHead, Host):
         bottom-face centre up to perspective; on a flat road exactly the same height). ``classes`` and ``P2``
         are not needed (no class prior, no keypoint depths)."""
         o = options or DecodeOptions()
-        Wo = outputs["heatmap"].shape[-1]
-        pix = index.to(torch.long)
-        peak = pixel_xy(pix, Wo)  # [B, N, 2] out px
-
-        def at(key: str) -> Tensor:
-            return gather_at(outputs[key].float(), pix)
+        pix, peak, at = readout(outputs, index)  # [B, N], [B, N, 2] out px, key -> [B, N, ch]
 
         B, N = pix.shape
         kp_img = out_to_img(peak[..., None, :] + at("keypoints").reshape(B, N, NUM_KEYPOINTS, 2),

@@ -86,7 +86,7 @@ from monocd.models.hosts.base import (
     PeakObjects,
     TargetObjects,
 )
-from monocd.models.peaks import gather_at, pixel_xy
+from monocd.models.peaks import readout
 from monocd.models.terms import focal_loss, masked_sum
 
 #: The heads in the release's order: (output key, channels); ``None`` = the number of classes.
@@ -279,10 +279,7 @@ class MonoDLEHost(MonoDLEHead, Host):
 
     def forward(self, features: Tensor, edge_indices: Tensor | None = None,
                 edge_len: Tensor | None = None) -> dict[str, Tensor]:  # no edge fusion: the extras are unused
-        out = super().forward(features)
-        if self.complementary is not None:
-            out.update(self.complementary(features))
-        return out
+        return self.with_branch(super().forward(features), features)
 
     @property
     def heatmap_conv(self) -> nn.Conv2d:
@@ -380,12 +377,7 @@ class MonoDLEHost(MonoDLEHead, Host):
         truncation and occlusion. ``seg_valid [B, N, 1]``: the 3D centre projects inside the image.
         """
         o = options
-        Wo = outputs["heatmap"].shape[-1]
-        pix = index.to(torch.long)
-        peak = pixel_xy(pix, Wo)  # [B, N, 2] out px
-
-        def at(key: str) -> Tensor:
-            return gather_at(outputs[key].float(), pix)
+        pix, peak, at = readout(outputs, index)  # [B, N], [B, N, 2] out px, key -> [B, N, ch]
 
         raw_depth = at("depth")
         z = decode_direct_depth(raw_depth[..., 0], o.depth_range)  # [B, N]

@@ -59,7 +59,7 @@ from monocd.models.hosts.base import (
     PeakObjects,
     TargetObjects,
 )
-from monocd.models.peaks import gather_at, pixel_xy
+from monocd.models.peaks import readout
 from monocd.models.terms import focal_loss, giou_loss_ltrb, masked_sum, uncertain_depth_loss
 
 # Regression groups of the host in the release's order: (stem name, ((output key, channels), ...)).
@@ -434,12 +434,7 @@ class MonoFlexHost(MonoFlexHead, Host):
                      image_size: Tensor | None, options: DecodeOptions) -> HostObjects:
         """The contract record of the objects at ``index`` (``[B, N]``): see the module docstring."""
         o = options
-        Wo = outputs["heatmap"].shape[-1]
-        pix = index.to(torch.long)
-        peak = pixel_xy(pix, Wo)  # [B, N, 2] out px
-
-        def at(key: str) -> Tensor:
-            return gather_at(outputs[key].float(), pix)
+        pix, peak, at = readout(outputs, index)  # [B, N], [B, N, 2] out px, key -> [B, N, ch]
 
         B, N = pix.shape
         height = decode_dims(at("dims"), classes, o.dim_mean)[..., 0]  # [B, N]

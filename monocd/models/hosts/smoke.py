@@ -105,7 +105,7 @@ from monocd.models.hosts.base import (
     PeakObjects,
     TargetObjects,
 )
-from monocd.models.peaks import gather_at, pixel_xy
+from monocd.models.peaks import readout
 from monocd.models.terms import focal_loss, masked_sum
 
 #: The regression head's channels in the release's order: (output key, channels).
@@ -369,10 +369,7 @@ class SMOKEHost(SMOKEHead, Host):
 
     def forward(self, features: Tensor, edge_indices: Tensor | None = None,
                 edge_len: Tensor | None = None) -> dict[str, Tensor]:  # no edge fusion: the extras are unused
-        out = super().forward(features)
-        if self.complementary is not None:
-            out.update(self.complementary(features))
-        return out
+        return self.with_branch(super().forward(features), features)
 
     @property
     def heatmap_conv(self) -> nn.Conv2d:
@@ -443,12 +440,7 @@ class SMOKEHost(SMOKEHead, Host):
         ``ground_uv``, the bottom-face centre at the direct depth (as the MonoDLE host); ``seg_valid
         [B, N, 1]``: the 3D centre projects inside the image."""
         o = options
-        Wo = outputs["heatmap"].shape[-1]
-        pix = index.to(torch.long)
-        peak = pixel_xy(pix, Wo)  # [B, N, 2] out px
-
-        def at(key: str) -> Tensor:
-            return gather_at(outputs[key].float(), pix)
+        pix, peak, at = readout(outputs, index)  # [B, N], [B, N, 2] out px, key -> [B, N, ch]
 
         z = decode_smoke_depth(at("depth")[..., 0]).clamp(*o.depth_range)  # [B, N]
         log_sigma = at("depth_log_sigma")[..., 0] if "depth_log_sigma" in outputs else None
