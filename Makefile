@@ -33,7 +33,7 @@ demo-long: $(STAMP)
 # one module at a time, smallest / most important first; MUTATION_JOBS parallel mutants (default 1)
 MUTATION_JOBS ?= 1
 MUTATION_MODULES := geometry models.terms models.losses models.complementary models.horizon_fit eval.complementarity models.decode eval.iou eval.kitti \
-	data.augment data.targets engine.predictor deploy.onnx_runner
+	data.augment data.targets engine.predictor deploy.onnx_runner models.peaks models.hosts.base models.hosts.monoflex
 
 mutation: $(STAMP)
 	$(PY) -m pip install -q -e '.[dev,mutation]'

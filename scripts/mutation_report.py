@@ -39,6 +39,9 @@ MODULES = (
     "monocd/data/targets.py",
     "monocd/engine/predictor.py",
     "monocd/deploy/onnx_runner.py",
+    "monocd/models/peaks.py",
+    "monocd/models/hosts/base.py",
+    "monocd/models/hosts/monoflex.py",
 )
 KILLED = {1, 3, 36, -24, 24, 152, 255}  # killed by a failing test, or a timeout (mutmut's exit codes)
 SURVIVED = {0}
