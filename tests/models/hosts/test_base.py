@@ -154,3 +154,59 @@ def test_keyword_forms_build_the_typed_options_and_refuse_unknown_names():
                       max_detection=3)
     with pytest.raises(TypeError, match="weight"):
         Toy.losses_kw({}, {}, weight=ToyWeights())
+
+
+class Boxless(Toy):
+    """A toy host without a 2D-box head: its detections' 2D boxes are the base class's projected 3D boxes."""
+
+    name = "boxless"
+    num_comp_depths = 1
+
+    @classmethod
+    def peak_objects(cls, ctx):
+        from monocd.models.complementary import HostObjects
+        from monocd.models.hosts.base import PeakObjects
+
+        B, K = ctx.pix.shape
+        ones = torch.ones(B, K)
+        objects = HostObjects(depths=torch.full((B, K, 1), 8.0), log_sigmas=torch.zeros(B, K, 1), height=1.5 * ones,
+                              seg_v=torch.zeros(B, K, 1, 2), groups=((0,),), ground_uv=torch.zeros(B, K, 2),
+                              seg_valid=torch.ones(B, K, 1, dtype=torch.bool))
+        # the projected 3D centre: near the left edge and the bottom of a 100 x 60 image
+        center = torch.tensor([[[2.0, 55.0], [50.0, 30.0]]])[:, :K]
+        return PeakObjects(objects=objects, own_valid=torch.ones(B, K, 1, dtype=torch.bool), center_uv=center,
+                           dims=torch.tensor([1.5, 1.6, 3.9]).expand(B, K, 3), alpha=torch.zeros(B, K),
+                           keypoints=torch.zeros(B, K, 0, 2))
+
+
+def test_decode_projects_the_3d_box_of_a_host_without_a_2d_head_and_clips_it_to_the_image():
+    """The 2D box is the min / max of the 8 projected corners (P2 applied by hand here), clipped to
+    [0, W - 1] x [0, H - 1]: the box at the left / bottom edge is cut there, the central one is not."""
+    import math
+
+    import numpy as np
+
+    from monocd.geometry import box_corners
+
+    P2 = torch.tensor([[[60.0, 0.0, 50.0, 2.0], [0.0, 60.0, 30.0, 0.5], [0.0, 0.0, 1.0, 0.01]]])
+    heat = torch.full((1, 1, 15, 25), -9.0)
+    heat[0, 0, 3, 5], heat[0, 0, 8, 12] = 2.0, 1.0  # two peaks (out px), K = 2
+    det = Boxless.decode({"heatmap": heat}, P2=P2, pad=torch.zeros(1, 2), image_size=torch.tensor([[100, 60]]),
+                         options=DecodeOptions(max_detections=2, score_threshold=0.0, y_source="fixed"))
+    W, H = 100, 60
+    for k, (u, v) in enumerate([(2.0, 55.0), (50.0, 30.0)]):
+        # the 3D centre at depth 8 by hand (P2 with its translation column), moved down by h / 2
+        z = 8.0
+        x = ((u * z - P2[0, 0, 2].item() * z - P2[0, 0, 3].item() + u * P2[0, 2, 3].item()) / P2[0, 0, 0].item())
+        y = ((v * z - P2[0, 1, 2].item() * z - P2[0, 1, 3].item() + v * P2[0, 2, 3].item()) / P2[0, 1, 1].item())
+        loc = torch.tensor([x, y + 0.75, z])
+        assert det["location"][0, k].tolist() == pytest.approx(loc.tolist(), rel=1e-4, abs=1e-4)
+        ry = math.atan2(x, z)  # alpha 0
+        corners = box_corners(loc[None].double(), torch.tensor([[1.5, 1.6, 3.9]]).double(),
+                              torch.tensor([ry]).double())[0].numpy()  # [8, 3]
+        hom = np.c_[corners, np.ones(8)] @ P2[0].double().numpy().T
+        uv = hom[:, :2] / hom[:, 2:]
+        expect = [max(uv[:, 0].min(), 0), max(uv[:, 1].min(), 0), min(uv[:, 0].max(), W - 1), min(uv[:, 1].max(), H - 1)]
+        assert det["box2d"][0, k].tolist() == pytest.approx(expect, rel=1e-4, abs=1e-3)
+    assert det["box2d"][0, 0, 0].item() == 0.0 and det["box2d"][0, 0, 3].item() == H - 1  # cut at the left, bottom
+    assert 0 < det["box2d"][0, 1, 0].item() and det["box2d"][0, 1, 2].item() < W - 1  # the central box is whole
