@@ -13,6 +13,14 @@ at the ground-truth bottom-centre keypoint ``center + keypoints[8]`` (the releas
 ``released_bugs.y_glo_doubled_center``). The soft depth and the corner loss see all ``4 + 3`` depths. A
 batch with no object gives zero terms that are still connected to every network output.
 
+Decoding (the base class's pipeline; this host's readout): 3x3 max-pool peaks in the real image's region,
+the 1 + 3 (+ 3) branch depths and their uncertainty-weighted merge, score ``heat * (1 - clamp(sigma, 0.01,
+1))`` (the release's ``TEST.UNCERTAINTY_AS_CONFIDENCE``), 2D boxes clamped to the image.
+``decode.released_semantics`` decodes as the release does (spec §6, Appendix B): the horizon fitted to the
+clamped probabilities over the release's columns, ``y_glo`` and the 3D centre with its partial use of
+``P2``'s translation column, its keypoint-depth denominator ``relu(h) + 1e-3``
+(:mod:`monocd.geometry.released`), 2D boxes clamped to the padded canvas.
+
 State-dict keys and numbers are those of the former ``MonoCD.heads`` (converter parity holds).
 """
 
