@@ -36,7 +36,7 @@ from monocd.models.complementary import (
     grouped_depths,
 )
 from monocd.models.peaks import extract_peaks, gather_at, heat_peaks, pixel_xy, valid_region_mask
-from monocd.models.terms import HEAT_CLAMP, sigmoid_clamped
+from monocd.models.terms import HEAT_CLAMP, decode_direct_depth, sigmoid_clamped
 
 __all__ = [
     "COMP_FORMS", "HEAT_CLAMP", "MONOFLEX_GROUPS", "ORI_BIN_CENTERS", "Y_SOURCES", "branch_depths",
@@ -65,12 +65,6 @@ def decode_dims(raw: Tensor, cls: Tensor, dim_mean: Tensor) -> Tensor:
     """``(h, w, l) = exp(raw) * dim_mean[cls]``: raw ``[..., 3]``, cls ``[...]``, dim_mean ``[C, 3]``."""
     mean = dim_mean.to(device=raw.device, dtype=raw.dtype)[cls.clamp(0, dim_mean.shape[0] - 1)]
     return torch.exp(raw) * mean
-
-
-def decode_direct_depth(raw: Tensor, depth_range: tuple[float, float] = (0.1, 100.0)) -> Tensor:
-    """Direct depth ``1 / sigmoid(o) - 1`` (computed as its equal ``exp(-o)``, which does not round to 0
-    for large ``o``), clamped to ``depth_range``."""
-    return torch.exp(-raw).clamp(*depth_range)
 
 
 def decode_alpha(ori_cls: Tensor, ori_offset: Tensor) -> Tensor:

@@ -16,10 +16,6 @@ network.
 
 from __future__ import annotations
 
-from typing import Any
-
-from torch import Tensor
-
 from monocd.models.complementary import training_y_glo
 from monocd.models.hosts.base import COMP_TERMS, ComplementaryWeights
 from monocd.models.hosts.monoflex import LOSS_NAMES as _OWN_NAMES
@@ -35,8 +31,6 @@ LossWeights = MonoFlexLossWeights
 LOSS_NAMES: tuple[str, ...] = (*_OWN_NAMES, *COMP_TERMS)
 
 
-def compute_losses(outputs: dict[str, Tensor], batch: dict[str, Tensor], *, weights: MonoFlexLossWeights | None = None,
-                   **options: Any) -> dict[str, Tensor]:
-    """Named, weighted MonoFlex / MonoCD loss terms; the training objective is their sum (``options``: the
-    fields of :class:`~monocd.models.hosts.base.LossOptions`)."""
-    return MonoFlexHost.losses_kw(outputs, batch, weights=weights, **options)
+#: Named, weighted MonoFlex / MonoCD loss terms; the training objective is their sum (``weights``: MonoFlex's
+#: own term weights; other keywords: the fields of :class:`~monocd.models.hosts.base.LossOptions`).
+compute_losses = MonoFlexHost.losses_kw

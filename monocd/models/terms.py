@@ -71,3 +71,9 @@ def uncertain_depth_loss(
     bad = (z.detach() - z_gt[..., None]).abs() * torch.exp(-log_sigma)
     bad_term = masked_sum(bad, invalid)
     return masked_sum(good, valid) / n_valid + (bad_term if sum_invalid else bad_term / n_invalid)
+
+
+def decode_direct_depth(raw: Tensor, depth_range: tuple[float, float] = (0.1, 100.0)) -> Tensor:
+    """Direct depth (MonoFlex, MonoDLE, MonoCon) ``1 / sigmoid(o) - 1`` (computed as its equal ``exp(-o)``, which does not round to 0
+    for large ``o``), clamped to ``depth_range``."""
+    return torch.exp(-raw).clamp(*depth_range)

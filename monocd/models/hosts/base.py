@@ -57,6 +57,7 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, ClassVar
 
 import numpy as np
@@ -197,15 +198,15 @@ class LossContext:
     def device(self) -> torch.device:
         return self.outputs["heatmap"].device
 
-    @property
+    @cached_property
     def P2(self) -> Tensor:  # [B, 3, 4]
         return self.gt("P2")
 
-    @property
+    @cached_property
     def pad(self) -> Tensor:  # [B, 2]
         return self.gt("pad")
 
-    @property
+    @cached_property
     def calib(self) -> Calibration:  # batch shape [B, 1]: broadcasts against [B, M]
         return Calibration(self.P2[:, None])
 
@@ -307,6 +308,9 @@ class Host(nn.Module):
     zero_if_empty: ClassVar[bool] = False
     #: ``valid`` thresholds the confidence (True) or the heatmap score (False)
     threshold_on_score: ClassVar[bool] = False
+    #: decode defaults of the keyword form :meth:`decode_kw` where the host's release differs (the config
+    #: sets them for every real run)
+    keyword_defaults: ClassVar[dict[str, Any]] = {}
     #: the sparse-heads export computes these maps whole (:meth:`dense_maps`) and the rest at the peaks
     dense_keys: ClassVar[tuple[str, ...]] = ()
     #: ``monocd analyze``'s substitution of ground truth into the depth inputs reads this host's 10 keypoints
@@ -585,18 +589,39 @@ class Host(nn.Module):
 
     # -- keyword conveniences (tests, notebooks): the typed options built from keywords -----------------------
     @classmethod
+    def _keyword_options(cls, options: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+        """``options`` with the host's own option fields (e.g. MonoDLE's ``size_residual``) gathered into
+        ``host_options`` and ``defaults`` under them; the rest must be fields of the typed options."""
+        own = {k: options.pop(k) for k in option_fields(cls.Options) if k in options}
+        if own:
+            options["host_options"] = cls.Options(**own)
+        return {**defaults, **options}
+
+    @classmethod
     def decode_kw(cls, outputs: dict[str, Tensor], *, P2: Tensor, pad: Tensor, image_size: Tensor,
                   plane: Tensor | None = None, indices: Tensor | None = None, index_cls: Tensor | None = None,
                   **options: Any) -> dict[str, Tensor]:
-        """:meth:`decode` with ``DecodeOptions(**options)`` (an unknown name is a ``TypeError``)."""
-        return cls.decode(outputs, P2=P2, pad=pad, image_size=image_size, options=DecodeOptions(**options),
-                          plane=plane, indices=indices, index_cls=index_cls)
+        """:meth:`decode` with ``DecodeOptions(**options)`` over the host's :attr:`keyword_defaults` (an unknown
+        name is a ``TypeError``)."""
+        return cls.decode(outputs, P2=P2, pad=pad, image_size=image_size, plane=plane, indices=indices,
+                          index_cls=index_cls,
+                          options=DecodeOptions(**cls._keyword_options(options, cls.keyword_defaults)))
 
     @classmethod
     def losses_kw(cls, outputs: dict[str, Tensor], batch: dict[str, Tensor], *, weights: Any = None,
                   **options: Any) -> dict[str, Tensor]:
-        """:meth:`losses` with ``LossOptions(host_weights=weights, **options)``."""
-        return cls.losses(outputs, batch, LossOptions(host_weights=weights, **options))
+        """:meth:`losses` with ``LossOptions(**options)``; ``weights`` is the host's ``LossWeights`` (the
+        ``host_weights`` field)."""
+        if weights is not None:
+            options["host_weights"] = weights
+        return cls.losses(outputs, batch, LossOptions(**cls._keyword_options(options, {})))
+
+    @classmethod
+    def host_objects_kw(cls, outputs: dict[str, Tensor], *, index: Tensor, pad: Tensor, cls_index: Tensor | None = None,
+                        P2: Tensor | None = None, image_size: Tensor | None = None, **options: Any) -> HostObjects:
+        """:meth:`host_objects` with ``DecodeOptions(**options)`` (``cls_index``: the classes)."""
+        return cls.host_objects(outputs, index=index, classes=cls_index, pad=pad, P2=P2, image_size=image_size,
+                                options=DecodeOptions(**cls._keyword_options(options, {})))
 
 
 def option_fields(options_type: type) -> tuple[str, ...]:

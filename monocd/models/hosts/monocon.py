@@ -13,7 +13,7 @@ Network: backbone + DLAUp neck (64 channels, stride 4; the release has no deform
     kpt_heatmap  9   auxiliary keypoint heatmaps (one class-agnostic channel per keypoint; training only)
     kpt_offset   2   sub-pixel offset of a keypoint from its integer heatmap peak (training only)
     dims         3   (h, w, l) metres, regressed directly (no class prior, as released)
-    depth        1   ``1 / sigmoid(o) - 1`` (= ``exp(-o)``, :func:`monocd.models.decode.decode_direct_depth`)
+    depth        1   ``1 / sigmoid(o) - 1`` (= ``exp(-o)``, :func:`monocd.models.terms.decode_direct_depth`)
     depth_log_sigma 1  log of the Laplacian depth std (the release's "log variance" channel)
     ori_cls     12   observation-angle bin logits (bin k centred at k * 30 deg)
     ori_offset  12   residual angle from the bin centre, rad
@@ -47,7 +47,6 @@ from monocd.data.targets import encode_targets as _encode_common
 from monocd.errors import MonocdError
 from monocd.geometry import wrap_angle
 from monocd.models.complementary import ComplementaryBranch, HostObjects, out_to_img
-from monocd.models.decode import decode_direct_depth
 from monocd.models.hosts.base import (
     ComplementaryTerms,
     DecodeOptions,
@@ -59,7 +58,7 @@ from monocd.models.hosts.base import (
     TargetObjects,
 )
 from monocd.models.peaks import gather_at, readout
-from monocd.models.terms import focal_loss, masked_sum
+from monocd.models.terms import decode_direct_depth, focal_loss, masked_sum
 
 NUM_KEYPOINTS = 9  # 8 corners (monocd.geometry.box_corners order) + the projected 3D box centre
 NUM_BINS = 12
@@ -444,6 +443,7 @@ class MonoConHost(MonoConHead, Host):
     LossWeights: ClassVar[type] = MonoConLossWeights
     Options: ClassVar[type] = MonoConOptions
     threshold_on_score: ClassVar[bool] = True
+    keyword_defaults: ClassVar[dict] = {"max_detections": 30, "score_threshold": 0.4}  # the release's
 
     def __init__(
         self,
@@ -604,22 +604,8 @@ class MonoConHost(MonoConHead, Host):
         return heat / (math.sqrt(2.0) * sigma)
 
 
-def compute_losses(outputs: dict[str, Tensor], batch: dict[str, Tensor], **options) -> dict[str, Tensor]:
-    """:meth:`MonoConHost.losses` in keyword form (``options``: the fields of ``LossOptions``)."""
-    return MonoConHost.losses(outputs, batch, LossOptions(**options))
-
-
-def host_objects(outputs: dict[str, Tensor], *, index: Tensor, pad: Tensor, image_size: Tensor | None = None,
-                 **options) -> HostObjects:
-    """:meth:`MonoConHost.host_objects` in keyword form."""
-    return MonoConHost.host_objects(outputs, index=index, pad=pad, image_size=image_size,
-                                    options=DecodeOptions(**options))
-
-
-def decode(outputs: dict[str, Tensor], *, P2: Tensor, pad: Tensor, image_size: Tensor, plane: Tensor | None = None,
-           indices: Tensor | None = None, index_cls: Tensor | None = None, max_detections: int = 30,
-           score_threshold: float = 0.4, **options) -> dict[str, Tensor]:
-    """:meth:`MonoConHost.decode` in keyword form, with the release's 30 detections at threshold 0.4."""
-    return MonoConHost.decode(outputs, P2=P2, pad=pad, image_size=image_size, plane=plane, indices=indices,
-                              index_cls=index_cls, options=DecodeOptions(max_detections=max_detections,
-                                                                         score_threshold=score_threshold, **options))
+#: the keyword forms (tests, notebooks); the decoder with the release's 30 detections at threshold 0.4
+#: (:attr:`MonoConHost.keyword_defaults`)
+compute_losses = MonoConHost.losses_kw
+host_objects = MonoConHost.host_objects_kw
+decode = MonoConHost.decode_kw

@@ -75,7 +75,6 @@ from monocd.models.complementary import (
     keypoint_bottom_uv,
     out_to_img,
 )
-from monocd.models.decode import decode_direct_depth
 from monocd.models.hosts.base import (
     ComplementaryTerms,
     DecodeOptions,
@@ -87,7 +86,7 @@ from monocd.models.hosts.base import (
     TargetObjects,
 )
 from monocd.models.peaks import readout
-from monocd.models.terms import focal_loss, masked_sum
+from monocd.models.terms import decode_direct_depth, focal_loss, masked_sum
 
 #: The heads in the release's order: (output key, channels); ``None`` = the number of classes.
 HEADS: tuple[tuple[str, int | None], ...] = (
@@ -410,23 +409,6 @@ class MonoDLEHost(MonoDLEHead, Host):
         return heat * torch.exp(-(torch.log(sigma) + LOG_SQRT2))
 
 
-def monodle_losses(outputs: dict[str, Tensor], batch: dict[str, Tensor], *, size_residual: bool = False,
-                   **options) -> dict[str, Tensor]:
-    """:meth:`MonoDLEHost.losses` in keyword form (``options``: the fields of ``LossOptions``)."""
-    return MonoDLEHost.losses(outputs, batch, LossOptions(host_options=MonoDLEOptions(size_residual), **options))
-
-
-def decode_monodle(outputs: dict[str, Tensor], *, P2: Tensor, pad: Tensor, image_size: Tensor,
-                   size_residual: bool = False, plane: Tensor | None = None, indices: Tensor | None = None,
-                   index_cls: Tensor | None = None, **options) -> dict[str, Tensor]:
-    """:meth:`MonoDLEHost.decode` in keyword form (``options``: the fields of ``DecodeOptions``)."""
-    return MonoDLEHost.decode(outputs, P2=P2, pad=pad, image_size=image_size, plane=plane, indices=indices,
-                              index_cls=index_cls,
-                              options=DecodeOptions(host_options=MonoDLEOptions(size_residual), **options))
-
-
-def monodle_host_objects(outputs: dict[str, Tensor], *, index: Tensor, cls: Tensor, pad: Tensor, P2: Tensor,
-                         image_size: Tensor | None = None, size_residual: bool = False, **options) -> HostObjects:
-    """:meth:`MonoDLEHost.host_objects` in keyword form."""
-    return MonoDLEHost.host_objects(outputs, index=index, classes=cls, pad=pad, P2=P2, image_size=image_size,
-                                    options=DecodeOptions(host_options=MonoDLEOptions(size_residual), **options))
+#: the keyword forms (tests, notebooks): ``size_residual`` and the other fields go to the typed options
+monodle_losses = MonoDLEHost.losses_kw
+decode_monodle = MonoDLEHost.decode_kw

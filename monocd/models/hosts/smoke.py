@@ -100,7 +100,6 @@ from monocd.models.hosts.base import (
     DecodeOptions,
     Host,
     LossContext,
-    LossOptions,
     PeakContext,
     PeakObjects,
     TargetObjects,
@@ -351,6 +350,7 @@ class SMOKEHost(SMOKEHead, Host):
     Options: ClassVar[type] = SMOKEOptions
     #: the complementary forms it defines (no vertical segments: Eq. 14 at the projected 3D centre only)
     comp_forms: ClassVar[tuple[str, ...]] = ("eq14",)
+    keyword_defaults: ClassVar[dict] = {"score_threshold": 0.25}  # the release's DETECTIONS_THRESHOLD
 
     def __init__(
         self,
@@ -468,23 +468,7 @@ class SMOKEHost(SMOKEHead, Host):
         return heat
 
 
-def smoke_losses(outputs: dict[str, Tensor], batch: dict[str, Tensor], *, joint_location: bool = False,
-                 **options) -> dict[str, Tensor]:
-    """:meth:`SMOKEHost.losses` in keyword form (``options``: the fields of ``LossOptions``)."""
-    return SMOKEHost.losses(outputs, batch, LossOptions(host_options=SMOKEOptions(joint_location), **options))
-
-
-def decode_smoke(outputs: dict[str, Tensor], *, P2: Tensor, pad: Tensor, image_size: Tensor,
-                 plane: Tensor | None = None, indices: Tensor | None = None, index_cls: Tensor | None = None,
-                 score_threshold: float = 0.25, **options) -> dict[str, Tensor]:
-    """:meth:`SMOKEHost.decode` in keyword form, at the release's threshold 0.25 (``options``: the fields of
-    ``DecodeOptions``)."""
-    return SMOKEHost.decode(outputs, P2=P2, pad=pad, image_size=image_size, plane=plane, indices=indices,
-                            index_cls=index_cls, options=DecodeOptions(score_threshold=score_threshold, **options))
-
-
-def smoke_host_objects(outputs: dict[str, Tensor], *, index: Tensor, cls: Tensor, pad: Tensor, P2: Tensor,
-                       image_size: Tensor | None = None, **options) -> HostObjects:
-    """:meth:`SMOKEHost.host_objects` in keyword form."""
-    return SMOKEHost.host_objects(outputs, index=index, classes=cls, pad=pad, P2=P2, image_size=image_size,
-                                  options=DecodeOptions(**options))
+#: the keyword forms (tests, notebooks): ``joint_location`` and the other fields go to the typed options;
+#: the decoder at the release's threshold 0.25 (:attr:`SMOKEHost.keyword_defaults`)
+smoke_losses = SMOKEHost.losses_kw
+decode_smoke = SMOKEHost.decode_kw

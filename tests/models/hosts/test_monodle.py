@@ -295,15 +295,15 @@ def test_host_objects_read_y_glo_at_the_bottom_centre():
     the projected 3D centre gives back the true depth."""
     from monocd.geometry import Calibration
     from monocd.models.complementary import complementary_depths_for, ground_height
-    from monocd.models.hosts.monodle import monodle_host_objects
+    from monocd.models.hosts.monodle import MonoDLEHost
 
     batch = small_scene()
     out = perfect_outputs(batch)
     b, m = batch["mask"].nonzero(as_tuple=True)
     Wo = out["heatmap"].shape[-1]
     index = batch["center"][..., 1] * Wo + batch["center"][..., 0]  # [B, M]
-    obj = monodle_host_objects(out, index=index, cls=batch["cls"], pad=batch["pad"], dim_mean=MEAN, P2=batch["P2"],
-                               image_size=batch["image_size"])
+    obj = MonoDLEHost.host_objects_kw(out, index=index, cls_index=batch["cls"], pad=batch["pad"], dim_mean=MEAN,
+                                      P2=batch["P2"], image_size=batch["image_size"])
     assert obj.seg_v.shape == (2, 8, 1, 2) and obj.groups == ((0,),) and obj.depths.shape == (2, 8, 1)
     calib = Calibration(batch["P2"][:, None])
     uv, _ = calib.project(batch["location"])  # [B, M, 2] true bottom centres
