@@ -71,7 +71,11 @@ EXPLORATORY = ("share of cars within 5 % / 10 % of z (same analysis)",
                "ESOP complementary vs keypoint and complementary vs direct inside MonoCD (frame / seed intervals)",
                "error correlation complementary vs keypoint (Pearson and Spearman, frame intervals per seed)",
                "BEV AP@0.5 moderate, MonoCD minus control (frame x seed bootstrap)",
-               "per-branch depth MAE, y_glo and H errors of each arm")
+               "per-branch depth MAE, y_glo and H errors of each arm",
+               "error-source decomposition of the MonoCD arm, every seed (each input of the depth branches replaced "
+               "by its ground truth): what drives the keypoint / complementary error correlation")
+DECOMPOSITION_COST = 1.5  # scoring cost per model with the MonoCD arm's decomposition (one more pass), for the plan
+DECOMPOSITION_BOOT = 300
 
 
 def say(msg: str) -> None:
@@ -231,8 +235,8 @@ def run(args: argparse.Namespace, where: dict[str, Path]) -> None:
             eval_s = (time.time() - t) * (len(build.build_dataset(warm_cfg0, split="valtest", train=False).ids)
                                           / P.CHECK_FRAMES)
             left = args.budget_min * 60 - (time.time() - t0) - shared_n * rates["arm"]
-            p = P.plan(left, {"warm": rates["warm"], "control": rates["arm"], "monocd": rates["arm"]}, eval_s,
-                       len(ARMS), args.seeds)
+            p = P.plan(left, {"warm": rates["warm"], "control": rates["arm"], "monocd": rates["arm"]},
+                       eval_s * DECOMPOSITION_COST, len(ARMS), args.seeds)
             warm_n, fine_n = p["warm_iterations"], p["fine_iterations"]
         return {"design": design(args), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                 "command": " ".join(["python", "benchmarks/preregistered.py", *(args.argv or [])]),
@@ -269,7 +273,8 @@ def run(args: argparse.Namespace, where: dict[str, Path]) -> None:
     else:
         rate = P.probe(P.arm_config(MONOCD, ROOT, common), work / "probe_mid", args.device)
         remaining = args.budget_min * 60 * (1 - 0.12) - (time.time() - t0)  # protocol.plan's reserve kept
-        mid = mid_run_cut(fine_n, rate, remaining, seeds=args.seeds, arms=len(ARMS), eval_s=plan["probe"]["scoring_s"])
+        mid = mid_run_cut(fine_n, rate, remaining, seeds=args.seeds, arms=len(ARMS),
+                          eval_s=plan["probe"]["scoring_s"] * DECOMPOSITION_COST)
         mid["measured_rate_s"] = rate
         mid["slower_than_probe_1"] = rate / plan["probe"]["rates"]["arm"]
         mid_file.write_text(json.dumps(mid))
@@ -277,6 +282,7 @@ def run(args: argparse.Namespace, where: dict[str, Path]) -> None:
     say(f"mid-run probe: {mid}")
 
     scores: dict[str, list[P.Scores]] = {}
+    decomposition: list[dict] = []  # the MonoCD arm's, per seed
     for key, arm in ARMS.items():
         scores[key] = []
         for k in range(args.seeds):
@@ -289,6 +295,9 @@ def run(args: argparse.Namespace, where: dict[str, Path]) -> None:
                 s = P.score(cfg, model, args.device)
                 P.save_scores(s, cached)
             scores[key].append(s)
+            if key == "monocd":
+                decomposition.append(decompose(cfg, model, args.device, out / "decomposition.json",
+                                               n_boot=20 if args.smoke else DECOMPOSITION_BOOT, seed=k))
     P.check_same_objects(scores)
     gt = inference.read_ground_truth(build.build_dataset(warm_cfg0, split="valtest", train=False))
     t = time.time()
@@ -303,8 +312,41 @@ def run(args: argparse.Namespace, where: dict[str, Path]) -> None:
                         "valcheck_frames": P.CHECK_FRAMES, "valtest_frames": len(gt)},
             "warm_start": warm, "shared_iterations": shared_n, "mid_probe": mid, "fine_iterations": fine_used,
             "seeds": [SEED_BASE + k for k in range(args.seeds)], "ap": ap, "ap_s": time.time() - t,
+            "decomposition": decomposition, "power": power_excerpt(ROOT / "docs/results/oracle.json", args.seeds),
             "seconds": time.time() - t0, "smoke": bool(args.smoke)}
     save_objects(where["npz"], scores, meta)
+
+
+def power_excerpt(path: Path, seeds: int) -> dict:
+    """The simulated power at ``seeds`` seeds (``benchmarks/oracle.py``'s JSON), copied into the run's meta so
+    that the report stands on the npz alone."""
+    if not path.is_file():
+        return {"source": None}
+    r = json.loads(path.read_text())
+    pw = r.get("power", {})
+    row = pw.get("power", {}).get(str(seeds))
+    return {"source": str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path),
+            "effects_relative": pw.get("effects"), "power": row, "replicates": pw.get("replicates"),
+            "paper_gains_relative": r.get("paper_gains_relative"), "seeds": seeds}
+
+
+def decompose(cfg, model, device: str, cached: Path, *, n_boot: int, seed: int) -> dict:
+    """The error-source decomposition (:func:`monocd.engine.analysis.depth_error_sources`) of one trained model on
+    the ``valtest`` cars, cached next to its checkpoint."""
+    if cached.is_file() and cached.stat().st_mtime >= (cached.parent / "last.pth").stat().st_mtime:
+        return json.loads(cached.read_text())
+    import torch
+
+    from monocd.engine import analysis
+
+    t = time.time()
+    dataset = build.build_dataset(cfg, split="valtest", train=False)
+    d = analysis.depth_error_sources(cfg, model, torch.device(device), dataset, n_boot=n_boot, seed=seed)
+    d = json.loads(json.dumps(d.get("decomposition", {}), default=float))
+    d["seconds"] = time.time() - t
+    cached.write_text(json.dumps(d))
+    say(f"decomposition {cached.parent.name}: {d['seconds']:.0f} s")
+    return d
 
 
 # --- per-object results ------------------------------------------------------------------------------------
@@ -475,8 +517,62 @@ def report(r: dict) -> str:
           "frame bootstrap resamples whole frames (a frame's cars share the camera height, horizon and pitch); "
           "the seed-level interval treats the S trainings as the replicates; the object-level se is shown only to "
           "compare (it treats the cars as independent and is too small).", "",
+          *power_lines(run_.get("power"), pr), *decomposition_lines(run_.get("decomposition") or []),
           "## Reading", "", "READING_PLACEHOLDER", ""]
     return "\n".join(x for x in L if x is not None)
+
+
+def power_lines(pw: dict | None, pr: dict) -> list[str]:
+    """The power section: the simulated probability of detecting relative effects at this many seeds, next to
+    the smallest detectable differences this run measured."""
+    L = ["## Power", ""]
+    if not pw or not pw.get("power"):
+        return L + ["No simulated power analysis was available (`benchmarks/oracle.py`).", ""]
+    eff, row = pw["effects_relative"], pw["power"]
+    L += [f"Simulated (`{pw['source']}`, {pw['replicates']} replicates; errors of the measured sizes and correlation "
+          f"pushed through the merge, {pw['seeds']} seeds and these statistics): probability that the interval "
+          "excludes 0 for a true relative improvement of the merged MAE of", "",
+          "| relative effect | " + " | ".join(f"{100 * e:.0f} %" for e in eff) + " |", "|---" * (len(eff) + 1) + "|"]
+    for name, label in (("t_over_seeds", "seed-level t"), ("frame_bootstrap_within_seed", "frame bootstrap")):
+        if row.get(name):
+            L.append(f"| {label} | " + " | ".join(f"{v:.2f}" for v in row[name]) + " |")
+    gains = pw.get("paper_gains_relative") or {}
+    L += ["", "The paper's Table 2 gains, relative: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in gains.items())
+          + ". Measured here: smallest detectable difference (seed / frame) " + P.inference_text(pr)[2] + " m.", ""]
+    return L
+
+
+def decomposition_lines(per_seed: list[dict]) -> list[str]:
+    """The MonoCD arm's error-source decomposition: the main pair's correlation under each substitution per seed,
+    the generated readings per seed, and seed 0's tables in full."""
+    from monocd.engine.decomposition import decomposition_markdown, decomposition_readings
+
+    L = ["## What drives the error correlation (error-source decomposition of the MonoCD arm; exploratory)", ""]
+    per_seed = [d for d in per_seed if d.get("objects")]
+    if not per_seed:
+        return L + ["Not computed in this run.", ""]
+    main = per_seed[0].get("main_pair")
+    if main:
+        key = f"{main[0]} vs {main[1]}"
+        subs = list(per_seed[0]["substitutions"])
+        L += [f"Pearson correlation of the {key} errors with each input taken true, per seed (`exact`: a branch has "
+              f"no error left); then the MAE (m) of {main[0]} / {main[1]} averaged over the seeds:", "",
+              "| substitution | " + " | ".join(f"seed {k}" for k in range(len(per_seed))) + f" | MAE {main[0]} | "
+              f"MAE {main[1]} |", "|---" * (len(per_seed) + 3) + "|"]
+        for name in subs:
+            cells = []
+            for d in per_seed:
+                pair = d["substitutions"][name]["pairs"].get(key)
+                cells.append("-" if pair is None else "exact" if pair.get("exact")
+                             else f"{pair['pearson']['estimate']:+.2f}")
+            mae = [np.mean([d["substitutions"][name]["branches"][b]["mae"] for d in per_seed
+                            if d["substitutions"][name]["branches"][b]["mae"] is not None] or [np.nan]) for b in main]
+            L.append(f"| {name} | " + " | ".join(cells) + f" | {mae[0]:.2f} | {mae[1]:.2f} |")
+        L.append("")
+    for k, d in enumerate(per_seed):
+        L += [f"Seed {k}:", ""] + [f"- {x}." for x in decomposition_readings(d)] + [""]
+    L += ["Seed 0 in full:", "", decomposition_markdown(per_seed[0]).replace("### ", "#### "), ""]
+    return L
 
 
 def write(where: dict[str, Path]) -> dict:

@@ -47,8 +47,14 @@ def test_preregistered_smoke_plan_npz_and_report_only(tmp_path, monkeypatch):
     assert p["frame"]["clusters"] == len(np.unique(frames)) == r["run"]["dataset"]["valtest_frames"]
     text = out.read_text()
     for section in ("## Primary endpoint (pre-registered)", "**Decision (registered rule):",
-                    "## Exploratory (no decision attached)", "## Run against the plan"):
+                    "## Exploratory (no decision attached)", "## Run against the plan", "## Power",
+                    "## What drives the error correlation"):
         assert section in text, section
+    # the decomposition of every MonoCD seed is in the run's meta, and its geometry check holds
+    dec = r["run"]["decomposition"]
+    assert len(dec) == 2 and all(d["objects"] == z.size for d in dec)
+    assert all(d["all_true_max_abs_m"] < 1e-3 for d in dec)
+    assert "Seed 1:" in text and "| true rows and H |" in text
 
     # --report-only regenerates the same report and JSON from the npz and the plan alone
     again = tmp_path / "again"
