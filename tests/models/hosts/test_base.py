@@ -5,6 +5,7 @@ its optional hooks. The template methods themselves are checked through every re
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import pytest
@@ -210,3 +211,189 @@ def test_decode_projects_the_3d_box_of_a_host_without_a_2d_head_and_clips_it_to_
         assert det["box2d"][0, k].tolist() == pytest.approx(expect, rel=1e-4, abs=1e-3)
     assert det["box2d"][0, 0, 0].item() == 0.0 and det["box2d"][0, 0, 3].item() == H - 1  # cut at the left, bottom
     assert 0 < det["box2d"][0, 1, 0].item() and det["box2d"][0, 1, 2].item() < W - 1  # the central box is whole
+
+
+def test_decode_thresholds_the_confidence_of_a_host_that_asks_for_it():
+    """``threshold_on_score``: ``valid`` is ``confidence >= score_threshold``; otherwise the heatmap score. The
+    toy's merged sigma is e^0 = 1, so its confidence heat (1 - clamp(1, 0.01, 1)) is 0 at both peaks."""
+
+    class OnScore(Boxless):
+        name = "on_score"
+        threshold_on_score = True
+
+    heat = torch.full((1, 1, 15, 25), -9.0)
+    heat[0, 0, 3, 5], heat[0, 0, 8, 12] = 2.0, 1.0
+    kw = dict(P2=torch.tensor([[[60.0, 0.0, 50.0, 0.0], [0.0, 60.0, 30.0, 0.0], [0.0, 0.0, 1.0, 0.0]]]),
+              pad=torch.zeros(1, 2), image_size=torch.tensor([[100, 60]]),
+              options=DecodeOptions(max_detections=2, score_threshold=0.2, y_source="fixed"))
+    on_heat, on_score = Boxless.decode({"heatmap": heat}, **kw), OnScore.decode({"heatmap": heat}, **kw)
+    expect_heat = [1 / (1 + math.exp(-2.0)), 1 / (1 + math.exp(-1.0))]
+    for det in (on_heat, on_score):
+        assert det["heat"][0].tolist() == pytest.approx(expect_heat, rel=1e-5)
+        assert det["sigma"][0].tolist() == pytest.approx([1.0, 1.0]) and det["score"][0].tolist() == [0.0, 0.0]
+    assert on_heat["valid"][0].tolist() == [True, True]  # heat 0.88, 0.73 >= 0.2
+    assert on_score["valid"][0].tolist() == [False, False]  # confidence 0 < 0.2
+
+
+def test_decode_with_the_branch_refuses_a_host_whose_peak_objects_leave_seg_valid_unset():
+    import dataclasses
+
+    class SegLess(Boxless):
+        name = "segless"
+
+        @classmethod
+        def peak_objects(cls, ctx):
+            det = super().peak_objects(ctx)
+            return dataclasses.replace(det, objects=dataclasses.replace(det.objects, seg_valid=None))
+
+    heat = torch.full((1, 1, 15, 25), -9.0)
+    heat[0, 0, 3, 5] = 2.0
+    outputs = {"heatmap": heat, "comp_log_sigma": torch.zeros(1, 1, 15, 25)}
+    kw = dict(P2=torch.tensor([[[60.0, 0.0, 50.0, 0.0], [0.0, 60.0, 30.0, 0.0], [0.0, 0.0, 1.0, 0.0]]]),
+              pad=torch.zeros(1, 2), image_size=torch.tensor([[100, 60]]))
+    with pytest.raises(AssertionError) as err:
+        SegLess.decode(outputs, options=DecodeOptions(max_detections=1, y_source="fixed", complementary=True), **kw)
+    assert str(err.value) == "a host's peak_objects sets seg_valid"
+    SegLess.decode(outputs, options=DecodeOptions(max_detections=1, y_source="fixed"), **kw)  # no branch: not read
+
+
+# -- the loss template on a toy host ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class GroundWeights:
+    y: float = 1.0
+
+
+class Ground(Host):
+    """A toy host for the loss template: a direct depth read at the centre, one complementary depth (one
+    segment) trained only at the slots the batch flags ``trained`` (as MonoDLE's ``mask_3d``), and three own
+    terms that read the base's complementary terms: the training ``y_glo`` summed over the used slots
+    (weighted), the complementary log sigmas summed over every slot (as MonoFlex's soft depth reads them), and
+    a heatmap term that does not depend on the objects. ``own_losses`` returns them in another order than
+    :attr:`loss_names`."""
+
+    name = "ground"
+    num_comp_depths = 1
+    LossWeights = GroundWeights
+    loss_names = ("sigma_term", "y_term", "heat_term")
+
+    @classmethod
+    def target_objects(cls, ctx):
+        from monocd.models.complementary import HostObjects
+        from monocd.models.hosts.base import TargetObjects
+
+        B, M = ctx.mask.shape
+        depth = ctx.read("depth")  # [B, M, 1]
+        seg_v = torch.tensor([20.0, 14.0]).expand(B, M, 1, 2)  # (bottom, top) img px
+        objects = HostObjects(depths=depth, log_sigmas=torch.zeros_like(depth), height=torch.full((B, M), 1.5),
+                              seg_v=seg_v, groups=((0,),), ground_uv=ctx.gt("ground_uv"))
+        trained = ctx.mask & ctx.gt("trained", torch.bool)
+        return TargetObjects(objects=objects, ground_uv=ctx.gt("ground_uv"), comp_valid=trained[..., None],
+                             comp_invalid=torch.zeros_like(trained)[..., None])
+
+    @classmethod
+    def own_losses(cls, ctx, targets, comp):
+        from monocd.models.terms import masked_sum
+
+        w = cls.weights_of(ctx.options.host_weights)
+        terms = {"heat_term": torch.sigmoid(ctx.outputs["heatmap"]).mean()}
+        if comp is not None:
+            terms["y_term"] = w.y * masked_sum(comp.y_glo, ctx.mask)
+            terms["sigma_term"] = comp.log_sigmas.sum()
+        return terms
+
+
+def ground_scene(center_dtype=torch.int64, mask=(True, True, False)):
+    """One image 32 x 24 at down ratio 2 (output 16 x 12), P2 with f = 100, (cx, cy) = (16, 10). The
+    predicted horizon heatmap peaks on output row 5 in every column: the line v = 2 * 5 = 10 img px = cy,
+    the horizon of the flat road, so ``y_glo`` is the camera height 1.65 at any ground point below it. Slots:
+    0 used and trained, 1 used (not trained), 2 empty; centres (x, y) out px (3, 6), (8, 7), (0, 0), i.e.
+    flat pixels 99, 120, 0."""
+    horizon = torch.full((1, 1, 12, 16), -5.0)
+    horizon[0, 0, 5] = 5.0
+    outputs = {"heatmap": torch.zeros(1, 1, 12, 16), "horizon": horizon,
+               "depth": torch.full((1, 1, 12, 16), 10.0),
+               "comp_log_sigma": torch.full((1, 1, 12, 16), 0.3, requires_grad=True)}
+    batch = {"center": torch.tensor([[[3, 6], [8, 7], [0, 0]]], dtype=center_dtype),
+             "mask": torch.tensor([mask]), "trained": torch.tensor([[True, False, False]]),
+             "ground_uv": torch.tensor([[[6.0, 14.0], [17.0, 20.0], [0.0, 0.0]]]),
+             "depth": torch.tensor([[10.0, 12.0, 0.0]]),
+             "P2": torch.tensor([[[100.0, 0.0, 16.0, 0.0], [0.0, 100.0, 10.0, 0.0], [0.0, 0.0, 1.0, 0.0]]]),
+             "pad": torch.zeros(1, 2), "image_size": torch.tensor([[32, 24]]),
+             "horizon_heatmap": torch.zeros(1, 1, 12, 16)}
+    return outputs, batch
+
+
+GROUND_OPTIONS = dict(complementary=True, down_ratio=2, y_source="horizon")
+
+
+def test_losses_read_y_glo_on_the_fitted_horizon_at_the_losses_down_ratio_and_order_the_terms():
+    outputs, batch = ground_scene()
+    terms = Ground.losses(outputs, batch, LossOptions(**GROUND_OPTIONS))
+    assert list(terms) == ["sigma_term", "y_term", "heat_term", "compensated_depth_loss", "horizon_hm_loss"]
+    assert terms["y_term"].item() == pytest.approx(2 * 1.65, rel=1e-5)  # the flat road's y at slots 0 and 1
+    assert terms["sigma_term"].item() == pytest.approx(3 * 0.3, rel=1e-5)
+    assert terms["heat_term"].item() == pytest.approx(0.5)
+
+
+def test_losses_train_the_complementary_sigmas_only_at_the_groups_the_host_trains():
+    """``comp.log_sigmas`` are detached outside ``comp_valid | comp_invalid``: the toy's sigma term (every
+    slot) reaches the sigma map only at slot 0 (pixel 99), not at the used but untrained slot 1 (pixel 120)."""
+    outputs, batch = ground_scene()
+    terms = Ground.losses(outputs, batch, LossOptions(**GROUND_OPTIONS))
+    sum(terms.values()).backward()
+    grad = outputs["comp_log_sigma"].grad.reshape(-1)
+    assert grad.nonzero().flatten().tolist() == [99]
+    assert grad[120].item() == 0.0
+
+
+def test_losses_kw_passes_the_hosts_weights():
+    outputs, batch = ground_scene()
+    terms = Ground.losses_kw(outputs, batch, weights=GroundWeights(y=2.0), **GROUND_OPTIONS)
+    assert terms["y_term"].item() == pytest.approx(2.0 * 2 * 1.65, rel=1e-5)
+    assert Ground.losses_kw(outputs, batch, **GROUND_OPTIONS)["y_term"].item() == pytest.approx(2 * 1.65, rel=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.int32, torch.int16])
+def test_losses_read_the_objects_at_a_narrower_integer_loss_index_as_at_int64(dtype):
+    """The template casts the host's loss index to int64 (``torch.gather`` refuses an int16 index)."""
+    outputs, batch = ground_scene()
+    expect = Ground.losses(outputs, batch, LossOptions(**GROUND_OPTIONS))
+    outputs, batch = ground_scene(center_dtype=dtype)
+    got = Ground.losses(outputs, batch, LossOptions(**GROUND_OPTIONS))
+    assert {k: v.item() for k, v in got.items()} == pytest.approx({k: v.item() for k, v in expect.items()})
+
+
+def test_losses_empty_batch_guard_follows_the_option_over_the_hosts_default():
+    class Guarded(Ground):
+        name = "guarded"
+        zero_if_empty = True
+
+    outputs, batch = ground_scene(mask=(False, False, False))
+    for host, option, zeroed in ((Ground, True, True), (Ground, None, False), (Guarded, None, True),
+                                 (Guarded, False, False)):
+        terms = host.losses(outputs, batch, LossOptions(**GROUND_OPTIONS, zero_if_empty=option))
+        assert (terms["heat_term"].item() == 0.0) == zeroed, (host.name, option)
+        assert (terms["horizon_hm_loss"].item() == 0.0) == zeroed, (host.name, option)
+        if not zeroed:
+            assert terms["heat_term"].item() == pytest.approx(0.5)
+
+
+def test_loss_context_read_detaches_the_entries_outside_the_given_mask():
+    """``read(key, mask)``: the map at the objects' pixels; only the entries inside ``mask`` (``[B, M]`` or
+    ``[B, M, ch]``; default the slot mask) carry gradient to the map."""
+    from monocd.models.hosts.base import LossContext
+
+    feat = torch.arange(24, dtype=torch.float32).reshape(1, 2, 3, 4).requires_grad_()
+    ctx = LossContext(outputs={"heatmap": torch.zeros(1, 1, 3, 4), "x": feat}, batch={}, options=LossOptions(),
+                      targets={}, index=torch.tensor([[5, 7, 0]]), mask=torch.tensor([[True, True, False]]))
+
+    def grad_of(mask):
+        feat.grad = None
+        got = ctx.read("x", mask)
+        assert got.tolist() == [[[5.0, 17.0], [7.0, 19.0], [0.0, 12.0]]]
+        got.sum().backward()
+        return {(c, p) for c, p in (feat.grad.reshape(2, -1) != 0).nonzero().tolist()}
+
+    assert grad_of(None) == {(0, 5), (1, 5), (0, 7), (1, 7)}  # the slot mask
+    assert grad_of(torch.tensor([[True, False, False]])) == {(0, 5), (1, 5)}
+    assert grad_of(torch.tensor([[[False, True], [True, False], [False, False]]])) == {(1, 5), (0, 7)}
