@@ -397,3 +397,37 @@ def test_loss_context_read_detaches_the_entries_outside_the_given_mask():
     assert grad_of(None) == {(0, 5), (1, 5), (0, 7), (1, 7)}  # the slot mask
     assert grad_of(torch.tensor([[True, False, False]])) == {(0, 5), (1, 5)}
     assert grad_of(torch.tensor([[[False, True], [True, False], [False, False]]])) == {(1, 5), (0, 7)}
+
+
+def boxless_scene(dtype=torch.float32):
+    heat = torch.full((1, 1, 15, 25), -9.0)
+    heat[0, 0, 3, 5], heat[0, 0, 8, 12] = 2.0, 1.0
+    camera = dict(P2=torch.tensor([[[60.0, 0.0, 50.0, 2.0], [0.0, 60.0, 30.0, 0.5], [0.0, 0.0, 1.0, 0.01]]], dtype=dtype),
+                  pad=torch.zeros(1, 2, dtype=dtype), image_size=torch.tensor([[100, 60]], dtype=dtype))
+    return {"heatmap": heat}, camera
+
+
+def test_decode_without_a_plane_gives_a_nan_float32_y_glo_also_under_a_float64_default_dtype():
+    outputs, camera = boxless_scene()
+    old = torch.get_default_dtype()
+    try:
+        for default in (torch.float32, torch.float64):
+            torch.set_default_dtype(default)
+            det = Boxless.decode(outputs, **camera, options=DecodeOptions(max_detections=2, y_source="horizon"))
+            assert det["y_glo"].shape == (1, 2) and det["y_glo"].dtype == torch.float32
+            assert torch.isnan(det["y_glo"]).all()
+    finally:
+        torch.set_default_dtype(old)
+
+
+def test_decode_projected_2d_boxes_stay_float32_for_float64_camera_inputs():
+    """The clip limits (W - 1, H - 1) = (99, 59) come from ``image_size`` of any dtype; the box stays float32
+    with the same values as for float32 inputs (the left / bottom cut included)."""
+    outputs, camera = boxless_scene()
+    options = DecodeOptions(max_detections=2, score_threshold=0.0, y_source="fixed")
+    expect = Boxless.decode(outputs, **camera, options=options)["box2d"]
+    outputs, camera = boxless_scene(torch.float64)
+    got = Boxless.decode(outputs, **camera, options=options)["box2d"]
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got, expect)
+    assert got[0, 0, 0].item() == 0.0 and got[0, 0, 3].item() == 59.0
