@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from monocd.errors import MonocdError
 from monocd.geometry import Calibration, box_center, box_corners, flat_plane
 from monocd.models.complementary import ComplementaryBranch, complementary_depths_for, ground_height
 from monocd.models.hosts import monocon as mc
@@ -499,3 +500,318 @@ def test_ablation_switches_horizon_only_and_local_y(flat_scene):
     v = det["valid"]
     assert bool(v.any()) and torch.allclose(det["y_glo"][v], torch.full_like(det["y_glo"][v], 1.65), atol=0.04)
     assert bool(torch.isnan(det["ground_plane"]).all())
+
+
+# -- small functions against their definitions -------------------------------------------------------------
+def test_alpha_bins_at_the_wrap_and_at_the_edges():
+    w = math.pi / 6
+    # bin 0 is centred at 0, bin 11 at -30 deg
+    idx, res = mc.alpha_to_bin(torch.tensor([0.0, 0.1, -w, -w + 0.05, math.pi - 0.01]))
+    assert idx.tolist() == [0, 0, 11, 11, 6]
+    assert torch.allclose(res, torch.tensor([0.0, 0.1, 0.0, 0.05, -0.01]), atol=1e-6)
+    # just below -15 deg (one float32 step): the last bin, its residual at the bin's upper edge
+    below = torch.nextafter(torch.tensor(-w / 2), torch.tensor(-1.0))
+    idx, res = mc.alpha_to_bin(below[None])
+    assert idx.tolist() == [11] and float(res[0]) == pytest.approx(w / 2, abs=1e-6)
+    # a float32 alpha 3.5e-7 below the -105 deg edge lies in bin 8 (centre -120 deg), not in bin 9; the
+    # rounded quotient (alpha + 15 deg) / 30 deg is 9.0 there, its floor division 8
+    edge = torch.tensor([-1.8325960636138916])
+    assert float(edge.double()[0]) < -7 * math.pi / 12
+    idx, res = mc.alpha_to_bin(edge)
+    assert idx.tolist() == [8] and float(res[0]) == pytest.approx(w / 2, abs=1e-5)
+
+
+def test_alpha_bins_keep_float64_precision():
+    alpha = torch.tensor([1.0, -2.0, 3.0], dtype=torch.float64)
+    w = math.pi / 6
+    idx, res = mc.alpha_to_bin(alpha)
+    k = [math.floor(((a + w / 2) % (2 * math.pi)) / w) for a in alpha.tolist()]
+    assert idx.tolist() == k
+    expect = [a - kk * w if a - kk * w > -math.pi else a - kk * w + 2 * math.pi for a, kk in zip(alpha.tolist(), k)]
+    assert res.dtype == torch.float64
+    assert torch.allclose(res, torch.tensor(expect, dtype=torch.float64), rtol=0, atol=1e-12)
+    # back: the argmax bin's centre plus its residual, wrapped, in float64 too
+    logits = torch.nn.functional.one_hot(idx, 12).double()
+    back = mc.bin_to_alpha(logits, res[:, None].expand(-1, 12))
+    assert back.dtype == torch.float64
+    assert torch.allclose(back, alpha, rtol=0, atol=1e-12)
+
+
+def test_group_validity_from_the_keypoints_inside():
+    def inside(*ks):
+        m = torch.zeros(9, dtype=torch.bool)
+        m[list(ks)] = True
+        return m
+
+    cases = [  # (keypoints inside, (centre, edges 0-4 & 2-6, edges 1-5 & 3-7))
+        ((), (False, False, False)),
+        ((8,), (True, False, False)),
+        ((0, 2), (False, True, False)),  # bottom ends of edges 0 and 2
+        ((4, 6), (False, True, False)),  # top ends of edges 0 and 2
+        ((0,), (False, False, False)),  # edge 2 missing
+        ((2, 4), (False, True, False)),
+        ((0, 3), (False, False, False)),  # edges 0 and 3: one of each group
+        ((1, 3), (False, False, True)),
+        ((5, 7, 8), (True, False, True)),
+        ((1, 2), (False, False, False)),  # edges 1 and 2
+        ((1,), (False, False, False)),
+        ((3, 5), (False, False, True)),
+        (tuple(range(9)), (True, True, True)),
+    ]
+    got = mc.group_valid(torch.stack([inside(*ks) for ks, _ in cases]))
+    assert got.tolist() == [list(v) for _, v in cases]
+
+
+def test_keypoints_out_for_one_image_without_a_batch_axis():
+    center = torch.tensor([[10, 20], [30, 5]])
+    kp = torch.arange(2 * 10 * 2, dtype=torch.float32).reshape(2, 10, 2)
+    off = torch.tensor([[0.5, -0.25], [1.0, 2.0]])
+    got = mc.keypoints_out(center, kp, off)  # [M, 9, 2]
+    assert got.shape == (2, 9, 2)
+    assert torch.equal(got[:, :8], center[:, None].float() + kp[:, :8])
+    assert torch.equal(got[:, 8], center.float() + off)
+    assert torch.equal(mc.keypoints_out(center[None], kp[None], off[None])[0], got)
+
+
+P2_A = torch.tensor([[700.0, 0.0, 600.0, 45.0], [0.0, 710.0, 180.0, -0.3], [0.0, 0.0, 1.0, 0.005]],
+                    dtype=torch.float64)
+P2_B = torch.tensor([[720.0, 0.0, 610.0, -30.0], [0.0, 720.0, 175.0, 0.2], [0.0, 0.0, 1.0, -0.002]],
+                    dtype=torch.float64)
+
+
+def _project_by_hand(P: torch.Tensor, X: list[float]) -> tuple[float, float]:
+    P = P.tolist()
+    h = [*X, 1.0]
+    u, v, w = (sum(P[r][c] * h[c] for c in range(4)) for r in range(3))
+    return u / w, v / w
+
+
+def _segments_by_hand(P, loc, dims, ry):
+    """(bottom, top) rows of the 4 vertical edges and the centre segment, from the corner table of
+    monocd.geometry.boxes and P2 written out."""
+    x, y, z = loc
+    h, w, l = dims
+    c, s = math.cos(ry), math.sin(ry)
+    rows = []
+    for sx, sz in ((1, 1), (1, -1), (-1, -1), (-1, 1)):  # corners 0..3 (bottom), 4..7 the same at y - h
+        ox, oz = sx * l / 2, sz * w / 2
+        px, pz = x + c * ox + s * oz, z - s * ox + c * oz
+        rows.append((_project_by_hand(P, [px, y, pz])[1], _project_by_hand(P, [px, y - h, pz])[1]))
+    vc = _project_by_hand(P, [x, y - h / 2, z])[1]
+    half = sum(b - t for b, t in rows) / 8
+    return [*rows, (vc + half, vc - half)]
+
+
+BOXES_SEG = [([2.0, 1.6, 12.0], [1.5, 1.7, 4.0], 0.4), ([-3.0, 1.7, 25.0], [1.4, 1.6, 3.8], -2.2),
+             ([0.5, 1.5, 7.0], [1.7, 0.6, 0.8], 1.3)]
+
+
+def test_box_segments_are_the_projected_edges_and_centre_by_hand():
+    loc = torch.tensor([b[0] for b in BOXES_SEG], dtype=torch.float64)  # [3, 3]
+    dims = torch.tensor([b[1] for b in BOXES_SEG], dtype=torch.float64)
+    ry = torch.tensor([b[2] for b in BOXES_SEG], dtype=torch.float64)
+    seg = mc.MonoConHost.box_segments(loc, dims, ry, Calibration(P2_A.expand(3, 3, 4)))  # one camera per box
+    assert seg.shape == (3, 5, 2)
+    for n, (lo, d, r) in enumerate(BOXES_SEG):
+        assert torch.allclose(seg[n], torch.tensor(_segments_by_hand(P2_A, lo, d, r), dtype=torch.float64),
+                              rtol=0, atol=1e-9)
+    # a batch [B, M] of boxes, one camera per image broadcasting as [B, 1] (error_source_inputs) and as [B, M]
+    Ps = torch.stack((P2_A, P2_B))
+    seg2 = mc.MonoConHost.box_segments(loc.expand(2, 3, 3), dims.expand(2, 3, 3), ry.expand(2, 3),
+                                       Calibration(Ps[:, None]))
+    seg3 = mc.MonoConHost.box_segments(loc.expand(2, 3, 3), dims.expand(2, 3, 3), ry.expand(2, 3),
+                                       Calibration(Ps[:, None].expand(2, 3, 3, 4)))
+    assert seg2.shape == seg3.shape == (2, 3, 5, 2)
+    assert torch.equal(seg2, seg3)
+    for b, P in enumerate((P2_A, P2_B)):
+        for n, (lo, d, r) in enumerate(BOXES_SEG):
+            assert torch.allclose(seg2[b, n], torch.tensor(_segments_by_hand(P, lo, d, r), dtype=torch.float64),
+                                  rtol=0, atol=1e-9)
+
+
+# -- the host module ----------------------------------------------------------------------------------------
+def test_host_defaults_are_the_released_widths():
+    host = mc.MonoConHost()
+    assert host.heads["heatmap"][0].in_channels == 64 and host.heads["heatmap"][0].out_channels == 64
+    assert host.heads["heatmap"][-1].out_channels == 1 and host.dir_stem[0].out_channels == 64
+    assert isinstance(host.heads["wh"][1], mc.AttentiveBatchNorm2d)
+
+
+@pytest.mark.parametrize("options", [mc.MonoConOptions(norm="bn"), {"norm": "bn"}])
+def test_host_widths_and_norm_options_reach_the_heads(options):
+    host = mc.MonoConHost(in_channels=8, num_classes=3, head_conv=6, options=options)
+    for name, head in host.heads.items():
+        assert head[0].in_channels == 8 and head[0].out_channels == 6, name
+        assert type(head[1]) is torch.nn.BatchNorm2d, name
+    assert host.heads["heatmap"][-1].out_channels == 3
+    assert type(host.dir_stem[1]) is torch.nn.BatchNorm2d and host.dir_stem[0].out_channels == 6
+    assert isinstance(mc.MonoConHost(in_channels=8, head_conv=6).heads["wh"][1], mc.AttentiveBatchNorm2d)
+
+
+def test_host_forward_honours_an_explicit_aux_flag():
+    host = mc.MonoConHost(in_channels=4, head_conv=4)
+    x = torch.randn(2, 4, 3, 5)
+    host.train()
+    assert "kpt_heatmap" in host(x) and "kpt_heatmap" not in host(x, aux=False)
+    host.eval()
+    assert "kpt_offset" not in host(x) and {"kpt_heatmap", "kpt_offset"} <= set(host(x, aux=True))
+
+
+def test_object_index_without_mc_index_names_the_key():
+    batch = {"center": torch.zeros(1, 2, 2, dtype=torch.long)}
+    with pytest.raises(MonocdError) as err:
+        mc.MonoConHost.object_index(batch, 10)
+    assert str(err.value) == "the MonoCon host reads its objects at batch['mc_index'] (its encode_targets adds it)"
+    idx = torch.tensor([[3, 7]])
+    assert mc.MonoConHost.object_index({"mc_index": idx}, 10) is idx
+
+
+# -- host_objects / decode options --------------------------------------------------------------------------
+def test_host_objects_read_the_decode_options(scene, targets):
+    from monocd.models.hosts.base import DecodeOptions
+
+    out = perfect_outputs(targets)
+    kw = dict(index=targets["index"], pad=scene["pad"], image_size=scene["image_size"])
+    plain = mc.MonoConHost.host_objects(out, **kw)
+    assert plain.seg_valid is not None
+    mask = targets["mask"]
+    assert torch.allclose(plain.depths[..., 0][mask], scene["depth"][mask], rtol=1e-5)
+    near = mc.MonoConHost.host_objects(out, **kw, options=DecodeOptions(depth_range=(0.1, 20.0), down_ratio=2))
+    assert torch.allclose(near.depths[..., 0][mask], scene["depth"][mask].clamp(max=20.0), rtol=1e-5)
+    # keypoints in img px at down ratio 2: (peak + offsets) * 2 - pad
+    Wo = OUT[1]
+    peak = torch.stack((targets["index"] % Wo, targets["index"] // Wo), -1).float()
+    kp = (peak[..., None, :] + targets["keypoints"]) * 2 - scene["pad"][:, None, None, :].float()
+    assert torch.allclose(near.seg_v[..., 0, 0][mask], kp[..., 0, 1][mask], atol=1e-4)
+    assert torch.allclose(near.ground_uv[mask], kp[..., :4, :].mean(-2)[mask], atol=1e-4)
+    # without image_size there is no validity; a float64 pad leaves the record in the outputs' float32
+    assert mc.MonoConHost.host_objects(out, index=targets["index"], pad=scene["pad"]).seg_valid is None
+    f64 = mc.MonoConHost.host_objects(out, index=targets["index"], pad=scene["pad"].double())
+    assert f64.seg_v.dtype == torch.float32 and f64.ground_uv.dtype == torch.float32
+    assert torch.allclose(f64.seg_v, plain.seg_v)
+
+
+def test_decode_reads_the_depth_range_and_keeps_bool_validity(scene, targets):
+    out = perfect_outputs(targets, log_sigma=-1.0)
+    kw = dict(P2=scene["P2"], pad=scene["pad"], image_size=scene["image_size"], max_detections=10)
+    full = mc.decode(out, **kw)
+    near = mc.decode(out, **kw, depth_range=(0.1, 20.0))
+    v = full["valid"]
+    assert torch.equal(near["valid"], v)
+    assert float(full["depth"][v].max()) > 35.0
+    assert torch.allclose(near["depth"][v], full["depth"][v].clamp(max=20.0), rtol=1e-5)
+    for det in (full, near, mc.decode(out, **kw, mask_invalid_groups=True)):
+        assert det["branch_valid"].dtype == torch.bool and bool(det["branch_valid"].all())
+
+
+def test_decoded_2d_boxes_are_clipped_to_the_image(scene, targets):
+    out = perfect_outputs(targets, log_sigma=-1.0)
+    Wo = OUT[1]
+    b, m = 0, 0  # widen one box past both image borders, make another one taller than the image
+    p = int(targets["index"][b, m])
+    out["wh"][b, 0, p // Wo, p % Wo] = 2000.0 / 4
+    p2 = int(targets["index"][b, 1])
+    out["wh"][b, 1, p2 // Wo, p2 % Wo] = 1000.0 / 4
+    det = mc.decode(out, P2=scene["P2"], pad=scene["pad"], image_size=scene["image_size"].double(),
+                    max_detections=10)
+    W, H = (int(v) for v in scene["image_size"][b])
+    peaks = det["peak"][b]
+
+    def box_at(pix):
+        k = int(((peaks[:, 1] * Wo + peaks[:, 0]) == pix).nonzero()[0, 0])
+        assert bool(det["valid"][b, k])
+        return det["box2d"][b, k]
+
+    wide, tall = box_at(p), box_at(p2)
+    gt = scene["box2d"][b]
+    assert float(wide[0]) == 0.0 and float(wide[2]) == W - 1
+    assert torch.allclose(wide[[1, 3]], gt[m, [1, 3]], atol=1e-3)
+    assert float(tall[1]) == 0.0 and float(tall[3]) == H - 1
+    assert torch.allclose(tall[[0, 2]], gt[1, [0, 2]], atol=1e-3)
+    assert det["box2d"].dtype == torch.float32
+
+
+# -- losses: options and the complementary terms ------------------------------------------------------------
+def test_depth_loss_reads_the_depth_range(scene, targets):
+    out = perfect_outputs(targets, log_sigma=0.0)
+    near = losses(out, targets, depth_range=(0.1, 20.0))
+    mask = targets["mask"]
+    excess = (scene["depth"][mask] - 20.0).clamp(min=0)  # the clamped direct depth's error, s = 0
+    assert float(excess.sum()) > 10
+    assert float(near["depth_loss"]) == pytest.approx(math.sqrt(2) * float(excess.mean()), rel=1e-5)
+
+
+def test_dimension_aware_l1_of_small_errors_and_small_targets():
+    # a pedestrian-sized box (w, l < 1 m) and a car; errors of a few cm: sum |err| / d* < 1
+    scene = make_scene([[(1.0, 9.0, 1.7, 0.6, 0.8, 0.3, 0), (-3.0, 14.0, 1.5, 1.6, 3.9, -0.5, 0)]])
+    t = encode(scene)
+    out = {k: v.clone() for k, v in perfect_outputs(t).items()}
+    Wo = OUT[1]
+    errs = torch.tensor([[0.01, -0.02, 0.03], [-0.015, 0.025, 0.01]])
+    for m in range(2):
+        p = int(t["index"][0, m])
+        out["dims"][0, :, p // Wo, p % Wo] += errs[m]
+    out["dims"].requires_grad_()
+    loss = losses(out, t)["dims_loss"]
+    assert float(loss.detach()) == pytest.approx(float(errs.abs().mean()), rel=1e-4)  # the plain L1 mean
+    loss.backward()
+    d = scene["dims"][0, :2]
+    assert float((errs.abs() / d).sum()) < 1
+    c = errs.abs().sum() / (errs.abs() / d).sum()
+    for m in range(2):
+        p = int(t["index"][0, m])
+        grad = out["dims"].grad[0, :, p // Wo, p % Wo]
+        assert torch.allclose(grad, c * torch.sign(errs[m]) / (d[m] * 6), rtol=1e-3), m
+
+
+def _comp_loss_by_hand(scene: dict, t: dict, out: dict, u: float) -> float:
+    """compensated_depth_loss from its definition: Eq. 14 depths of the predicted keypoints (read at the
+    integer 2D centres), y_glo on the image's plane at the ground-truth bottom-corner mean, weight 0.1;
+    valid groups ``|z - z*| e^-u + u`` averaged over them, invalid ones ``|z - z*| e^-u`` averaged over them."""
+    Wo = OUT[1]
+    obj = mc.host_objects(out, index=t["index"], pad=scene["pad"])
+    ct = torch.stack((t["index"] % Wo, t["index"] // Wo), -1).float()
+    gt_kp = (ct[..., None, :] + t["keypoints"]) * 4 - scene["pad"][:, None, None, :].float()
+    calib = Calibration(scene["P2"][:, None])
+    yg = ground_height(scene["ground_plane"], calib, gt_kp[..., :4, :].mean(-2))
+    z = complementary_depths_for(obj, yg, calib)  # [B, M, 3]
+    inside = t["kpt_inside"]
+    edge = inside[..., :4] | inside[..., 4:8]
+    ok = torch.stack((inside[..., 8], edge[..., 0] & edge[..., 2], edge[..., 1] & edge[..., 3]), -1)
+    mask = t["mask"][..., None]
+    err = (z - scene["depth"][..., None]).abs() * math.exp(-u)
+    valid, invalid = ok & mask, ~ok & mask
+    total = (err + u)[valid].sum() / valid.sum()
+    if bool(invalid.any()):
+        total = total + err[invalid].sum() / invalid.sum()
+    return 0.1 * float(total)
+
+
+def test_compensated_depth_loss_on_a_rolled_road_by_hand(scene, targets):
+    out = _with_comp(_random_outputs(targets, seed=11), targets, 0.25)
+    terms = mc.compute_losses(out, scene, complementary=True, comp_weights=LossWeights(), y_source="plane")
+    assert bool(targets["kpt_inside"][targets["mask"]].all())
+    expect = _comp_loss_by_hand(scene, targets, out, 0.25)
+    assert float(terms["compensated_depth_loss"]) == pytest.approx(expect, rel=1e-6)
+
+
+def test_compensated_depth_loss_with_groups_leaving_the_image_by_hand():
+    scene = make_scene([[(-3.0, 4.0, 1.5, 1.6, 3.9, 0.2, 0), (2.0, 15.0, 1.5, 1.6, 3.9, 0.5, 0)]],
+                       planes=flat_plane(1.65, dtype=torch.float32))
+    t = encode(scene)
+    ok = mc.group_valid(t["kpt_inside"])[0, :2]
+    assert not bool(ok[0].all()) and bool(ok[1].all())  # the near car has a group off the image
+    out = _with_comp(_random_outputs(t, seed=4), t, 0.3)
+    terms = mc.compute_losses(out, scene, complementary=True, comp_weights=LossWeights(), y_source="plane")
+    assert float(terms["compensated_depth_loss"]) == pytest.approx(_comp_loss_by_hand(scene, t, out, 0.3), rel=1e-6)
+
+
+def test_local_ground_height_of_one_direct_depth_ignores_its_sigma(flat_scene):
+    # y_source='local' merges the D = 1 direct depth alone: the merge is that depth for any representable
+    # Laplace scale b = std / sqrt 2, here up to a log std of 88.6 (b = e^88.25 < float32 max = e^88.72)
+    t = encode(flat_scene)
+    kw = dict(complementary=True, comp_weights=LossWeights(), y_source="local")
+    ref = mc.compute_losses(_with_comp(perfect_outputs(t, log_sigma=0.0), t, 0.2), flat_scene, **kw)
+    for s in (-80.0, 88.6):
+        far = mc.compute_losses(_with_comp(perfect_outputs(t, log_sigma=s), t, 0.2), flat_scene, **kw)
+        assert torch.equal(far["compensated_depth_loss"], ref["compensated_depth_loss"]), s
