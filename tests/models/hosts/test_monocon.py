@@ -815,3 +815,31 @@ def test_local_ground_height_of_one_direct_depth_ignores_its_sigma(flat_scene):
     for s in (-80.0, 88.6):
         far = mc.compute_losses(_with_comp(perfect_outputs(t, log_sigma=s), t, 0.2), flat_scene, **kw)
         assert torch.equal(far["compensated_depth_loss"], ref["compensated_depth_loss"]), s
+
+
+def test_heatmap_and_bin_terms_at_moderate_logits(targets):
+    # logits of +-1.5 (not the +-15 of perfect_outputs, whose focal / BCE terms are ~1e-7): each term is
+    # far from 0, so its normaliser shows (6 peaks; 6 objects x 12 bins in 8 slots per image)
+    g = torch.Generator().manual_seed(2)
+    out = {k: v + 0.3 * torch.randn(v.shape, generator=g) for k, v in perfect_outputs(targets, scale=1.5).items()}
+    terms = losses(out, targets)
+    mask = targets["mask"]
+
+    def focal(logits, tgt):
+        p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+        pos = tgt == 1
+        loss = -(torch.log(p) * (1 - p) ** 2)[pos].sum() - (torch.log(1 - p) * p ** 2 * (1 - tgt) ** 4)[~pos].sum()
+        return float(loss) / int(pos.sum())
+
+    assert int((targets["heatmap"] == 1).sum()) == 6 and mask.shape[1] != 12
+    assert float(terms["hm_loss"]) == pytest.approx(focal(out["heatmap"], targets["heatmap"]), rel=1e-5)
+    assert float(terms["kpt_hm_loss"]) == pytest.approx(focal(out["kpt_heatmap"], targets["kpt_heatmap"]), rel=1e-5)
+    Wo = OUT[1]
+    bce = 0.0
+    for b, m in mask.nonzero().tolist():
+        p = int(targets["index"][b, m])
+        q = torch.sigmoid(out["ori_cls"][b, :, p // Wo, p % Wo])
+        y = torch.nn.functional.one_hot(targets["ori_bin"][b, m], 12).float()
+        bce -= float((y * torch.log(q) + (1 - y) * torch.log(1 - q)).sum())
+    assert bce / (12 * int(mask.sum())) > 0.1
+    assert float(terms["alpha_cls_loss"]) == pytest.approx(bce / (12 * int(mask.sum())), rel=1e-5)
