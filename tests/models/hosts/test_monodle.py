@@ -846,3 +846,50 @@ def test_host_defaults_head_width_and_refusals():
         MonoDLEHost(in_channels=6, head_conv=8, options={"bogus": True})
     with pytest.raises(MonocdError, match="the monodle host carries 1 complementary depths"):
         MonoDLEHost(in_channels=6, head_conv=8, complementary=ComplementaryBranch(6, 8, own_stems=True, num_depths=3))
+
+
+def test_heading_bins_of_float32_angles_at_the_bin_edges_are_the_float64_floor():
+    """The bin is floor(((alpha + 15 deg) mod 360 deg) / 30 deg): float32 angles a few ulps either side of every
+    edge get the bin of the same angle in float64 (a true division then truncation rounds -1.8325960636 rad,
+    3 ulps below the -105 deg edge, up into bin 9), and one ulp below -15 deg, where the float32 remainder rounds
+    up to 2 pi exactly, stays in bin 11 (not 12) with its residual +15 deg."""
+    from monocd.models.hosts.monodle import HEADING_BIN_WIDTH
+
+    edges = torch.tensor([(k + 0.5) * HEADING_BIN_WIDTH - 2 * math.pi for k in range(12)], dtype=torch.float32)
+    lo, hi = edges.clone(), edges.clone()
+    for _ in range(4):  # 4 ulps off the edge: float32 rounding of alpha + 15 deg cannot cross it
+        lo, hi = torch.nextafter(lo, lo - 1), torch.nextafter(hi, hi + 1)
+    probes = torch.cat([lo, hi, torch.tensor([-1.8325960636])])
+    b32, _ = heading_to_bin(probes)
+    shifted64 = torch.remainder(probes.double() + HEADING_BIN_WIDTH / 2, 2 * math.pi)
+    want = torch.floor(shifted64 / HEADING_BIN_WIDTH).long() % 12
+    assert torch.equal(b32, want)
+    assert int(heading_to_bin(torch.tensor([-1.8325960636]))[0]) == 8  # 3.5e-7 rad below -105 deg
+    below = torch.nextafter(torch.tensor(-HEADING_BIN_WIDTH / 2, dtype=torch.float32), torch.tensor(-1.0))
+    b, r = heading_to_bin(below[None])
+    assert int(b) == 11
+    assert float(r) == pytest.approx(HEADING_BIN_WIDTH / 2, abs=1e-6)
+
+
+def test_decode_records_stay_float32_for_float64_image_sizes_and_a_float64_default_dtype():
+    """The 2D box's clip limits come from ``image_size`` of any dtype, and the (empty) keypoints take the box's
+    dtype, not the default one: under float64 image sizes or a float64 default dtype every decoded float field
+    is float32 with the values of the float32 run."""
+    batch = small_scene()
+    out = perfect_outputs(batch, log_sigma=-0.5)
+    big = dict(out, size_2d=torch.full_like(out["size_2d"], 1000.0))  # every box reaches the limits
+    kw = dict(P2=batch["P2"], pad=batch["pad"], dim_mean=MEAN, max_detections=10)
+    ref = decode_monodle(big, image_size=batch["image_size"], **kw)
+    as64 = decode_monodle(big, image_size=batch["image_size"].double(), **kw)
+    assert as64["box2d"].dtype == torch.float32
+    torch.testing.assert_close(as64["box2d"], ref["box2d"])
+    old = torch.get_default_dtype()
+    try:
+        torch.set_default_dtype(torch.float64)
+        d64 = decode_monodle(big, image_size=batch["image_size"], **kw)
+    finally:
+        torch.set_default_dtype(old)
+    for name, v in ref.items():
+        if isinstance(v, torch.Tensor) and v.is_floating_point():
+            assert d64[name].dtype == v.dtype, name
+    assert d64["keypoints"].dtype == torch.float32 and d64["keypoints"].shape[-2] == 0
