@@ -280,6 +280,9 @@ def run(args: argparse.Namespace, where: dict[str, Path]) -> None:
         mid_file.write_text(json.dumps(mid))
     fine_used = mid["used"]
     say(f"mid-run probe: {mid}")
+    # a mid-run probe set aside by hand (the run stopped and restarted from its saved start), kept for the report
+    superseded = work / "mid_probe_superseded.json"
+    superseded = json.loads(superseded.read_text()) if superseded.is_file() else None
 
     scores: dict[str, list[P.Scores]] = {}
     decomposition: list[dict] = []  # the MonoCD arm's, per seed
@@ -311,6 +314,7 @@ def run(args: argparse.Namespace, where: dict[str, Path]) -> None:
                         "profile": warm_cfg0.data.synthetic_profile, "train_frames": train_frames,
                         "valcheck_frames": P.CHECK_FRAMES, "valtest_frames": len(gt)},
             "warm_start": warm, "shared_iterations": shared_n, "mid_probe": mid, "fine_iterations": fine_used,
+            "superseded_mid_probe": superseded,
             "seeds": [SEED_BASE + k for k in range(args.seeds)], "ap": ap, "ap_s": time.time() - t,
             "decomposition": decomposition, "power": power_excerpt(ROOT / "docs/results/oracle.json", args.seeds),
             "seconds": time.time() - t0, "smoke": bool(args.smoke)}
@@ -476,6 +480,7 @@ def report(r: dict) -> str:
                                                else "skipped (smoke)")
          + f"; arms' iterations {mid['used']} of the planned {mid['planned']}"
          + (" (**CUT**: the remaining budget did not allow the plan)" if mid["cut"] else " (no cut)") + ".",
+         *restart_lines(run_.get("superseded_mid_probe")),
          f"- Seeds: {run_['seeds']} (paired), {res['cars']} cars in {res['frames']} `valtest` frames.", "",
          "## Primary endpoint (pre-registered)", "",
          f"{plan['design']['primary_endpoint']}.", "",
@@ -520,6 +525,18 @@ def report(r: dict) -> str:
           *power_lines(run_.get("power"), pr), *decomposition_lines(run_.get("decomposition") or []),
           "## Reading", "", "READING_PLACEHOLDER", ""]
     return "\n".join(x for x in L if x is not None)
+
+
+def restart_lines(sup: dict | None) -> list[str]:
+    """The deviation from the plan, when a first mid-run probe was set aside and the run restarted."""
+    if not sup:
+        return []
+    return [f"- **Deviation: restarted.** A first mid-run probe measured {sup['measured_rate_s']:.2f} s per iteration "
+            f"({sup['slower_than_probe_1']:.1f}x the start probe) and cut the arms to {sup['used']} of the planned "
+            f"{sup['planned']} iterations. Why: {sup['reason']}. The first process ran from "
+            f"{sup['first_process_started']} to {sup['stopped']}; the wall time above is the restarted process "
+            "only, so the whole experiment took longer than the registered budget. The plan, the warm and shared "
+            "start and the seeds are unchanged, and no outcome had been computed before the restart."]
 
 
 def power_lines(pw: dict | None, pr: dict) -> list[str]:

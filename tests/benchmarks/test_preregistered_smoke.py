@@ -80,3 +80,14 @@ def test_mid_run_probe_cuts_iterations_never_seeds():
     assert (c["used"], c["cut"]) == (60, True)
     assert bench.mid_run_cut(50, 1.5, 1000.0, seeds=5, arms=2, eval_s=10.0)["used"] == 50  # fits: no change
     assert bench.mid_run_cut(50, 1.5, 50.0, seeds=5, arms=2, eval_s=10.0)["used"] == 1  # nothing fits: 1
+
+
+def test_a_restart_after_a_set_aside_mid_run_probe_is_reported_as_a_deviation():
+    bench = load_benchmark("preregistered")
+    assert bench.restart_lines(None) == []
+    sup = {"measured_rate_s": 6.35, "slower_than_probe_1": 5.86, "used": 10, "planned": 220, "reason": "contention",
+           "first_process_started": "T0", "stopped": "T1"}
+    (line,) = bench.restart_lines(sup)
+    assert line.startswith("- **Deviation: restarted.**")
+    for part in ("6.35 s per iteration", "5.9x", "10 of the planned 220", "Why: contention", "from T0 to T1"):
+        assert part in line, part
