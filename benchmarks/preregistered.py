@@ -556,7 +556,26 @@ def power_lines(pw: dict | None, pr: dict) -> list[str]:
     gains = pw.get("paper_gains_relative") or {}
     L += ["", "The paper's Table 2 gains, relative: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in gains.items())
           + ". Measured here: smallest detectable difference (seed / frame) " + P.inference_text(pr)[2] + " m.", ""]
+    n = seeds_needed(pr)
+    if n is not None:
+        sd = float(np.std(pr["seed"]["per_seed"], ddof=1))
+        L += [f"With the seed-to-seed sd of the per-seed differences measured here ({sd:.3f} m), a seed-level t "
+              f"test detects a true difference of the estimate's size ({abs(pr['estimate']):.3f} m) with 80 % power "
+              f"from {n} seeds on (`seeds_needed`).", ""]
     return L
+
+
+def seeds_needed(pr: dict, limit: int = 200) -> int | None:
+    """The fewest seeds S for which the seed-level smallest detectable difference (t, S - 1 df, 80 % power) of
+    a difference with this run's per-seed sd is at most this run's |estimate| (None: one seed, or no effect)."""
+    per = (pr.get("seed") or {}).get("per_seed") or []
+    if len(per) < 2 or pr["estimate"] == 0:
+        return None
+    sd = float(np.std(per, ddof=1))
+    for n in range(2, limit + 1):
+        if stats.detectable_difference(sd / math.sqrt(n), df=n - 1) <= abs(pr["estimate"]):
+            return n
+    return None
 
 
 def decomposition_lines(per_seed: list[dict]) -> list[str]:
@@ -572,8 +591,10 @@ def decomposition_lines(per_seed: list[dict]) -> list[str]:
     if main:
         key = f"{main[0]} vs {main[1]}"
         subs = list(per_seed[0]["substitutions"])
-        L += [f"Pearson correlation of the {key} errors with each input taken true, per seed (`exact`: a branch has "
-              f"no error left); then the MAE (m) of {main[0]} / {main[1]} averaged over the seeds:", "",
+        L += [f"Correlation of the {key} errors with each input taken true, per seed, as Pearson / Spearman "
+              "(`exact`: a branch has no error left; the branches are recomputed unclamped, so Pearson follows their "
+              f"heavy tails and Spearman is the robust reading); then the MAE (m) of {main[0]} / {main[1]} averaged "
+              "over the seeds:", "",
               "| substitution | " + " | ".join(f"seed {k}" for k in range(len(per_seed))) + f" | MAE {main[0]} | "
               f"MAE {main[1]} |", "|---" * (len(per_seed) + 3) + "|"]
         for name in subs:
@@ -581,7 +602,7 @@ def decomposition_lines(per_seed: list[dict]) -> list[str]:
             for d in per_seed:
                 pair = d["substitutions"][name]["pairs"].get(key)
                 cells.append("-" if pair is None else "exact" if pair.get("exact")
-                             else f"{pair['pearson']['estimate']:+.2f}")
+                             else f"{pair['pearson']['estimate']:+.2f} / {pair['spearman']['estimate']:+.2f}")
             mae = [np.mean([d["substitutions"][name]["branches"][b]["mae"] for d in per_seed
                             if d["substitutions"][name]["branches"][b]["mae"] is not None] or [np.nan]) for b in main]
             L.append(f"| {name} | " + " | ".join(cells) + f" | {mae[0]:.2f} | {mae[1]:.2f} |")

@@ -54,7 +54,7 @@ def test_preregistered_smoke_plan_npz_and_report_only(tmp_path, monkeypatch):
     dec = r["run"]["decomposition"]
     assert len(dec) == 2 and all(d["objects"] == z.size for d in dec)
     assert all(d["all_true_max_abs_m"] < 1e-3 for d in dec)
-    assert "Seed 1:" in text and "| true rows and H |" in text
+    assert "Seed 1:" in text and "| true rows and H |" in text and "Pearson / Spearman" in text
 
     # --report-only regenerates the same report and JSON from the npz and the plan alone
     again = tmp_path / "again"
@@ -91,3 +91,17 @@ def test_a_restart_after_a_set_aside_mid_run_probe_is_reported_as_a_deviation():
     assert line.startswith("- **Deviation: restarted.**")
     for part in ("6.35 s per iteration", "5.9x", "10 of the planned 220", "Why: contention", "from T0 to T1"):
         assert part in line, part
+
+
+def test_seeds_needed_is_the_first_seed_count_whose_detectable_difference_reaches_the_estimate():
+    bench = load_benchmark("preregistered")
+    from monocd.eval import stats
+
+    per = [-0.78, -0.004, -0.337, -0.239, -0.148]  # sd 0.294 m
+    pr = {"estimate": float(np.mean(per)), "seed": {"per_seed": per}}
+    n = bench.seeds_needed(pr)
+    sd = float(np.std(per, ddof=1))
+    sdd = [stats.detectable_difference(sd / np.sqrt(k), df=k - 1) for k in (n - 1, n)]
+    assert sdd[0] > abs(pr["estimate"]) >= sdd[1]
+    assert 8 <= n <= 12  # ((t_.975 + t_.8) sd / 0.30)^2 with small-df t quantiles, by hand about 10
+    assert bench.seeds_needed({"estimate": -0.3, "seed": {"per_seed": [-0.3]}}) is None
