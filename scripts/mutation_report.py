@@ -14,6 +14,11 @@ figure; ``docs/results/mutation/logs/`` holds the logs behind docs/reference/tes
 
     python scripts/mutation_report.py [--mutants mutants] [--survivors]
     python scripts/mutation_report.py --logs LOG [LOG ...] [--survivors]
+    python scripts/mutation_report.py --logs LOG [LOG ...] --names RESULTS   # only the mutants RESULTS lists
+
+``--names`` takes a ``mutmut results --all true`` listing (``name: status`` per line) of a run at the commit
+the figure is for: logs of older commits then count only for the mutants that still exist under that name
+(a run at an older commit whose changed functions were re-run whole, as in docs/reference/testing.md).
 """
 
 from __future__ import annotations
@@ -68,6 +73,19 @@ def read_logs(paths: list[Path]) -> dict[str, dict[str, int]]:
     return out
 
 
+def read_names(path: Path) -> set[str]:
+    """The mutant names of a ``mutmut results --all true`` listing (``name: status``)."""
+    out = set()
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        name, sep, _ = line.strip().partition(":")
+        if not line.strip():
+            continue
+        if not sep or "__mutmut_" not in name:
+            sys.exit(f"{path}:{n}: expected '<mutant name>: <status>', got {line!r}")
+        out.add(name.strip())
+    return out
+
+
 def read_equivalent(path: Path) -> dict[str, str]:
     out: dict[str, str] = {}
     if not path.exists():
@@ -89,6 +107,7 @@ def main() -> int:
     ap.add_argument("--equivalent", default="docs/results/mutation/equivalent.txt")
     ap.add_argument("--survivors", action="store_true")
     ap.add_argument("--logs", nargs="+", type=Path, help="final listings of mutmut run, oldest first")
+    ap.add_argument("--names", type=Path, help="`mutmut results --all true` of the commit: count only these mutants")
     args = ap.parse_args()
     root = Path(args.mutants)
     if args.logs:
@@ -96,6 +115,9 @@ def main() -> int:
     else:
         results = {str(meta.relative_to(root))[: -len(".meta")]: json.loads(meta.read_text())["exit_code_by_key"]
                    for meta in root.rglob("*.meta")}
+    if args.names:
+        keep = read_names(args.names)
+        results = {f: {k: v for k, v in r.items() if k in keep} for f, r in results.items()}
     equivalent = read_equivalent(Path(args.equivalent))
     rows, open_ = [], []
     for module in MODULES:
