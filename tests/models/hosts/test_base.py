@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from monocd.errors import MonocdError
+from monocd.geometry import Calibration
 from monocd.models.heads import ComplementaryBranch
 from monocd.models.hosts.base import DecodeOptions, Host, LossOptions
 
@@ -431,3 +432,59 @@ def test_decode_projected_2d_boxes_stay_float32_for_float64_camera_inputs():
     assert got.dtype == torch.float32
     torch.testing.assert_close(got, expect)
     assert got[0, 0, 0].item() == 0.0 and got[0, 0, 3].item() == 59.0
+
+
+def test_forward_at_of_a_host_without_sparse_heads_refuses_with_the_config_switch_to_turn_off():
+    with pytest.raises(MonocdError) as err:
+        Toy().forward_at(torch.zeros(1, 8, 4, 6), torch.zeros(1, 2, dtype=torch.int64))
+    assert str(err.value) == ("the toy host has no per-object training heads (forward_at): set "
+                              "solver.sparse_heads: false")
+
+
+def test_default_box_segments_are_the_projected_3d_box_centre_row_twice_per_camera():
+    # two cameras [2, 3, 4] broadcast over three boxes each: leading shape [2, 3]
+    P2 = torch.tensor([[[700.0, 0.0, 600.0, 45.0], [0.0, 700.0, 180.0, -0.3], [0.0, 0.0, 1.0, 0.005]],
+                       [[720.0, 0.0, 610.0, 0.0], [0.0, 710.0, 170.0, 2.0], [0.0, 0.0, 1.0, 0.02]]],
+                      dtype=torch.float64)
+    location = torch.tensor([[[1.0, 1.6, 10.0], [-3.0, 1.2, 20.0], [4.0, 2.0, 35.0]],
+                             [[0.5, 1.7, 8.0], [2.0, 1.0, 15.0], [-6.0, 1.5, 40.0]]], dtype=torch.float64)
+    dims = torch.tensor([[[1.5, 1.6, 3.9], [2.0, 1.8, 4.5], [1.2, 0.6, 0.8]],
+                         [[1.6, 1.7, 4.2], [3.0, 2.5, 10.0], [1.8, 0.7, 1.0]]], dtype=torch.float64)
+    ry = torch.full((2, 3), 0.7, dtype=torch.float64)
+    seg = Toy.box_segments(location, dims, ry, Calibration(P2[:, None]))
+    assert seg.shape == (2, 3, 1, 2)
+    # the centre: (x, y - h/2, z); its row v = (fy * yc + cy * z + P[1, 3]) / (z + P[2, 3])
+    expected = [[(700 * (1.6 - 0.75) + 180 * 10 - 0.3) / 10.005, (700 * (1.2 - 1.0) + 180 * 20 - 0.3) / 20.005,
+                 (700 * (2.0 - 0.6) + 180 * 35 - 0.3) / 35.005],
+                [(710 * (1.7 - 0.8) + 170 * 8 + 2.0) / 8.02, (710 * (1.0 - 1.5) + 170 * 15 + 2.0) / 15.02,
+                 (710 * (1.5 - 0.9) + 170 * 40 + 2.0) / 40.02]]
+    for i in range(2):
+        for j in range(3):
+            assert seg[i, j, 0].tolist() == pytest.approx([expected[i][j]] * 2, rel=1e-12)
+
+
+@dataclass(frozen=True)
+class RecordingOptions:
+    width: int = 3
+
+
+class Recording(Toy):
+    Options = RecordingOptions
+
+    @classmethod
+    def host_objects(cls, outputs, *, index, classes, pad, P2, image_size, options):
+        return dict(outputs=outputs, index=index, classes=classes, pad=pad, P2=P2, image_size=image_size,
+                    options=options)
+
+
+def test_host_objects_kw_passes_the_classes_camera_and_typed_options_through():
+    outputs, index, cls_index = {"heatmap": torch.zeros(1, 3, 2, 2)}, torch.tensor([[0, 3]]), torch.tensor([[2, 1]])
+    pad, P2, size = torch.tensor([[4.0, 2.0]]), torch.eye(3, 4)[None], torch.tensor([[8.0, 8.0]])
+    got = Recording.host_objects_kw(outputs, index=index, pad=pad, cls_index=cls_index, P2=P2, image_size=size,
+                                    max_detections=7, width=5)
+    assert got["outputs"] is outputs and got["index"] is index and got["classes"] is cls_index
+    assert got["pad"] is pad and got["P2"] is P2 and got["image_size"] is size
+    assert got["options"] == DecodeOptions(max_detections=7, host_options=RecordingOptions(width=5))
+    bare = Recording.host_objects_kw(outputs, index=index, pad=pad)
+    assert bare["classes"] is None and bare["P2"] is None and bare["image_size"] is None
+    assert bare["options"] == DecodeOptions()
