@@ -400,6 +400,24 @@ def test_loss_context_read_detaches_the_entries_outside_the_given_mask():
     assert grad_of(torch.tensor([[[False, True], [True, False], [False, False]]])) == {(1, 5), (0, 7)}
 
 
+def test_loss_context_reads_per_object_outputs_only_at_the_losses_own_pixels():
+    """Per-object outputs ``[B, M, ch]`` (``Host.forward_at``) are read as they are when their ``at_index`` is the
+    loss's index (clamped to the map); at other pixels ``read`` refuses, naming the key and ``at_index``."""
+    from monocd.errors import MonocdError
+    from monocd.models.hosts.base import LossContext
+
+    per = torch.arange(6, dtype=torch.float32).reshape(1, 3, 2)
+    index, mask = torch.tensor([[5, 7, 0]]), torch.tensor([[True, True, False]])
+
+    def ctx(at):
+        return LossContext(outputs={"heatmap": torch.zeros(1, 1, 3, 4), "x": per, "at_index": at}, batch={},
+                           options=LossOptions(), targets={}, index=index, mask=mask)
+
+    assert torch.equal(ctx(index.clone()).read("x"), per)
+    with pytest.raises(MonocdError, match=r"^outputs\['x'\] is computed at other pixels \(at_index\) than the "
+                       r"loss's objects$"):
+        ctx(torch.tensor([[5, 7, 1]])).read("x")
+
 def boxless_scene(dtype=torch.float32):
     heat = torch.full((1, 1, 15, 25), -9.0)
     heat[0, 0, 3, 5], heat[0, 0, 8, 12] = 2.0, 1.0
