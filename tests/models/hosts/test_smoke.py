@@ -787,3 +787,45 @@ def test_head_defaults_and_the_stems_relu():
         pre = small.stems["regression"][1](small.stems["regression"][0](x))  # conv + GroupNorm
         post = small.stems["regression"](x)
     assert float(pre.min()) < 0 and torch.equal(post, pre.clamp(min=0))  # "3x3 conv + GroupNorm + ReLU"
+
+
+def test_decode_records_stay_float32_under_a_float64_default_dtype():
+    """SMOKE has no keypoints: the empty ``[B, K, 0, 2]`` tensor takes the peaks' float32, not the default dtype,
+    like every other decoded float field."""
+    batch = small_scene()
+    out = perfect_outputs(batch)
+    kw = dict(P2=batch["P2"], pad=batch["pad"], image_size=batch["image_size"], dim_mean=DIM_MEAN, max_detections=10)
+    ref = decode_smoke(out, **kw)
+    old = torch.get_default_dtype()
+    try:
+        torch.set_default_dtype(torch.float64)
+        d64 = decode_smoke(out, **kw)
+    finally:
+        torch.set_default_dtype(old)
+    for name, v in ref.items():
+        if isinstance(v, torch.Tensor) and v.is_floating_point():
+            assert d64[name].dtype == v.dtype == torch.float32, name
+    assert d64["keypoints"].shape == (2, 10, 0, 2)
+
+
+def test_heatmap_radius_of_boxes_cut_by_every_image_edge_over_a_sweep_of_positions():
+    """Cars cut by the left, right, top and bottom edges, one per frame, at a sweep of positions and depths (so
+    that some clipped extents sit near a radius step): every peak's support is the radius of the projected box
+    plus the pad, / down ratio, clipped to 0 .. W - 1 / 0 .. H - 1 of the map, computed by hand."""
+    P2 = small_p2().double()
+    plane = torch.tensor([0.0, -1.0, 0.0, 1.65])
+    out_size, pad = (128, 48), (3, 3)  # 250 x 90 on the 256 x 96 canvas at down ratio 2
+    seen = set()
+    sides = [(x, 1.6) for x in (-3.8, -3.5, -3.2, -2.9, -2.6, 2.8, 3.1, 3.4, 3.7, 4.0)]  # left / right cuts
+    for z in (4.0, 4.5, 5.0, 5.5, 6.5, 8.0):
+        for x, y in sides + [(0.2, 2.6), (0.5, 3.1), (-0.4, -0.4), (0.1, -0.1), (0.0, 1.6)]:
+            objs = [("Car", (1.6, 1.8, 4.5), (x, y, z), 0.4, (0, 0, 249, 89))]
+            t = smoke_encode_targets(_labels(objs), P2, plane, (250, 90), classes=CLASSES, canvas=(256, 96),
+                                     down_ratio=2, max_objects=8, filters=None)
+            if t["mask"].sum() == 0:  # centre off the map: no slot
+                continue
+            r = _radius_by_hand(t, P2, pad, 2, out_size, 0)
+            cx, cy = (int(c) for c in t["center"][0])
+            _assert_peak_support(t["heatmap"][t["cls"][0]], cx, cy, r)
+            seen.add(r)
+    assert len(seen) >= 3, seen  # the sweep spans several radii
