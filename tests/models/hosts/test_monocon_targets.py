@@ -204,3 +204,113 @@ def test_per_image_encoder_uses_its_down_ratio():
     for key in mc.TARGET_KEYS:
         if key not in ("mc_heatmap", "mc_kpt_heatmap"):
             assert out[key].shape[0] == 6 and not out[key][m:].any(), key
+
+
+# -- gaussian_radius: the three CornerNet overlap cases ------------------------------------------------------
+def cornernet_roots(h: float, w: float, o: float) -> tuple[float, float, float]:
+    """The positive roots of the three overlap cases, ``(b + sqrt(b^2 - 4 a c)) / (2 a)``, written out."""
+    r1 = ((h + w) + math.sqrt(max((h + w) ** 2 - 4 * w * h * (1 - o) / (1 + o), 0.0))) / 2
+    r2 = (2 * (h + w) + math.sqrt(max(4 * (h + w) ** 2 - 16 * (1 - o) * w * h, 0.0))) / 8
+    a3, b3, c3 = 4 * o, -2 * o * (h + w), (o - 1) * w * h
+    r3 = (b3 + math.sqrt(max(b3 * b3 - 4 * a3 * c3, 0.0))) / (2 * a3)
+    return r1, r2, r3
+
+
+def radius(h: float, w: float, o: float) -> float:
+    return float(mc.gaussian_radius(torch.tensor(h), torch.tensor(w), o))
+
+
+def test_gaussian_radius_of_a_square_is_the_case_3_root_at_monocons_overlap():
+    # a square of side s: r1 = s (1 + sqrt(2 o / (1 + o))), r2 = s (1 + sqrt(o)) / 2, r3 = s (1 / sqrt(o) - 1) / 2;
+    # at o = 0.3: 1.6794 s, 0.7739 s, 0.4129 s -> case 3; at o = 0.7: 1.9075 s, 0.9183 s, 0.0976 s
+    for s in (0.25, 1.0, 4.0, 12.0):
+        assert radius(s, s, 0.3) == pytest.approx(s * (1 / math.sqrt(0.3) - 1) / 2, rel=1e-5)
+        assert radius(s, s, 0.7) == pytest.approx(s * (1 / math.sqrt(0.7) - 1) / 2, rel=1e-5)
+    assert radius(4.0, 4.0, 0.3) == pytest.approx(1.651484, rel=1e-5)
+    assert float(mc.gaussian_radius(torch.tensor(4.0), torch.tensor(4.0))) == pytest.approx(1.651484, rel=1e-5)
+
+
+def test_gaussian_radius_of_a_square_is_the_case_2_root_at_a_low_overlap():
+    # o = 0.1: r2 = s (1 + sqrt(0.1)) / 2 = 0.6581 s < r3 = s (1 / sqrt(0.1) - 1) / 2 = 1.0811 s
+    for s in (0.5, 1.0, 4.0, 12.0):
+        assert radius(s, s, 0.1) == pytest.approx(s * (1 + math.sqrt(0.1)) / 2, rel=1e-5)
+    assert radius(4.0, 4.0, 0.1) == pytest.approx(2.632456, rel=1e-5)
+
+
+def test_gaussian_radius_of_rectangles_is_the_smallest_root():
+    for h, w in ((3.5, 4.0), (10.0, 20.0), (1.0, 6.0), (30.0, 2.0), (0.3, 0.2)):
+        for o in (0.01, 0.1, 0.2, 0.3, 0.7):
+            assert radius(h, w, o) == pytest.approx(min(cornernet_roots(h, w, o)), rel=1e-5), (h, w, o)
+    # (h, w) = (10, 20): case 3 at o = 0.3, (-18 + sqrt(324 + 672)) / 2.4 = 5.6498; case 2 at o = 0.1,
+    # (60 + sqrt(3600 - 2880)) / 8 = 10.8541
+    assert radius(10.0, 20.0, 0.3) == pytest.approx((-18 + math.sqrt(996)) / 2.4, rel=1e-5)
+    assert radius(10.0, 20.0, 0.1) == pytest.approx((60 + math.sqrt(720)) / 8, rel=1e-5)
+    batched = mc.gaussian_radius(torch.tensor([[3.5, 10.0]]), torch.tensor([[4.0, 20.0]]))
+    assert batched.shape == (1, 2)
+    assert torch.allclose(batched, torch.tensor([[min(cornernet_roots(3.5, 4.0, 0.3)), 5.649778]]), rtol=1e-5)
+
+
+def test_gaussian_radius_of_a_degenerate_box_is_zero():
+    # h = 0 or w = 0: every c vanishes, r3 = (b3 + |b3|) / (2 a3) = 0 (b3 < 0)
+    for h, w in ((0.0, 0.0), (0.0, 5.0), (5.0, 0.0)):
+        for o in (0.1, 0.3, 0.7):
+            assert radius(h, w, o) == 0.0, (h, w, o)
+
+
+# -- _inside_image: the half-open image [0, W) x [0, H) ---------------------------------------------------------
+def test_keypoints_inside_the_image_at_its_borders():
+    size = torch.tensor([[[60.0, 30.0]]])  # [1, 1, 2] (W, H)
+    pts = [(0.0, 0.0), (0.5, 0.5), (59.99, 29.99), (0.0, 29.0), (59.0, 0.0),  # inside
+           (60.0, 10.0), (10.0, 30.0), (-0.01, 10.0), (10.0, -0.5)]  # on or past a border
+    kp = torch.tensor(pts)[None]  # [1, 9, 2]
+    assert mc._inside_image(kp, size).tolist() == [[True] * 5 + [False] * 4]
+    # integer sizes read the same
+    assert mc._inside_image(kp, size.long()).tolist() == [[True] * 5 + [False] * 4]
+
+
+# -- monocon_targets at the borders of the output map -----------------------------------------------------------
+def border_batch() -> dict[str, torch.Tensor]:
+    """An 80 x 48 image (no pad), down ratio 4, a 20 x 12 map: object 0's centre past the bottom-right corner
+    of the map, object 1's in its top-left pixel; some keypoints off the map."""
+    keypoints = torch.zeros(1, 2, 10, 2)
+    keypoints[0, 0, 0] = torch.tensor([2.5, 2.2])  # (21.5, 13.2)
+    keypoints[0, 0, 1] = torch.tensor([-20.5, -13.0])  # (-1.5, -2.0)
+    keypoints[0, 0, 2] = torch.tensor([-19.5, -10.75])  # (-0.5, 0.25)
+    keypoints[0, 1, 0] = torch.tensor([0.5, 0.25])  # (0.5, 0.25)
+    return {
+        "box2d": torch.tensor([[[70.0, 40.0, 90.0, 56.0], [-6.0, -4.0, 10.0, 8.0]]]),
+        "mask": torch.tensor([[True, True]]),
+        "pad": torch.tensor([[0, 0]]),
+        "image_size": torch.tensor([[80, 48]]),
+        "center": torch.tensor([[[19, 11], [0, 0]]]),
+        "keypoints": keypoints,
+        "offset_3d": torch.tensor([[[0.25, 0.5], [0.75, 0.5]]]),
+        "cls": torch.tensor([[0, 0]]),
+        "alpha": torch.tensor([[0.0, 0.0]]),
+    }
+
+
+def test_target_peaks_are_clamped_to_the_map():
+    t = mc.monocon_targets(border_batch(), num_classes=1, out_size=(12, 20))
+    # object 0: box / 4 = (17.5, 10, 22.5, 14), centre (20, 12) -> peak clamped to (19, 11)
+    assert torch.allclose(t["mc_offset_2d"][0, 0], torch.tensor([1.0, 1.0]))
+    assert int(t["mc_index"][0, 0]) == 11 * 20 + 19
+    # object 1: box / 4 = (-1.5, -1, 2.5, 2), centre (0.5, 0.5) -> peak (0, 0)
+    assert torch.allclose(t["mc_offset_2d"][0, 1], torch.tensor([0.5, 0.5]))
+    assert int(t["mc_index"][0, 1]) == 0
+    assert float(t["mc_heatmap"][0, 0, 11, 19]) == 1.0 and float(t["mc_heatmap"][0, 0, 0, 0]) == 1.0
+    # keypoints: (21.5, 13.2) -> (19, 11); (-1.5, -2) and (-0.5, 0.25) -> (0, 0); object 1's (0.5, 0.25) -> (0, 0)
+    kp_int0 = [(19, 11), (0, 0), (0, 0)]
+    assert t["mc_kpt_index"][0, 0, :3].tolist() == [y * 20 + x for x, y in kp_int0]
+    assert torch.allclose(t["mc_kpt_offset"][0, 0, :3], torch.tensor([[2.5, 2.2], [-1.5, -2.0], [-0.5, 0.25]]))
+    assert int(t["mc_kpt_index"][0, 1, 0]) == 0
+    assert torch.allclose(t["mc_kpt_offset"][0, 1, 0], torch.tensor([0.5, 0.25]))
+    # object 0's off-map keypoints are outside the image and draw no Gaussian
+    assert t["mc_kpt_inside"][0, 0, :3].tolist() == [False, False, False]
+
+
+def test_targets_use_the_given_min_overlap():
+    # min_overlap 0.1: case 2 roots, floors 2 for (h, w) = (3.5, 4) (2.48) and 1 for (2, 2) (1.32); 0.3 gives 1, 0
+    t = mc.monocon_targets(hand_batch(), num_classes=2, out_size=OUT, min_overlap=0.1)
+    np.testing.assert_allclose(t["mc_heatmap"][0, 0].numpy(), gaussian_by_hand(8, 6, 2, OUT), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(t["mc_heatmap"][0, 1].numpy(), gaussian_by_hand(12, 5, 1, OUT), rtol=1e-6, atol=1e-7)
