@@ -518,6 +518,13 @@ def report(r: dict) -> str:
     for name in P.AP_KEYS:
         L.append(f"| {name} moderate | " + " | ".join(f"{np.mean(res['ap']['per_seed'][k][name]):.1f}"
                                                     for k in res["arms"]) + " |")
+    L += ["", "Per seed (merged MAE in m; BEV AP@0.5 moderate):", "",
+          "| seed | control merged | MonoCD merged | difference | control BEV AP@0.5 | MonoCD BEV AP@0.5 |",
+          "|---|---|---|---|---|---|"]
+    a, b = res["arms"]["control"]["merged MAE (m)"]["per_seed"], res["arms"]["monocd"]["merged MAE (m)"]["per_seed"]
+    apc, apm = res["ap"]["per_seed"]["control"]["BEV AP@0.5"], res["ap"]["per_seed"]["monocd"]["BEV AP@0.5"]
+    for k, seed in enumerate(run_["seeds"]):
+        L.append(f"| {seed} | {a[k]:.3f} | {b[k]:.3f} | {b[k] - a[k]:+.3f} | {apc[k]:.1f} | {apm[k]:.1f} |")
     L += ["", "Differences are MonoCD minus the control: negative MAE / positive share and AP favour MonoCD. The "
           "frame bootstrap resamples whole frames (a frame's cars share the camera height, horizon and pitch); "
           "the seed-level interval treats the S trainings as the replicates; the object-level se is shown only to "

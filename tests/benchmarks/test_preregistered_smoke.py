@@ -55,6 +55,7 @@ def test_preregistered_smoke_plan_npz_and_report_only(tmp_path, monkeypatch):
     assert len(dec) == 2 and all(d["objects"] == z.size for d in dec)
     assert all(d["all_true_max_abs_m"] < 1e-3 for d in dec)
     assert "Seed 1:" in text and "| true rows and H |" in text and "Pearson / Spearman" in text
+    assert "| 2001 |" in text and "| seed | control merged |" in text
 
     # --report-only regenerates the same report and JSON from the npz and the plan alone
     again = tmp_path / "again"
