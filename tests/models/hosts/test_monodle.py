@@ -203,8 +203,9 @@ def test_every_loss_term_against_the_hand_computation(size_residual):
     assert plain.item() == pytest.approx((out["size_3d"][b, :, ys, xs] - tgt).abs().mean().item(), rel=1e-5)
 
 
-def test_dimension_aware_gradient_is_inverse_to_the_dimension():
-    batch = small_scene()
+def assert_dimension_aware_gradient(batch: dict) -> torch.Tensor:
+    """The size loss's gradient at the objects equals ``comp * sign(err) / D* / n`` by hand, with the
+    compensation ``comp = sum |err| / sum (|err| / D*)`` held constant; returns the true sizes ``[N, 3]``."""
     out = random_outputs(batch, seed=1)
     out["size_3d"].requires_grad_(True)
     monodle_losses(out, batch, dim_mean=MEAN)["size3d_loss"].backward()
@@ -215,6 +216,11 @@ def test_dimension_aware_gradient_is_inverse_to_the_dimension():
     dims = batch["dims"][b, m]
     comp = err.abs().sum() / (err.abs() / dims).sum()
     assert torch.allclose(g, comp * torch.sign(err) / dims / err.numel(), atol=1e-7)
+    return dims
+
+
+def test_dimension_aware_gradient_is_inverse_to_the_dimension():
+    assert_dimension_aware_gradient(small_scene())
 
 
 def test_perfect_outputs_give_the_minimum_and_empty_batches_are_finite():
@@ -720,17 +726,8 @@ def test_dimension_aware_gradient_for_sizes_under_a_metre():
     P2[0, 0] = P2[1, 1] = 180.0
     P2[0, 2], P2[1, 2] = 125.0, 40.0
     batch = make_scene([[(-1.0, 12.0, 1.75, 0.6, 0.8, 0.3, 0)], [(1.0, 10.0, 1.7, 0.5, 0.9, -1.0, 0)]], P2=P2, **SMALL)
-    out = random_outputs(batch, seed=1)
-    out["size_3d"].requires_grad_(True)
-    monodle_losses(out, batch, dim_mean=MEAN)["size3d_loss"].backward()
-    b, m = batch["mask"].nonzero(as_tuple=True)
-    xs, ys = batch["center"][b, m].unbind(-1)
-    g = out["size_3d"].grad[b, :, ys, xs]  # [N, 3]
-    err = out["size_3d"].detach()[b, :, ys, xs] - batch["dims"][b, m]
-    dims = batch["dims"][b, m]
+    dims = assert_dimension_aware_gradient(batch)
     assert float(dims.min()) < 1.0
-    comp = err.abs().sum() / (err.abs() / dims).sum()
-    assert torch.allclose(g, comp * torch.sign(err) / dims / err.numel(), atol=1e-7)
 
 
 def test_dimension_aware_value_is_the_plain_l1_mean_for_small_errors():
