@@ -51,7 +51,7 @@ from monocd.engine.config import replace  # noqa: E402
 from monocd.eval.depth_range import MATCH_IOU, SUPPLEMENT_BINS, bin_labels, range_table  # noqa: E402
 
 ARMS = {"baseline": BASELINE, "monocd": MONOCD}  # the differences are monocd - baseline
-BUDGET_CEILING_MIN = 90.0
+BUDGET_CEILING_MIN = P.BUDGET_CEILING_MIN
 SEED_BASE = 3000
 WARM_SEED = 1000
 NUS_SIZE, NUS_FRAMES, NUS_SEED = (640, 360), 400, 4242  # 16:9, like nuScenes' 1600 x 900
@@ -205,8 +205,7 @@ def reading(dataset: str, variant: str, b: str, cell: dict) -> str:
 # --- the run -------------------------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> dict:
     t0 = time.time()
-    if args.budget_min > BUDGET_CEILING_MIN:
-        raise SystemExit(f"--budget-min {args.budget_min}: the ceiling is {BUDGET_CEILING_MIN:.0f} min")
+    P.check_budget(args.budget_min)
     if args.seeds < 1:
         raise SystemExit(f"--seeds {args.seeds}: at least 1 (2 or more for the seed-level interval)")
     work = Path(args.work)

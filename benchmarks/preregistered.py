@@ -52,7 +52,7 @@ from monocd.eval import stats  # noqa: E402
 ARMS = {"control": CONTROL, "monocd": MONOCD}  # npz key -> arm; the primary difference is monocd - control
 SEEDS = 5
 SHARED_ITERATIONS = 150
-BUDGET_CEILING_MIN = 90.0
+BUDGET_CEILING_MIN = P.BUDGET_CEILING_MIN
 SEED_BASE = 2000
 PRIMARY = "merged depth MAE (m) on the valtest cars, MonoCD minus the horizon-only control"
 DECISION_RULE = (
@@ -211,8 +211,7 @@ def paths(args: argparse.Namespace) -> dict[str, Path]:
 
 def run(args: argparse.Namespace, where: dict[str, Path]) -> None:
     t0 = time.time()
-    if args.budget_min > BUDGET_CEILING_MIN:
-        raise SystemExit(f"--budget-min {args.budget_min}: the ceiling is {BUDGET_CEILING_MIN:.0f} min")
+    P.check_budget(args.budget_min)
     if args.seeds < 2:
         raise SystemExit(f"--seeds {args.seeds}: the seed-level interval needs at least 2")
     work = Path(args.work)

@@ -444,6 +444,16 @@ def write_json(path: Path, data: dict) -> None:
     path.write_text(json.dumps(data, indent=1, default=float))
 
 
+#: The longest a benchmark command may be planned for (minutes): every long command stays within 90 minutes.
+BUDGET_CEILING_MIN = 90.0
+
+
+def check_budget(budget_min: float) -> None:
+    """Refuse a ``--budget-min`` above :data:`BUDGET_CEILING_MIN` before anything runs."""
+    if budget_min > BUDGET_CEILING_MIN:
+        raise SystemExit(f"--budget-min {budget_min}: the ceiling is {BUDGET_CEILING_MIN:.0f} min")
+
+
 def plan(budget_s: float, rates: dict[str, float], eval_s: float, arms: int, seeds: int, share_warm: float = 0.35,
          reserve: float = 0.12) -> dict:
     """Split ``budget_s`` into warm-start and per-arm iterations: ``rates`` = seconds per iteration of the
